@@ -1,0 +1,26 @@
+//! `dexdeform-core`: the portable heart of dexdeform-rs.
+//!
+//! Differentiable 3D MLS-MPM with elastoplastic dough, kinematic Shadow-hand colliders, the DexDeform
+//! tasks, the Sinkhorn score and the project's data formats. Builds with `no_std` + `alloc`
+//! (`--no-default-features`) for microcontrollers and `wasm32-unknown-unknown`; `std` adds host
+//! conveniences, `rayon` parallel kernels (bit-identical to serial), `learn` the candle models.
+//!
+//! Every transcendental goes through `libm` so that results are the same bits natively and in wasm.
+#![cfg_attr(not(feature = "std"), no_std)]
+#![warn(missing_docs)]
+#![warn(clippy::std_instead_of_core, clippy::alloc_instead_of_core)]
+
+extern crate alloc;
+
+#[cfg(all(feature = "rayon", not(feature = "std")))]
+compile_error!("feature `rayon` needs feature `std`");
+#[cfg(all(feature = "learn", not(feature = "std")))]
+compile_error!("feature `learn` needs feature `std`");
+
+pub mod digest;
+pub mod io;
+pub mod rng;
+pub mod sampling;
+
+/// The crate's version, written into every file the project produces.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,34 @@
+//! `dexdeform`: the command-line front end of dexdeform-rs.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+mod cmd;
+mod util;
+
+/// DexDeform in Rust: differentiable soft-body physics, Shadow hands, demonstrations and scoring.
+#[derive(Parser)]
+#[command(name = "dexdeform", version, about, long_about = None)]
+struct Cli {
+    /// Worker threads for parallel kernels (default: all cores). Results do not depend on it.
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Sample a task's initial object particles and write them as a PLY point cloud.
+    Sample(cmd::sample::Args),
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global()?;
+    }
+    match cli.command {
+        Command::Sample(a) => cmd::sample::run(a),
+    }
+}
