@@ -18,6 +18,7 @@ compile_error!("feature `rayon` needs feature `std`");
 compile_error!("feature `learn` needs feature `std`");
 
 pub mod digest;
+pub mod geom;
 pub mod io;
 pub mod rng;
 pub mod sampling;
