@@ -84,11 +84,8 @@ impl Solid {
         let (lo, hi) = self.bounds();
         let mut out = Vec::with_capacity(n);
         while out.len() < n {
-            let p = Vec3::new(
-                rng.range_f32(lo.x, hi.x),
-                rng.range_f32(lo.y, hi.y),
-                rng.range_f32(lo.z, hi.z),
-            );
+            let p =
+                Vec3::new(rng.range_f32(lo.x, hi.x), rng.range_f32(lo.y, hi.y), rng.range_f32(lo.z, hi.z));
             if self.contains(p) {
                 out.push(p);
             }

@@ -21,6 +21,9 @@ struct Cli {
 enum Command {
     /// Sample a task's initial object particles and write them as a PLY point cloud.
     Sample(cmd::sample::Args),
+    /// Benchmarks (`--json` prints one object per case).
+    #[command(subcommand)]
+    Bench(cmd::bench::Bench),
 }
 
 fn main() -> Result<()> {
@@ -30,5 +33,6 @@ fn main() -> Result<()> {
     }
     match cli.command {
         Command::Sample(a) => cmd::sample::run(a),
+        Command::Bench(b) => cmd::bench::run(b),
     }
 }

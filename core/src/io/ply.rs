@@ -134,7 +134,10 @@ pub fn read(bytes: &[u8]) -> Result<PointCloud, FormatError> {
                 let el = elements.last_mut().ok_or_else(|| malformed("property before any element"))?;
                 let t = w.next().ok_or_else(|| malformed("property without a type"))?;
                 if t == "list" {
-                    return Err(malformed(format!("list property in element `{}` is not supported", el.name)));
+                    return Err(malformed(format!(
+                        "list property in element `{}` is not supported",
+                        el.name
+                    )));
                 }
                 let ty = Ty::parse(t).ok_or_else(|| malformed(format!("unknown property type `{t}`")))?;
                 let name = w.next().ok_or_else(|| malformed("property without a name"))?.to_string();
@@ -166,7 +169,8 @@ pub fn read(bytes: &[u8]) -> Result<PointCloud, FormatError> {
                         format: FMT,
                         what: format!("{} {v} property {pname}", el.name),
                     })?;
-                    t.parse::<f64>().map_err(|_| malformed(format!("{} {v} property {pname}: `{t}`", el.name)))?
+                    t.parse::<f64>()
+                        .map_err(|_| malformed(format!("{} {v} property {pname}: `{t}`", el.name)))?
                 } else {
                     let n = ty.size();
                     if body.len() < n {
@@ -181,7 +185,11 @@ pub fn read(bytes: &[u8]) -> Result<PointCloud, FormatError> {
                 };
             }
             if is_vertex {
-                let p = [vals[ix.unwrap_or(0)] as f32, vals[iy.unwrap_or(0)] as f32, vals[iz.unwrap_or(0)] as f32];
+                let p = [
+                    vals[ix.unwrap_or(0)] as f32,
+                    vals[iy.unwrap_or(0)] as f32,
+                    vals[iz.unwrap_or(0)] as f32,
+                ];
                 if !p.iter().all(|c| c.is_finite()) {
                     return Err(FormatError::InvalidValue {
                         format: FMT,
@@ -220,7 +228,8 @@ mod tests {
 
     #[test]
     fn binary_round_trip_with_labels() {
-        let c = PointCloud { points: alloc::vec![[0.1, 0.2, 0.3], [-1.0, 2.5, 1e-7]], labels: alloc::vec![0, 3] };
+        let c =
+            PointCloud { points: alloc::vec![[0.1, 0.2, 0.3], [-1.0, 2.5, 1e-7]], labels: alloc::vec![0, 3] };
         assert_eq!(read(&write(&c)).unwrap(), c);
     }
 
@@ -239,7 +248,8 @@ mod tests {
         assert!(e.contains("vertex 1 property z"), "{e}");
         let nan = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\nnan 0 0\n";
         assert!(read(nan).unwrap_err().to_string().contains("vertex 0"));
-        let noz = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n0 0\n";
+        let noz =
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n0 0\n";
         assert!(read(noz).unwrap_err().to_string().contains("x, y, z"));
         assert!(read(b"hello").is_err());
     }

@@ -1,0 +1,21 @@
+//! `dexdeform bench …`: benchmarks that print one JSON object per measured case (`--json`).
+
+pub mod emd;
+pub mod mpm;
+
+/// Which benchmark to run.
+#[derive(clap::Subcommand)]
+pub enum Bench {
+    /// MLS-MPM forward and backward time per substep on the task scenes.
+    Mpm(mpm::Args),
+    /// Sinkhorn divergence between point clouds of several sizes.
+    Emd(emd::Args),
+}
+
+/// Run the chosen benchmark.
+pub fn run(b: Bench) -> anyhow::Result<()> {
+    match b {
+        Bench::Mpm(a) => mpm::run(a),
+        Bench::Emd(a) => emd::run(a),
+    }
+}

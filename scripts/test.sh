@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Runs every test of dexdeform-rs, in order; does its own set-up (idempotent). CI runs exactly this.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TERM_COLOR=never
+step() { printf '\n==> %s\n' "$*"; }
+
+step "set-up"
+bash scripts/setup.sh
+
+step "cargo fmt --check"
+cargo fmt --all -- --check
+
+step "cargo clippy (workspace, all targets, -D warnings)"
+cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy -p dexdeform-web --target wasm32-unknown-unknown -- -D warnings
+
+step "native tests"
+cargo test --workspace
+
+step "no_std builds of core"
+cargo build -p dexdeform-core --no-default-features --target thumbv7em-none-eabihf
+cargo build -p dexdeform-core --no-default-features --target wasm32-unknown-unknown
+
+step "wasm tests in headless Chromium (wasm-bindgen-test-runner + chromedriver)"
+export CHROMEDRIVER=/usr/bin/chromedriver
+cargo test -p dexdeform-tests --target wasm32-unknown-unknown
+cargo test -p dexdeform-web --target wasm32-unknown-unknown
+
+if [ -f www/tests/page.test.mjs ]; then
+  step "real-page test (playwright-core + Debian Chromium)"
+  bash scripts/build-web.sh
+  node --test www/tests/
+fi
+step "all tests passed"
