@@ -23,6 +23,7 @@ pub mod io;
 pub mod render;
 pub mod rng;
 pub mod sampling;
+pub mod task;
 
 /// The crate's version, written into every file the project produces.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

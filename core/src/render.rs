@@ -106,8 +106,8 @@ pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -
         let sy = half_h - focal * d.dot(f.up) / z;
         let r = (focal * scene.point_radius / z).max(0.7);
         let base = object_color(scene.objects.get(i).copied().unwrap_or(0));
-        let (x0, x1) = ((sx - r).floor().max(0.0) as usize, ((sx + r).ceil() as usize).min(width));
-        let (y0, y1) = ((sy - r).floor().max(0.0) as usize, ((sy + r).ceil() as usize).min(height));
+        let (x0, x1) = (libm::floorf(sx - r).max(0.0) as usize, (libm::ceilf(sx + r) as usize).min(width));
+        let (y0, y1) = (libm::floorf(sy - r).max(0.0) as usize, (libm::ceilf(sy + r) as usize).min(height));
         for py in y0..y1 {
             for px in x0..x1 {
                 let u = (px as f32 + 0.5 - sx) / r;
