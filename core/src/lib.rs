@@ -20,6 +20,7 @@ compile_error!("feature `learn` needs feature `std`");
 pub mod digest;
 pub mod geom;
 pub mod io;
+pub mod mpm;
 pub mod render;
 pub mod rng;
 pub mod sampling;

@@ -1,0 +1,235 @@
+//! Elastoplastic material of one particle: the trial deformation gradient `F* = (I + dt·C)F`, its SVD,
+//! the von Mises return mapping in Hencky strain, and the fixed-corotated Kirchhoff stress
+//! `2μ(F − R)Fᵀ + λJ(J − 1)I` (REFERENCE.md "Simulator"), with its hand-written adjoint.
+//!
+//! Since `F − R = U(Σ − I)Vᵀ`, the stress is `U diag(2μ(σᵢ − 1)σᵢ + λJ(J − 1)) Uᵀ`: computed that way
+//! (equal in exact arithmetic to the original's expression, symmetric by construction). All of it
+//! runs in `f64` whatever the state's scalar type, as the original's SVD does.
+
+use super::real::{Real, M3, V3};
+use super::svd::{svd3, svd3_backward, Svd};
+
+/// Lower clip of the singular values before the logarithm (the original's `SIG_CLIP_EPS`).
+pub const SIGMA_CLIP: f64 = 0.05;
+/// Added under the square root of the deviatoric strain norm (the original's `NORM_EPS`).
+pub const NORM_EPS: f64 = 1e-8;
+
+/// Lamé parameters and yield stress of one object, in simulation units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lame {
+    /// Shear modulus μ = E / (2(1 + ν)).
+    pub mu: f64,
+    /// First Lamé parameter λ = Eν / ((1 + ν)(1 − 2ν)).
+    pub lambda: f64,
+    /// von Mises yield stress τ_Y.
+    pub yield_stress: f64,
+}
+
+impl Lame {
+    /// From Young's modulus `e`, Poisson's ratio `nu` and yield stress.
+    pub fn from_young(e: f64, nu: f64, yield_stress: f64) -> Self {
+        Self { mu: e / (2.0 * (1.0 + nu)), lambda: e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), yield_stress }
+    }
+}
+
+/// Everything the forward pass computed that the adjoint needs again.
+#[derive(Clone, Copy, Debug)]
+pub struct MaterialPoint {
+    /// SVD of the trial `F*`.
+    pub svd: Svd,
+    /// Whether the return mapping projected (Δγ > 0).
+    pub yielded: bool,
+    /// Singular values after the return mapping.
+    pub sigma_new: V3<f64>,
+    /// Diagonal of the stress in the `U` basis.
+    pub k: V3<f64>,
+    /// Deformation gradient after plasticity.
+    pub f_new: M3<f64>,
+    /// Kirchhoff stress `2μ(F − R)Fᵀ + λJ(J − 1)I`.
+    pub stress: M3<f64>,
+}
+
+#[inline(always)]
+fn log_strain(sigma: V3<f64>) -> (V3<f64>, V3<f64>, f64) {
+    let s = sigma.0;
+    let eps = V3([
+        libm::log(s[0].max(SIGMA_CLIP)),
+        libm::log(s[1].max(SIGMA_CLIP)),
+        libm::log(s[2].max(SIGMA_CLIP)),
+    ]);
+    let mean = (eps.0[0] + eps.0[1] + eps.0[2]) / 3.0;
+    let hat = eps - V3::splat(mean);
+    let n = libm::sqrt(hat.norm2() + NORM_EPS);
+    (eps, hat, n)
+}
+
+#[inline(always)]
+fn stress_diag(m: &Lame, sn: V3<f64>) -> (V3<f64>, f64) {
+    let j = sn.0[0] * sn.0[1] * sn.0[2];
+    let vol = m.lambda * j * (j - 1.0);
+    let k = V3([
+        2.0 * m.mu * (sn.0[0] - 1.0) * sn.0[0] + vol,
+        2.0 * m.mu * (sn.0[1] - 1.0) * sn.0[1] + vol,
+        2.0 * m.mu * (sn.0[2] - 1.0) * sn.0[2] + vol,
+    ]);
+    (k, j)
+}
+
+/// Forward: trial `F* = (I + dt·C)F`, return mapping and stress.
+#[inline]
+pub fn material_point<T: Real>(f: M3<T>, c: M3<T>, dt: f64, m: &Lame) -> MaterialPoint {
+    let f = f.cast::<f64>();
+    let c = c.cast::<f64>();
+    let f_trial = (M3::identity() + c.scale(dt)).mul(f);
+    let svd = svd3(f_trial);
+    let (eps, hat, n) = log_strain(svd.sigma);
+    let delta_gamma = n - m.yield_stress / (2.0 * m.mu);
+    let (yielded, sigma_new, f_new) = if delta_gamma > 0.0 {
+        let en = eps - hat.scale(delta_gamma / n);
+        let sn = V3([libm::exp(en.0[0]), libm::exp(en.0[1]), libm::exp(en.0[2])]);
+        (true, sn, svd.u.mul(M3::diag(sn)).mul(svd.v.t()))
+    } else {
+        (false, svd.sigma, f_trial)
+    };
+    let (k, _) = stress_diag(m, sigma_new);
+    let stress = svd.u.mul(M3::diag(k)).mul(svd.u.t());
+    MaterialPoint { svd, yielded, sigma_new, k, f_new, stress }
+}
+
+/// Adjoint of [`material_point`]: from `dL/dF_new` and `dL/dstress` to `(dL/dF, dL/dC)`.
+#[inline]
+pub fn material_point_backward<T: Real>(
+    f: M3<T>,
+    c: M3<T>,
+    dt: f64,
+    m: &Lame,
+    mp: &MaterialPoint,
+    g_f_new: M3<f64>,
+    g_stress: M3<f64>,
+) -> (M3<f64>, M3<f64>) {
+    let f = f.cast::<f64>();
+    let c = c.cast::<f64>();
+    let (u, v) = (mp.svd.u, mp.svd.v);
+    let sn = mp.sigma_new;
+    // stress = U diag(k) Uᵀ.
+    let g_k = u.t().mul(g_stress).mul(u).diagonal();
+    let mut g_u = (g_stress + g_stress.t()).mul(u).mul(M3::diag(mp.k));
+    let j = sn.0[0] * sn.0[1] * sn.0[2];
+    let dj = V3([sn.0[1] * sn.0[2], sn.0[0] * sn.0[2], sn.0[0] * sn.0[1]]);
+    let g_vol = (g_k.0[0] + g_k.0[1] + g_k.0[2]) * m.lambda * (2.0 * j - 1.0);
+    let mut g_sn = V3([
+        g_k.0[0] * 2.0 * m.mu * (2.0 * sn.0[0] - 1.0) + g_vol * dj.0[0],
+        g_k.0[1] * 2.0 * m.mu * (2.0 * sn.0[1] - 1.0) + g_vol * dj.0[1],
+        g_k.0[2] * 2.0 * m.mu * (2.0 * sn.0[2] - 1.0) + g_vol * dj.0[2],
+    ]);
+    let mut g_v = M3::zero();
+    let mut g_trial = M3::zero();
+    let g_sigma = if mp.yielded {
+        // F_new = U diag(σn) Vᵀ.
+        g_u += g_f_new.mul(v).mul(M3::diag(sn));
+        g_v = g_f_new.t().mul(u).mul(M3::diag(sn));
+        g_sn += u.t().mul(g_f_new).mul(v).diagonal();
+        // σn = exp(ε − (1 − c/n) ε̂), c = τ_Y / 2μ.
+        let sigma = mp.svd.sigma;
+        let (_, hat, n) = log_strain(sigma);
+        let cy = m.yield_stress / (2.0 * m.mu);
+        let g_en = g_sn.cmul(sn);
+        let mut g_eps = g_en;
+        let mut g_hat = g_en.scale(cy / n - 1.0);
+        let g_n = -cy / (n * n) * hat.dot(g_en);
+        g_hat += hat.scale(g_n / n);
+        let mean = (g_hat.0[0] + g_hat.0[1] + g_hat.0[2]) / 3.0;
+        g_eps += g_hat - V3::splat(mean);
+        let mut gs = V3::zero();
+        for i in 0..3 {
+            if sigma.0[i] >= SIGMA_CLIP {
+                gs.0[i] = g_eps.0[i] / sigma.0[i];
+            }
+        }
+        gs
+    } else {
+        g_trial = g_f_new;
+        g_sn
+    };
+    g_trial += svd3_backward(&mp.svd, g_u, g_sigma, g_v);
+    let a = M3::identity() + c.scale(dt);
+    let g_f = a.t().mul(g_trial);
+    let g_c = g_trial.mul(f.t()).scale(dt);
+    (g_f, g_c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Pcg32;
+
+    fn rand_m(rng: &mut Pcg32, s: f64) -> M3<f64> {
+        M3::from_array(core::array::from_fn(|_| s * (2.0 * rng.uniform_f64() - 1.0)))
+    }
+
+    /// Central differences of L = <A, F_new> + <B, stress> against the adjoint, in both the elastic
+    /// and the yielding regime (f64 throughout).
+    #[test]
+    fn material_point_adjoint_matches_central_differences() {
+        let mut rng = Pcg32::new(11, 0);
+        let mut seen = [0usize; 2];
+        for case in 0..40 {
+            let yield_stress = if case % 2 == 0 { 1e9 } else { 50.0 };
+            let m = Lame::from_young(4000.0, 0.2, yield_stress);
+            let f = M3::identity() + rand_m(&mut rng, 0.25);
+            let c = rand_m(&mut rng, 20.0);
+            let dt = 5e-4;
+            let ga = rand_m(&mut rng, 1.0);
+            let gb = rand_m(&mut rng, 1e-3);
+            let mp = material_point(f, c, dt, &m);
+            let s = mp.svd.sigma.0;
+            if (s[0] - s[1]).abs() < 0.03 || (s[1] - s[2]).abs() < 0.03 || s[2] < 0.1 {
+                continue;
+            }
+            seen[mp.yielded as usize] += 1;
+            let loss = |f: M3<f64>, c: M3<f64>| {
+                let p = material_point(f, c, dt, &m);
+                p.f_new.ddot(ga) + p.stress.ddot(gb)
+            };
+            let (gf, gc) = material_point_backward(f, c, dt, &m, &mp, ga, gb);
+            let h = 1e-6;
+            for i in 0..9 {
+                let mut fp = f.to_array();
+                fp[i] += h;
+                let mut fm = f.to_array();
+                fm[i] -= h;
+                let fd = (loss(M3::from_array(fp), c) - loss(M3::from_array(fm), c)) / (2.0 * h);
+                let an = gf.to_array()[i];
+                assert!(
+                    (fd - an).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "F[{i}] yielded {}: {fd} vs {an}",
+                    mp.yielded
+                );
+                let mut cp = c.to_array();
+                cp[i] += h;
+                let mut cm = c.to_array();
+                cm[i] -= h;
+                let fd = (loss(f, M3::from_array(cp)) - loss(f, M3::from_array(cm))) / (2.0 * h);
+                let an = gc.to_array()[i];
+                assert!((fd - an).abs() < 1e-5 * (1.0 + fd.abs()), "C[{i}]: {fd} vs {an}");
+            }
+        }
+        assert!(seen[0] >= 5 && seen[1] >= 5, "both regimes exercised: {seen:?}");
+    }
+
+    #[test]
+    fn return_mapping_caps_the_deviatoric_strain_and_keeps_the_volume() {
+        let m = Lame::from_young(4000.0, 0.2, 250.0);
+        let f = M3::diag(V3([1.5, 1.0, 1.0 / 1.5]));
+        let mp = material_point(f, M3::zero(), 0.0, &m);
+        assert!(mp.yielded);
+        let (_, hat, n) = log_strain(mp.sigma_new);
+        let _ = hat;
+        // After projection the deviatoric norm sits on the yield surface.
+        assert!((n - m.yield_stress / (2.0 * m.mu)).abs() < 1e-6, "{n}");
+        assert!((mp.f_new.det() - 1.0).abs() < 1e-9);
+        // Undeformed: no stress.
+        let rest = material_point(M3::<f64>::identity(), M3::zero(), 0.0, &m);
+        assert!(rest.stress.to_array().iter().all(|e| e.abs() < 1e-9));
+    }
+}

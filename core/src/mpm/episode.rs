@@ -1,0 +1,150 @@
+//! The tape: an episode of environment steps with one checkpoint per step, and the reverse pass that
+//! recomputes each step's substeps from its checkpoint and runs the adjoint kernels backwards
+//! through them. Memory grows with environment steps × particles (96 B per particle per step in
+//! f32), plus one step's substeps of scratch.
+
+use alloc::vec::Vec;
+
+use super::contact::ColliderPose;
+use super::real::Real;
+use super::sim::Simulator;
+use super::{MpmError, State};
+
+/// An episode: initial state, collider poses at every environment-step boundary, and the checkpoints.
+#[derive(Clone, Debug)]
+pub struct Episode<T: Real = f32> {
+    /// `checkpoints[k]`: the state after `k` environment steps (`[0]` is the initial state).
+    checkpoints: Vec<State<T>>,
+    /// `poses[k]`: collider poses at the boundary before step `k` (`poses[k + 1]` after it).
+    poses: Vec<Vec<ColliderPose<T>>>,
+}
+
+/// Gradients of a scalar loss from [`Episode::backward`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeGrad<T = f32> {
+    /// dL/d(initial state).
+    pub initial: State<T>,
+    /// `poses[k][c]`: dL/d(pose of collider `c` at step boundary `k`), position and raw quaternion.
+    pub poses: Vec<Vec<ColliderPose<T>>>,
+}
+
+impl<T: Real> Episode<T> {
+    /// An episode starting from `initial` with the colliders at `poses` (one per collider).
+    pub fn new_with_poses(initial: State<T>, poses: Vec<ColliderPose<T>>) -> Self {
+        Self { checkpoints: alloc::vec![initial], poses: alloc::vec![poses] }
+    }
+
+    /// An episode whose first step's start poses are taken from that step's call.
+    pub fn new(initial: State<T>) -> Self {
+        Self { checkpoints: alloc::vec![initial], poses: Vec::new() }
+    }
+
+    /// Number of environment steps taken.
+    pub fn steps(&self) -> usize {
+        self.checkpoints.len() - 1
+    }
+
+    /// State after `k` environment steps.
+    pub fn state(&self, k: usize) -> &State<T> {
+        &self.checkpoints[k]
+    }
+
+    /// The latest state.
+    pub fn last(&self) -> &State<T> {
+        self.checkpoints.last().expect("an episode always holds its initial state")
+    }
+
+    /// Collider poses at every step boundary.
+    pub fn poses(&self) -> &[Vec<ColliderPose<T>>] {
+        &self.poses
+    }
+
+    /// Bytes held by the checkpoints (particle states; poses are negligible).
+    pub fn checkpoint_bytes(&self) -> usize {
+        self.checkpoints.iter().map(State::bytes).sum()
+    }
+
+    /// Take one environment step while the colliders move from `start` to `end`. `start` must equal
+    /// the previous step's `end` (it is checked), so every step boundary has one pose per collider.
+    pub fn step<const N: usize>(
+        &mut self,
+        sim: &mut Simulator<N, T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+    ) -> Result<&State<T>, MpmError> {
+        match self.poses.last() {
+            None => self.poses.push(start.to_vec()),
+            Some(prev) if prev.as_slice() == start => {}
+            Some(_) => return Err(MpmError::InvalidParams("a step must start where the previous one ended")),
+        }
+        self.advance(sim, end)
+    }
+
+    /// Take one environment step from the last boundary's poses to `end`.
+    pub fn advance<const N: usize>(
+        &mut self,
+        sim: &mut Simulator<N, T>,
+        end: &[ColliderPose<T>],
+    ) -> Result<&State<T>, MpmError> {
+        let k = self.steps();
+        let start =
+            self.poses.get(k).ok_or(MpmError::InvalidParams("no start poses: use Episode::step"))?.clone();
+        let mut s = self.checkpoints[k].clone();
+        sim.step(&mut s, &start, end, k * sim.params().substeps)?;
+        self.checkpoints.push(s);
+        self.poses.push(end.to_vec());
+        Ok(self.last())
+    }
+
+    /// Reverse pass. `seeds` lists `(k, dL/d(state after k steps))`, any number, any order (a loss on
+    /// several states sums). Returns dL/d(initial state) and dL/d(every boundary pose).
+    pub fn backward<const N: usize>(
+        &self,
+        sim: &mut Simulator<N, T>,
+        seeds: &[(usize, State<T>)],
+    ) -> Result<EpisodeGrad<T>, MpmError> {
+        let n = sim.n_particles();
+        let steps = self.steps();
+        for (k, s) in seeds {
+            if *k > steps {
+                return Err(MpmError::Length { what: "seed step (at most)", expected: steps, got: *k });
+            }
+            if !s.is_consistent() || s.len() != n {
+                return Err(MpmError::Length { what: "seed state", expected: n, got: s.len() });
+            }
+        }
+        let nc = sim.colliders().len();
+        let mut g_poses = alloc::vec![alloc::vec![ColliderPose::<T>::default(); nc]; self.poses.len().max(1)];
+        let mut g = State::zeros(n);
+        let ns = sim.params().substeps;
+        let mut scratch: Vec<State<T>> = Vec::new();
+        for k in (0..=steps).rev() {
+            for (sk, s) in seeds {
+                if *sk == k {
+                    g.add_assign(s);
+                }
+            }
+            if k == 0 {
+                break;
+            }
+            // Recompute step k − 1: the state at the start of every substep.
+            let (start, end) = (&self.poses[k - 1], &self.poses[k]);
+            scratch.resize(ns, State::default());
+            scratch[0].clone_from(&self.checkpoints[k - 1]);
+            for s in 1..ns {
+                let (done, rest) = scratch.split_at_mut(s);
+                rest[0].clone_from(&done[s - 1]);
+                sim.substep(&mut rest[0], start, end, s - 1, (k - 1) * ns + s - 1)?;
+            }
+            let (lo, hi) = g_poses.split_at_mut(k);
+            let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);
+            for s in (0..ns).rev() {
+                sim.substep_backward(&scratch[s], &mut g, start, end, s, g_start, g_end);
+            }
+        }
+        if self.poses.is_empty() {
+            g_poses.clear();
+        }
+        Ok(EpisodeGrad { initial: g, poses: g_poses })
+    }
+}

@@ -1,0 +1,160 @@
+//! Grid to particle: gather velocity and the APIC affine field, advect and clamp, adopt the plastic
+//! F; with the CFL and finiteness checks, and the adjoint (whose grid-side half is a block scatter
+//! like P2G's).
+//!
+//! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
+
+use super::grid::{for_chunks, for_chunks4, node_in_local, LOCAL_NODES};
+use super::kernel::Stencil;
+use super::real::{Real, M3, V3};
+use super::sim::{Issue, ParticleAdj, Simulator, PARTICLE_CHUNK};
+use super::{MpmError, State};
+
+impl<const N: usize, T: Real> Simulator<N, T> {
+    /// Gather and advect every particle in place.
+    pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
+        let (blocks, nodes, mat) = (&self.blocks, &self.nodes, &self.mat);
+        let k = self.k;
+        let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
+        let limit = T::from_f64(f64::from(self.params.cfl));
+        let State { x: xs, v: vs, f: fs, c: cs } = state;
+        let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
+            let mut first: Option<Issue> = None;
+            for i in 0..xs.len() {
+                let p = ci * PARTICLE_CHUNK + i;
+                let x = V3(xs[i]);
+                let st = Stencil::new(x, k.inv_dx);
+                let mut v = V3::zero();
+                let mut c = M3::zero();
+                for ii in 0..3 {
+                    for jj in 0..3 {
+                        for kk in 0..3 {
+                            let w = st.weight(ii, jj, kk);
+                            let vi = nodes[blocks.node_index([
+                                st.base[0] + ii as i32,
+                                st.base[1] + jj as i32,
+                                st.base[2] + kk as i32,
+                            ])]
+                            .v;
+                            v += vi.scale(w);
+                            c += vi.outer(st.offset(ii, jj, kk)).scale(w * four_inv_dx);
+                        }
+                    }
+                }
+                let moved = x + v.scale(k.dt);
+                let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
+                let f = mat[p].f_new;
+                let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
+                if first.is_none() {
+                    if !(xn.is_finite()
+                        && v.is_finite()
+                        && c.is_finite()
+                        && f.is_finite()
+                        && moved.is_finite())
+                    {
+                        first = Some(Issue { particle: p, cfl_bits: None });
+                    } else if cells > limit {
+                        first =
+                            Some(Issue { particle: p, cfl_bits: Some((cells.to_f64() as f32).to_bits()) });
+                    }
+                }
+                xs[i] = xn.0;
+                vs[i] = v.0;
+                cs[i] = c.to_array();
+                fs[i] = f.to_array();
+            }
+            first
+        });
+        match issue {
+            Some(is) => Err(is.into_error(substep, self.params.cfl)),
+            None => Ok(()),
+        }
+    }
+
+    /// Adjoint of G2P: from `dL/d(state after)` in `g`, computes G2P's share of `dL/dx`, the
+    /// `dL/dv_new`, `dL/dC_new` per particle, and scatters `dL/dvᵢ` into the particle blocks' local
+    /// buffers.
+    pub(crate) fn g2p_backward(&mut self, state: &State<T>, g: &State<T>) {
+        let n = state.len();
+        let k = self.k;
+        let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
+        let (blocks, nodes) = (&self.blocks, &self.nodes);
+        self.g_particles.resize(n, ParticleAdj::default());
+        for_chunks(&mut self.g_particles, PARTICLE_CHUNK, |ci, pa| {
+            for (i, out) in pa.iter_mut().enumerate() {
+                let p = ci * PARTICLE_CHUNK + i;
+                let x = V3(state.x[p]);
+                let st = Stencil::new(x, k.inv_dx);
+                let mut vis = [V3::zero(); 27];
+                let mut v = V3::zero();
+                for ii in 0..3 {
+                    for jj in 0..3 {
+                        for kk in 0..3 {
+                            let vi = nodes[blocks.node_index([
+                                st.base[0] + ii as i32,
+                                st.base[1] + jj as i32,
+                                st.base[2] + kk as i32,
+                            ])]
+                            .v;
+                            vis[(ii * 3 + jj) * 3 + kk] = vi;
+                            v += vi.scale(st.weight(ii, jj, kk));
+                        }
+                    }
+                }
+                let moved = x + v.scale(k.dt);
+                let gx_out = V3(g.x[p]);
+                let mut gxm = V3::zero();
+                for a in 0..3 {
+                    if moved.0[a] > k.lo && moved.0[a] < k.hi {
+                        gxm.0[a] = gx_out.0[a];
+                    }
+                }
+                let g_v = V3(g.v[p]) + gxm.scale(k.dt);
+                let g_c = M3::from_array(g.c[p]);
+                let mut g_x = gxm;
+                for ii in 0..3 {
+                    for jj in 0..3 {
+                        for kk in 0..3 {
+                            let vi = vis[(ii * 3 + jj) * 3 + kk];
+                            let w = st.weight(ii, jj, kk);
+                            let wg = st.weight_grad(ii, jj, kk, k.inv_dx);
+                            let o = st.offset(ii, jj, kk);
+                            g_x += wg.scale(g_v.dot(vi) + four_inv_dx * vi.dot(g_c.mulv(o)));
+                            g_x -= g_c.tmulv(vi).scale(w * four_inv_dx * k.inv_dx);
+                        }
+                    }
+                }
+                *out = ParticleAdj { g_x, g_v, g_c };
+            }
+            None::<Issue>
+        });
+        // Scatter dL/dvᵢ = wᵢ dL/dv + (4/dx) wᵢ dL/dC (i − fx).
+        let gp = &self.g_particles;
+        self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
+        for_chunks(&mut self.g_local, LOCAL_NODES, |slot, buf| {
+            buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+            let bc = blocks.coords(blocks.pblocks[slot]);
+            let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
+            for &p in &blocks.order[s..e] {
+                let p = p as usize;
+                let st = Stencil::new(V3(state.x[p]), k.inv_dx);
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                let pa = gp[p];
+                let gc4 = pa.g_c.scale(four_inv_dx);
+                for ii in 0..3 {
+                    for jj in 0..3 {
+                        for kk in 0..3 {
+                            let w = st.weight(ii, jj, kk);
+                            let val = (pa.g_v + gc4.mulv(st.offset(ii, jj, kk))).scale(w);
+                            let d = &mut buf[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])];
+                            d[0] += val.0[0];
+                            d[1] += val.0[1];
+                            d[2] += val.0[2];
+                        }
+                    }
+                }
+            }
+            None::<Issue>
+        });
+    }
+}

@@ -1,0 +1,285 @@
+//! The sparse block grid and the deterministic parallel loops.
+//!
+//! The `N³` grid is cut into blocks of `4³` nodes. Each substep the particles are binned by the block
+//! of their base node (a stable counting sort: inside a block they keep increasing particle index).
+//! A particle's 3×3×3 stencil spans its block and the next one along each axis, so P2G scatters each
+//! particle block into its own `6³` local buffer — no atomics, no shared writes — and every node block
+//! then gathers the (at most 8) local buffers that overlap it, always in the same order. The sum a
+//! node receives therefore depends only on the particle positions, never on the thread count.
+//!
+//! Only node blocks next to a particle block exist: their nodes live contiguously in compact arrays
+//! (`slot * 64 + local index`), so no substep sweeps the whole grid.
+
+use alloc::vec::Vec;
+
+use super::real::{Real, V3};
+
+/// Block edge, in nodes.
+pub const BLOCK: usize = 4;
+/// Nodes per block.
+pub const BLOCK_NODES: usize = BLOCK * BLOCK * BLOCK;
+/// Edge of a particle block's local scatter buffer (block plus the two-node stencil overhang).
+pub const LOCAL: usize = BLOCK + 2;
+/// Nodes in a local scatter buffer.
+pub const LOCAL_NODES: usize = LOCAL * LOCAL * LOCAL;
+/// Marks an absent block in the dense slot maps.
+pub const NONE: u32 = u32::MAX;
+
+/// Index of a node inside its block.
+#[inline(always)]
+pub fn node_in_block(l: [usize; 3]) -> usize {
+    (l[0] * BLOCK + l[1]) * BLOCK + l[2]
+}
+
+/// Index of a node inside a local scatter buffer.
+#[inline(always)]
+pub fn node_in_local(l: [usize; 3]) -> usize {
+    (l[0] * LOCAL + l[1]) * LOCAL + l[2]
+}
+
+/// Binning of particles into blocks and the list of live node blocks.
+#[derive(Clone, Debug, Default)]
+pub struct Blocks {
+    /// Blocks per axis (`N / 4`).
+    pub nb: usize,
+    /// Particle indices grouped by block (stable).
+    pub order: Vec<u32>,
+    /// `order[start[s]..start[s + 1]]` are the particles of particle block slot `s`.
+    pub start: Vec<u32>,
+    /// Particle block ids (ascending) that hold particles.
+    pub pblocks: Vec<u32>,
+    /// Dense map block id → particle block slot, or [`NONE`].
+    pub pslot: Vec<u32>,
+    /// Node block ids (ascending) that some particle's stencil reaches.
+    pub nblocks: Vec<u32>,
+    /// Dense map block id → node block slot, or [`NONE`].
+    pub nslot: Vec<u32>,
+    counts: Vec<u32>,
+    block_of: Vec<u32>,
+}
+
+impl Blocks {
+    /// Empty binning for a grid of `n` nodes per axis (`n` a multiple of 4).
+    pub fn new(n: usize) -> Self {
+        let nb = n / BLOCK;
+        let total = nb * nb * nb;
+        Self {
+            nb,
+            order: Vec::new(),
+            start: Vec::new(),
+            pblocks: Vec::new(),
+            pslot: alloc::vec![NONE; total],
+            nblocks: Vec::new(),
+            nslot: alloc::vec![NONE; total],
+            counts: alloc::vec![0; total],
+            block_of: Vec::new(),
+        }
+    }
+
+    /// Block coordinates of a block id.
+    #[inline(always)]
+    pub fn coords(&self, id: u32) -> [usize; 3] {
+        let id = id as usize;
+        let nb = self.nb;
+        [id / (nb * nb), (id / nb) % nb, id % nb]
+    }
+
+    /// Block id of block coordinates.
+    #[inline(always)]
+    pub fn id(&self, b: [usize; 3]) -> usize {
+        (b[0] * self.nb + b[1]) * self.nb + b[2]
+    }
+
+    /// Compact index of grid node `g` (which must lie in a live node block).
+    #[inline(always)]
+    pub fn node_index(&self, g: [i32; 3]) -> usize {
+        let b = [(g[0] as usize) / BLOCK, (g[1] as usize) / BLOCK, (g[2] as usize) / BLOCK];
+        let l = [(g[0] as usize) % BLOCK, (g[1] as usize) % BLOCK, (g[2] as usize) % BLOCK];
+        self.nslot[self.id(b)] as usize * BLOCK_NODES + node_in_block(l)
+    }
+
+    /// Bin the particles whose base nodes are `bases` (all inside `[0, N − 3]`).
+    pub fn rebuild(&mut self, bases: impl Iterator<Item = [i32; 3]>) {
+        for &b in &self.pblocks {
+            self.pslot[b as usize] = NONE;
+        }
+        for &b in &self.nblocks {
+            self.nslot[b as usize] = NONE;
+        }
+        self.counts.iter_mut().for_each(|c| *c = 0);
+        self.block_of.clear();
+        let nb = self.nb;
+        for base in bases {
+            let b = [base[0] as usize / BLOCK, base[1] as usize / BLOCK, base[2] as usize / BLOCK];
+            let id = (b[0] * nb + b[1]) * nb + b[2];
+            self.block_of.push(id as u32);
+            self.counts[id] += 1;
+        }
+        self.pblocks.clear();
+        self.start.clear();
+        let mut acc = 0u32;
+        for (id, c) in self.counts.iter_mut().enumerate() {
+            if *c > 0 {
+                self.pslot[id] = self.pblocks.len() as u32;
+                self.pblocks.push(id as u32);
+                self.start.push(acc);
+                let n = *c;
+                *c = acc; // becomes the write cursor
+                acc += n;
+            }
+        }
+        self.start.push(acc);
+        self.order.clear();
+        self.order.resize(self.block_of.len(), 0);
+        for (p, &id) in self.block_of.iter().enumerate() {
+            let c = &mut self.counts[id as usize];
+            self.order[*c as usize] = p as u32;
+            *c += 1;
+        }
+        // Node blocks: each particle block reaches itself and its +1 neighbours.
+        for &id in &self.pblocks {
+            let b = self.coords(id);
+            for o in 0..8usize {
+                let n = [b[0] + (o >> 2), b[1] + ((o >> 1) & 1), b[2] + (o & 1)];
+                if n[0] < nb && n[1] < nb && n[2] < nb {
+                    let nid = self.id(n);
+                    self.nslot[nid] = 0;
+                }
+            }
+        }
+        self.nblocks.clear();
+        for id in 0..self.nslot.len() {
+            if self.nslot[id] != NONE {
+                self.nslot[id] = self.nblocks.len() as u32;
+                self.nblocks.push(id as u32);
+            }
+        }
+    }
+
+    /// Number of live node-block nodes.
+    pub fn n_nodes(&self) -> usize {
+        self.nblocks.len() * BLOCK_NODES
+    }
+}
+
+/// Gather, for node block `slot`, the local scatter buffers of the particle blocks that overlap it,
+/// summing into `out` (length 64) in a fixed order; `W` values per node.
+#[inline]
+pub fn gather_block<T: Real, const W: usize>(
+    blocks: &Blocks,
+    slot: usize,
+    local: &[[T; W]],
+    out: &mut [[T; W]],
+) {
+    for o in out.iter_mut() {
+        *o = [T::ZERO; W];
+    }
+    let b = blocks.coords(blocks.nblocks[slot]);
+    for o in 0..8usize {
+        let off = [o >> 2, (o >> 1) & 1, o & 1];
+        if (0..3).any(|a| b[a] < off[a]) {
+            continue;
+        }
+        let pb = [b[0] - off[0], b[1] - off[1], b[2] - off[2]];
+        let ps = blocks.pslot[blocks.id(pb)];
+        if ps == NONE {
+            continue;
+        }
+        let buf = &local[ps as usize * LOCAL_NODES..(ps as usize + 1) * LOCAL_NODES];
+        // Nodes of this block with local index l + 4·off < 6 in the particle block's buffer.
+        let range = |a: usize| if off[a] == 1 { 0..LOCAL - BLOCK } else { 0..BLOCK };
+        for lx in range(0) {
+            for ly in range(1) {
+                for lz in range(2) {
+                    let src =
+                        &buf[node_in_local([lx + BLOCK * off[0], ly + BLOCK * off[1], lz + BLOCK * off[2]])];
+                    let dst = &mut out[node_in_block([lx, ly, lz])];
+                    for c in 0..W {
+                        dst[c] += src[c];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Run `f(chunk_index, a_chunk)` over chunks of `a` of size `n`, in parallel with `rayon`.
+/// Returns the smallest error any chunk reported (by `key`), so errors are deterministic too.
+#[inline]
+pub fn for_chunks<A: Send, E: Send + Ord, F>(a: &mut [A], n: usize, f: F) -> Option<E>
+where
+    F: Fn(usize, &mut [A]) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(n).enumerate().filter_map(|(i, c)| f(i, c)).min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        a.chunks_mut(n).enumerate().filter_map(|(i, c)| f(i, c)).min()
+    }
+}
+
+/// Like [`for_chunks`] over two arrays chunked in lock-step.
+#[inline]
+pub fn for_chunks2<A: Send, B: Send, E: Send + Ord, F>(
+    a: &mut [A],
+    na: usize,
+    b: &mut [B],
+    nb: usize,
+    f: F,
+) -> Option<E>
+where
+    F: Fn(usize, &mut [A], &mut [B]) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(na).zip(b.par_chunks_mut(nb)).enumerate().filter_map(|(i, (x, y))| f(i, x, y)).min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        a.chunks_mut(na).zip(b.chunks_mut(nb)).enumerate().filter_map(|(i, (x, y))| f(i, x, y)).min()
+    }
+}
+
+/// Like [`for_chunks`] over four arrays chunked in lock-step.
+#[inline]
+pub fn for_chunks4<A: Send, B: Send, C: Send, D: Send, E: Send + Ord, F>(
+    a: &mut [A],
+    b: &mut [B],
+    c: &mut [C],
+    d: &mut [D],
+    n: usize,
+    f: F,
+) -> Option<E>
+where
+    F: Fn(usize, &mut [A], &mut [B], &mut [C], &mut [D]) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(n)
+            .zip(b.par_chunks_mut(n))
+            .zip(c.par_chunks_mut(n).zip(d.par_chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, ((a, b), (c, d)))| f(i, a, b, c, d))
+            .min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        a.chunks_mut(n)
+            .zip(b.chunks_mut(n))
+            .zip(c.chunks_mut(n).zip(d.chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, ((a, b), (c, d)))| f(i, a, b, c, d))
+            .min()
+    }
+}
+
+/// Position of grid node `g` in simulation units.
+#[inline(always)]
+pub fn node_position<T: Real>(g: [usize; 3], dx: T) -> V3<T> {
+    V3([T::from_i32(g[0] as i32) * dx, T::from_i32(g[1] as i32) * dx, T::from_i32(g[2] as i32) * dx])
+}

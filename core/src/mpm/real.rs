@@ -1,0 +1,486 @@
+//! The scalar type of the simulator and the small fixed-size vector, matrix and quaternion algebra the
+//! kernels use. The simulator runs in `f32` (the original's precision); the same kernels instantiate
+//! with `f64` so that gradient checks can use tight central differences.
+//!
+//! Every transcendental goes through `libm`, and no operation is fused, so that native and wasm
+//! builds give the same bits.
+
+use core::fmt::Debug;
+use core::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
+
+/// A floating-point scalar the kernels can run in (`f32` or `f64`).
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + Default
+    + Debug
+    + PartialOrd
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + AddAssign
+    + SubAssign
+    + MulAssign
+    + 'static
+{
+    /// 0.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// Conversion from `f64` (rounding to nearest).
+    fn from_f64(v: f64) -> Self;
+    /// Conversion to `f64` (exact).
+    fn to_f64(self) -> f64;
+    /// Square root (correctly rounded).
+    fn sqrt(self) -> Self;
+    /// Natural exponential (libm).
+    fn exp(self) -> Self;
+    /// Natural logarithm (libm).
+    fn ln(self) -> Self;
+    /// Largest integer not above `self`.
+    fn floor(self) -> Self;
+    /// Absolute value.
+    fn abs(self) -> Self;
+    /// Neither NaN nor infinite.
+    fn is_finite(self) -> bool;
+    /// Conversion to `i32` (truncating; callers pass already-floored values).
+    fn to_i32(self) -> i32;
+    /// Conversion from `i32`.
+    fn from_i32(v: i32) -> Self;
+    /// The larger of two values (`self` when they compare equal or either is NaN).
+    #[inline(always)]
+    fn max(self, o: Self) -> Self {
+        if o > self {
+            o
+        } else {
+            self
+        }
+    }
+    /// The smaller of two values (`self` when they compare equal or either is NaN).
+    #[inline(always)]
+    fn min(self, o: Self) -> Self {
+        if o < self {
+            o
+        } else {
+            self
+        }
+    }
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    #[inline(always)]
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        libm::sqrtf(self)
+    }
+    #[inline(always)]
+    fn exp(self) -> Self {
+        libm::expf(self)
+    }
+    #[inline(always)]
+    fn ln(self) -> Self {
+        libm::logf(self)
+    }
+    #[inline(always)]
+    fn floor(self) -> Self {
+        libm::floorf(self)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        libm::fabsf(self)
+    }
+    #[inline(always)]
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+    #[inline(always)]
+    fn to_i32(self) -> i32 {
+        self as i32
+    }
+    #[inline(always)]
+    fn from_i32(v: i32) -> Self {
+        v as f32
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    #[inline(always)]
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        libm::sqrt(self)
+    }
+    #[inline(always)]
+    fn exp(self) -> Self {
+        libm::exp(self)
+    }
+    #[inline(always)]
+    fn ln(self) -> Self {
+        libm::log(self)
+    }
+    #[inline(always)]
+    fn floor(self) -> Self {
+        libm::floor(self)
+    }
+    #[inline(always)]
+    fn abs(self) -> Self {
+        libm::fabs(self)
+    }
+    #[inline(always)]
+    fn is_finite(self) -> bool {
+        f64::is_finite(self)
+    }
+    #[inline(always)]
+    fn to_i32(self) -> i32 {
+        self as i32
+    }
+    #[inline(always)]
+    fn from_i32(v: i32) -> Self {
+        f64::from(v)
+    }
+}
+
+/// A 3-vector.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct V3<T>(pub [T; 3]);
+
+/// A 3×3 matrix, row-major: `m.0[r][c]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct M3<T>(pub [[T; 3]; 3]);
+
+/// A quaternion `(x, y, z, w)` (glam's component order); rotations use unit ones.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Qt<T>(pub [T; 4]);
+
+impl<T: Real> V3<T> {
+    /// The zero vector.
+    #[inline(always)]
+    pub fn zero() -> Self {
+        V3([T::ZERO; 3])
+    }
+    /// From components.
+    #[inline(always)]
+    pub fn new(x: T, y: T, z: T) -> Self {
+        V3([x, y, z])
+    }
+    /// All components `s`.
+    #[inline(always)]
+    pub fn splat(s: T) -> Self {
+        V3([s; 3])
+    }
+    /// Dot product.
+    #[inline(always)]
+    pub fn dot(self, o: Self) -> T {
+        self.0[0] * o.0[0] + self.0[1] * o.0[1] + self.0[2] * o.0[2]
+    }
+    /// Cross product.
+    #[inline(always)]
+    pub fn cross(self, o: Self) -> Self {
+        let (a, b) = (self.0, o.0);
+        V3([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    }
+    /// Squared length.
+    #[inline(always)]
+    pub fn norm2(self) -> T {
+        self.dot(self)
+    }
+    /// Length.
+    #[inline(always)]
+    pub fn norm(self) -> T {
+        self.norm2().sqrt()
+    }
+    /// Componentwise product.
+    #[inline(always)]
+    pub fn cmul(self, o: Self) -> Self {
+        V3([self.0[0] * o.0[0], self.0[1] * o.0[1], self.0[2] * o.0[2]])
+    }
+    /// Scale by `s`.
+    #[inline(always)]
+    pub fn scale(self, s: T) -> Self {
+        V3([self.0[0] * s, self.0[1] * s, self.0[2] * s])
+    }
+    /// Outer product `self ⊗ o` (`self oᵀ`).
+    #[inline(always)]
+    pub fn outer(self, o: Self) -> M3<T> {
+        let (a, b) = (self.0, o.0);
+        M3([
+            [a[0] * b[0], a[0] * b[1], a[0] * b[2]],
+            [a[1] * b[0], a[1] * b[1], a[1] * b[2]],
+            [a[2] * b[0], a[2] * b[1], a[2] * b[2]],
+        ])
+    }
+    /// All components finite.
+    #[inline(always)]
+    pub fn is_finite(self) -> bool {
+        self.0[0].is_finite() && self.0[1].is_finite() && self.0[2].is_finite()
+    }
+}
+
+impl<T: Real> Add for V3<T> {
+    type Output = Self;
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        V3([self.0[0] + o.0[0], self.0[1] + o.0[1], self.0[2] + o.0[2]])
+    }
+}
+impl<T: Real> Sub for V3<T> {
+    type Output = Self;
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        V3([self.0[0] - o.0[0], self.0[1] - o.0[1], self.0[2] - o.0[2]])
+    }
+}
+impl<T: Real> Neg for V3<T> {
+    type Output = Self;
+    #[inline(always)]
+    fn neg(self) -> Self {
+        V3([-self.0[0], -self.0[1], -self.0[2]])
+    }
+}
+impl<T: Real> AddAssign for V3<T> {
+    #[inline(always)]
+    fn add_assign(&mut self, o: Self) {
+        *self = *self + o;
+    }
+}
+impl<T: Real> SubAssign for V3<T> {
+    #[inline(always)]
+    fn sub_assign(&mut self, o: Self) {
+        *self = *self - o;
+    }
+}
+
+impl<T: Real> M3<T> {
+    /// The zero matrix.
+    #[inline(always)]
+    pub fn zero() -> Self {
+        M3([[T::ZERO; 3]; 3])
+    }
+    /// The identity.
+    #[inline(always)]
+    pub fn identity() -> Self {
+        Self::diag(V3::splat(T::ONE))
+    }
+    /// Diagonal matrix.
+    #[inline(always)]
+    pub fn diag(d: V3<T>) -> Self {
+        let z = T::ZERO;
+        M3([[d.0[0], z, z], [z, d.0[1], z], [z, z, d.0[2]]])
+    }
+    /// From a row-major array of 9.
+    #[inline(always)]
+    pub fn from_array(a: [T; 9]) -> Self {
+        M3([[a[0], a[1], a[2]], [a[3], a[4], a[5]], [a[6], a[7], a[8]]])
+    }
+    /// To a row-major array of 9.
+    #[inline(always)]
+    pub fn to_array(self) -> [T; 9] {
+        let m = self.0;
+        [m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]]
+    }
+    /// Transpose.
+    #[inline(always)]
+    pub fn t(self) -> Self {
+        let m = self.0;
+        M3([[m[0][0], m[1][0], m[2][0]], [m[0][1], m[1][1], m[2][1]], [m[0][2], m[1][2], m[2][2]]])
+    }
+    /// Matrix product.
+    #[inline(always)]
+    #[allow(clippy::should_implement_trait)]
+    pub fn mul(self, o: Self) -> Self {
+        let (a, b) = (self.0, o.0);
+        let mut r = [[T::ZERO; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+            }
+        }
+        M3(r)
+    }
+    /// Matrix–vector product.
+    #[inline(always)]
+    pub fn mulv(self, v: V3<T>) -> V3<T> {
+        let (a, x) = (self.0, v.0);
+        V3([
+            a[0][0] * x[0] + a[0][1] * x[1] + a[0][2] * x[2],
+            a[1][0] * x[0] + a[1][1] * x[1] + a[1][2] * x[2],
+            a[2][0] * x[0] + a[2][1] * x[1] + a[2][2] * x[2],
+        ])
+    }
+    /// Transposed matrix–vector product `selfᵀ v`.
+    #[inline(always)]
+    pub fn tmulv(self, v: V3<T>) -> V3<T> {
+        let (a, x) = (self.0, v.0);
+        V3([
+            a[0][0] * x[0] + a[1][0] * x[1] + a[2][0] * x[2],
+            a[0][1] * x[0] + a[1][1] * x[1] + a[2][1] * x[2],
+            a[0][2] * x[0] + a[1][2] * x[1] + a[2][2] * x[2],
+        ])
+    }
+    /// Scale every entry.
+    #[inline(always)]
+    pub fn scale(self, s: T) -> Self {
+        let mut r = self.0;
+        for row in r.iter_mut() {
+            for e in row.iter_mut() {
+                *e *= s;
+            }
+        }
+        M3(r)
+    }
+    /// Diagonal as a vector.
+    #[inline(always)]
+    pub fn diagonal(self) -> V3<T> {
+        V3([self.0[0][0], self.0[1][1], self.0[2][2]])
+    }
+    /// Trace.
+    #[inline(always)]
+    pub fn trace(self) -> T {
+        self.0[0][0] + self.0[1][1] + self.0[2][2]
+    }
+    /// Column `j`.
+    #[inline(always)]
+    pub fn col(self, j: usize) -> V3<T> {
+        V3([self.0[0][j], self.0[1][j], self.0[2][j]])
+    }
+    /// Determinant.
+    #[inline(always)]
+    pub fn det(self) -> T {
+        let m = self.0;
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    }
+    /// All entries finite.
+    #[inline(always)]
+    pub fn is_finite(self) -> bool {
+        self.0.iter().all(|r| r.iter().all(|e| e.is_finite()))
+    }
+    /// Frobenius inner product `Σ aᵢⱼ bᵢⱼ`.
+    #[inline(always)]
+    pub fn ddot(self, o: Self) -> T {
+        let mut s = T::ZERO;
+        for i in 0..3 {
+            for j in 0..3 {
+                s += self.0[i][j] * o.0[i][j];
+            }
+        }
+        s
+    }
+    /// Convert the scalar type.
+    #[inline(always)]
+    pub fn cast<U: Real>(self) -> M3<U> {
+        let m = self.0;
+        let c =
+            |r: [T; 3]| [U::from_f64(r[0].to_f64()), U::from_f64(r[1].to_f64()), U::from_f64(r[2].to_f64())];
+        M3([c(m[0]), c(m[1]), c(m[2])])
+    }
+}
+
+impl<T: Real> Add for M3<T> {
+    type Output = Self;
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        let mut r = self.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] += o.0[i][j];
+            }
+        }
+        M3(r)
+    }
+}
+impl<T: Real> Sub for M3<T> {
+    type Output = Self;
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        let mut r = self.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] -= o.0[i][j];
+            }
+        }
+        M3(r)
+    }
+}
+impl<T: Real> AddAssign for M3<T> {
+    #[inline(always)]
+    fn add_assign(&mut self, o: Self) {
+        *self = *self + o;
+    }
+}
+
+impl<T: Real> Qt<T> {
+    /// Vector part.
+    #[inline(always)]
+    pub fn vec(self) -> V3<T> {
+        V3([self.0[0], self.0[1], self.0[2]])
+    }
+    /// Scalar part.
+    #[inline(always)]
+    pub fn w(self) -> T {
+        self.0[3]
+    }
+    /// Dot product of the four components.
+    #[inline(always)]
+    pub fn dot4(self, o: Self) -> T {
+        self.0[0] * o.0[0] + self.0[1] * o.0[1] + self.0[2] * o.0[2] + self.0[3] * o.0[3]
+    }
+    /// Rotate `v` (valid for unit quaternions): `v + 2w(u×v) + 2u×(u×v)`.
+    #[inline(always)]
+    pub fn rotate(self, v: V3<T>) -> V3<T> {
+        let u = self.vec();
+        let two = T::from_f64(2.0);
+        let t = u.cross(v);
+        v + t.scale(two * self.w()) + u.cross(t).scale(two)
+    }
+    /// Rotate by the inverse (conjugate) rotation.
+    #[inline(always)]
+    pub fn rotate_inv(self, v: V3<T>) -> V3<T> {
+        self.conj().rotate(v)
+    }
+    /// Conjugate.
+    #[inline(always)]
+    pub fn conj(self) -> Self {
+        Qt([-self.0[0], -self.0[1], -self.0[2], self.0[3]])
+    }
+    /// Adjoint of [`Qt::rotate`]: given `g = dL/d(rotate(q, v))`, returns `(dL/dq, dL/dv)`.
+    #[inline(always)]
+    pub fn rotate_backward(self, v: V3<T>, g: V3<T>) -> (Qt<T>, V3<T>) {
+        let u = self.vec();
+        let w = self.w();
+        let two = T::from_f64(2.0);
+        let t = u.cross(v);
+        let gxu = g.cross(u);
+        let g_w = two * g.dot(t);
+        // d/du [2w g·(u×v)] = 2w (v×g); d/du [2 g·(u×(u×v))] = 2 (t×g + v×(g×u)).
+        let g_u = v.cross(g).scale(two * w) + (t.cross(g) + v.cross(gxu)).scale(two);
+        let g_v = g + gxu.scale(two * w) + gxu.cross(u).scale(two);
+        (Qt([g_u.0[0], g_u.0[1], g_u.0[2], g_w]), g_v)
+    }
+    /// Adjoint of [`Qt::rotate_inv`].
+    #[inline(always)]
+    pub fn rotate_inv_backward(self, v: V3<T>, g: V3<T>) -> (Qt<T>, V3<T>) {
+        let (gq, gv) = self.conj().rotate_backward(v, g);
+        (gq.conj(), gv)
+    }
+}

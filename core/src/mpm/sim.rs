@@ -1,0 +1,383 @@
+//! The simulator: configuration, scratch buffers (allocated once, reused every substep) and the
+//! substep driver that runs the stages in order — bin, material points, P2G, grid update, G2P — and
+//! their adjoints in reverse.
+
+use alloc::vec::Vec;
+
+use super::constitutive::{Lame, MaterialPoint};
+use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
+use super::grid::Blocks;
+use super::kernel::base_node;
+use super::real::{Real, M3, V3};
+use super::{Collider, ColliderPose, Material, MpmError, Params, State};
+
+/// Most colliders one simulator takes (candidate sets are 64-bit masks).
+pub const MAX_COLLIDERS: usize = 64;
+
+/// Particles per parallel work item in the particle loops (fixed, so work splits never depend on
+/// the thread count).
+pub(crate) const PARTICLE_CHUNK: usize = 256;
+
+/// Per-particle results of the material pass.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct MaterialOut<T> {
+    /// Deformation gradient after plasticity (becomes the particle's F).
+    pub f_new: M3<T>,
+    /// APIC affine term `−dt·V·4/dx²·stress + m·C`.
+    pub affine: M3<T>,
+}
+
+/// One grid node of the forward pass.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Node<T> {
+    /// Mass.
+    pub m: T,
+    /// Momentum (after P2G).
+    pub mv: V3<T>,
+    /// Velocity after the grid update.
+    pub v: V3<T>,
+}
+
+/// Adjoint of one grid node.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct NodeAdj<T> {
+    /// dL/d(mass).
+    pub g_m: T,
+    /// dL/d(momentum).
+    pub g_mv: V3<T>,
+}
+
+/// Adjoint scratch of one particle during the G2P backward pass.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct ParticleAdj<T> {
+    /// Partial dL/dx (G2P's share).
+    pub g_x: V3<T>,
+    /// dL/d(new velocity), including the advection term.
+    pub g_v: V3<T>,
+    /// dL/d(new C).
+    pub g_c: M3<T>,
+}
+
+/// Constants of the scene in the scalar type.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Consts<T> {
+    pub dt: T,
+    pub dx: T,
+    pub inv_dx: T,
+    pub mass: T,
+    /// `−dt · volume · 4 / dx²`: the stress scale in the affine term.
+    pub stress_scale: T,
+    pub gravity: V3<T>,
+    pub ground_friction: T,
+    pub mass_eps: T,
+    pub lo: T,
+    pub hi: T,
+    pub contact: ContactConsts<T>,
+}
+
+/// A differentiable MLS-MPM simulator on an `N³` grid (`N` a multiple of 4) in scalar type `T`
+/// (`f32` for simulation, `f64` for gradient checks), for one fixed set of particles, materials and
+/// colliders.
+#[derive(Clone, Debug)]
+pub struct Simulator<const N: usize, T: Real = f32> {
+    pub(crate) params: Params,
+    pub(crate) colliders: Vec<Collider>,
+    pub(crate) shapes: Vec<ShapeT<T>>,
+    pub(crate) friction: Vec<T>,
+    /// Bounding radius plus the contact cut-off distance, per collider.
+    pub(crate) reach: Vec<T>,
+    pub(crate) lame: Vec<Lame>,
+    pub(crate) objects: Vec<u32>,
+    pub(crate) k: Consts<T>,
+    // Scratch, reused every substep.
+    pub(crate) blocks: Blocks,
+    pub(crate) mat: Vec<MaterialOut<T>>,
+    pub(crate) mp: Vec<MaterialPoint>,
+    pub(crate) local: Vec<[T; 4]>,
+    pub(crate) nodes: Vec<Node<T>>,
+    pub(crate) cur: Vec<RigidPose<T>>,
+    pub(crate) next: Vec<RigidPose<T>>,
+    pub(crate) g_local: Vec<[T; 3]>,
+    pub(crate) g_nodes: Vec<NodeAdj<T>>,
+    pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
+    pub(crate) g_particles: Vec<ParticleAdj<T>>,
+}
+
+/// A problem found in a particle loop; ordered by particle so the reported one is deterministic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) struct Issue {
+    pub particle: usize,
+    /// `None`: non-finite; `Some(bits)`: CFL violation of `f32::from_bits(bits)` cells.
+    pub cfl_bits: Option<u32>,
+}
+
+impl<const N: usize, T: Real> Simulator<N, T> {
+    /// Grid nodes per axis.
+    pub const GRID: usize = N;
+
+    /// A simulator for particles of the given object ids (`objects[p]` indexes `materials`).
+    pub fn new(
+        params: Params,
+        materials: Vec<Material>,
+        colliders: Vec<Collider>,
+        objects: Vec<u32>,
+    ) -> Result<Self, MpmError> {
+        if N % 4 != 0 || N < 8 {
+            return Err(MpmError::InvalidParams("grid resolution N must be a multiple of 4 and at least 8"));
+        }
+        if params.dt.is_nan() || params.dt <= 0.0 || params.substeps == 0 {
+            return Err(MpmError::InvalidParams("dt must be positive and substeps at least 1"));
+        }
+        if params.clamp_cells.is_nan() || params.clamp_cells < 2.0 || params.clamp_cells * 2.0 >= N as f32 {
+            return Err(MpmError::InvalidParams("clamp_cells must be at least 2 and below N/2"));
+        }
+        if colliders.len() > MAX_COLLIDERS {
+            return Err(MpmError::Length {
+                what: "colliders (at most)",
+                expected: MAX_COLLIDERS,
+                got: colliders.len(),
+            });
+        }
+        if materials.is_empty() {
+            return Err(MpmError::InvalidParams("at least one material"));
+        }
+        for (p, &id) in objects.iter().enumerate() {
+            if id as usize >= materials.len() {
+                return Err(MpmError::UnknownObject { particle: p, id, materials: materials.len() });
+            }
+        }
+        let c = |v: f32| T::from_f64(f64::from(v));
+        let dx = 1.0 / N as f64;
+        let cutoff = if params.contact_softness > 0.0 && params.contact_threshold > 0.0 {
+            (libm::log(1.0 / f64::from(params.contact_threshold)) / f64::from(params.contact_softness))
+                .max(0.0)
+        } else {
+            0.0
+        };
+        let k = Consts {
+            dt: c(params.dt),
+            dx: T::from_f64(dx),
+            inv_dx: T::from_f64(N as f64),
+            mass: c(params.particle_mass),
+            stress_scale: T::from_f64(
+                -f64::from(params.dt) * f64::from(params.particle_volume) * 4.0 * (N * N) as f64,
+            ),
+            gravity: V3(params.gravity.map(c)),
+            ground_friction: c(params.ground_friction),
+            mass_eps: c(params.grid_mass_epsilon),
+            lo: T::from_f64(f64::from(params.clamp_cells) * dx),
+            hi: T::from_f64((N as f64 - f64::from(params.clamp_cells)) * dx),
+            contact: ContactConsts {
+                softness: c(params.contact_softness),
+                threshold: c(params.contact_threshold),
+                dt: c(params.dt),
+            },
+        };
+        let n = objects.len();
+        let shapes = colliders.iter().map(|c| ShapeT::from_shape(&c.shape)).collect();
+        let friction = colliders.iter().map(|col| c(col.friction)).collect();
+        // Margin covers rounding between the sphere test and the SDF.
+        let reach = colliders
+            .iter()
+            .map(|col| T::from_f64(f64::from(col.shape.bounding_radius()) + cutoff + 1e-3 * dx))
+            .collect();
+        let lame = materials
+            .iter()
+            .map(|m| {
+                Lame::from_young(
+                    f64::from(m.youngs_modulus),
+                    f64::from(m.poisson_ratio),
+                    f64::from(m.yield_stress),
+                )
+            })
+            .collect();
+        Ok(Self {
+            params,
+            colliders,
+            shapes,
+            friction,
+            reach,
+            lame,
+            objects,
+            k,
+            blocks: Blocks::new(N),
+            mat: alloc::vec![MaterialOut::default(); n],
+            mp: Vec::new(),
+            local: Vec::new(),
+            nodes: Vec::new(),
+            cur: Vec::new(),
+            next: Vec::new(),
+            g_local: Vec::new(),
+            g_nodes: Vec::new(),
+            g_pose_blocks: Vec::new(),
+            g_particles: Vec::new(),
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The colliders, in contact order.
+    pub fn colliders(&self) -> &[Collider] {
+        &self.colliders
+    }
+
+    /// Number of particles.
+    pub fn n_particles(&self) -> usize {
+        self.objects.len()
+    }
+
+    /// Object id of every particle.
+    pub fn objects(&self) -> &[u32] {
+        &self.objects
+    }
+
+    /// Grid nodes that the last substep touched (live node blocks × 64).
+    pub fn active_nodes(&self) -> usize {
+        self.blocks.n_nodes()
+    }
+
+    /// Check that `state` fits this simulator and lies inside the grid.
+    pub fn validate(&self, state: &State<T>) -> Result<(), MpmError> {
+        let n = self.n_particles();
+        for (what, got) in [
+            ("state.x", state.x.len()),
+            ("state.v", state.v.len()),
+            ("state.f", state.f.len()),
+            ("state.c", state.c.len()),
+        ] {
+            if got != n {
+                return Err(MpmError::Length { what, expected: n, got });
+            }
+        }
+        for (p, x) in state.x.iter().enumerate() {
+            let x = V3(*x);
+            if !x.is_finite() {
+                return Err(MpmError::OutOfDomain { particle: p });
+            }
+            let b = base_node(x, self.k.inv_dx);
+            if b.iter().any(|&b| b < 0 || b as usize + 3 > N) {
+                return Err(MpmError::OutOfDomain { particle: p });
+            }
+        }
+        Ok(())
+    }
+
+    fn check_poses(&self, poses: &[ColliderPose<T>]) -> Result<(), MpmError> {
+        if poses.len() != self.colliders.len() {
+            return Err(MpmError::Length {
+                what: "collider poses",
+                expected: self.colliders.len(),
+                got: poses.len(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Advance `state` by one environment step (`params.substeps` substeps) while the colliders move
+    /// from `start` to `end` (one pose per collider). `first_substep` only labels errors.
+    pub fn step(
+        &mut self,
+        state: &mut State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        first_substep: usize,
+    ) -> Result<(), MpmError> {
+        self.validate(state)?;
+        self.check_poses(start)?;
+        self.check_poses(end)?;
+        for s in 0..self.params.substeps {
+            self.substep(state, start, end, s, first_substep + s)?;
+        }
+        Ok(())
+    }
+
+    /// Pose of every collider at substep fraction `alpha`.
+    fn set_poses(&mut self, start: &[ColliderPose<T>], end: &[ColliderPose<T>], s: usize) {
+        let ns = T::from_f64(self.params.substeps as f64);
+        let a0 = T::from_f64(s as f64) / ns;
+        let a1 = T::from_f64((s + 1) as f64) / ns;
+        self.cur.clear();
+        self.next.clear();
+        for (a, b) in start.iter().zip(end) {
+            self.cur.push(interpolate(a, b, a0));
+            self.next.push(interpolate(a, b, a1));
+        }
+    }
+
+    /// Everything of a substep up to (not including) G2P.
+    fn prepare(
+        &mut self,
+        state: &State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        s: usize,
+        cache: bool,
+    ) {
+        let inv_dx = self.k.inv_dx;
+        self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
+        self.material_pass(state, cache);
+        self.p2g(state);
+        self.set_poses(start, end, s);
+        self.grid_update();
+    }
+
+    /// One substep in place.
+    pub(crate) fn substep(
+        &mut self,
+        state: &mut State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        s: usize,
+        global: usize,
+    ) -> Result<(), MpmError> {
+        self.prepare(state, start, end, s, false);
+        self.g2p(state, global)
+    }
+
+    /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
+    /// before) on return; pose gradients are added to `g_start` / `g_end`.
+    pub(crate) fn substep_backward(
+        &mut self,
+        state_in: &State<T>,
+        g: &mut State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        s: usize,
+        g_start: &mut [ColliderPose<T>],
+        g_end: &mut [ColliderPose<T>],
+    ) {
+        self.prepare(state_in, start, end, s, true);
+        self.g2p_backward(state_in, g);
+        let per_collider = self.grid_update_backward();
+        let ns = T::from_f64(self.params.substeps as f64);
+        let a0 = T::from_f64(s as f64) / ns;
+        let a1 = T::from_f64((s + 1) as f64) / ns;
+        for (c, pg) in per_collider.iter().enumerate() {
+            interpolate_backward(&start[c], &end[c], a0, pg.p_cur, pg.q_cur, &mut g_start[c], &mut g_end[c]);
+            interpolate_backward(
+                &start[c],
+                &end[c],
+                a1,
+                pg.p_next,
+                pg.q_next,
+                &mut g_start[c],
+                &mut g_end[c],
+            );
+        }
+        self.p2g_backward(state_in, g);
+    }
+}
+
+impl Issue {
+    pub(crate) fn into_error(self, substep: usize, limit: f32) -> MpmError {
+        match self.cfl_bits {
+            None => MpmError::NonFinite { substep, particle: self.particle },
+            Some(bits) => {
+                MpmError::Cfl { substep, particle: self.particle, cells: f32::from_bits(bits), limit }
+            }
+        }
+    }
+}
