@@ -4,6 +4,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cmd;
+mod picture;
 mod util;
 
 /// DexDeform in Rust: differentiable soft-body physics, Shadow hands, demonstrations and scoring.
@@ -21,6 +22,8 @@ struct Cli {
 enum Command {
     /// Sample a task's initial object particles and write them as a PLY point cloud.
     Sample(cmd::sample::Args),
+    /// Render a point cloud (PNG) from the fixed camera with the software renderer.
+    Render(cmd::render::Args),
     /// Benchmarks (`--json` prints one object per case).
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
@@ -33,6 +36,7 @@ fn main() -> Result<()> {
     }
     match cli.command {
         Command::Sample(a) => cmd::sample::run(a),
+        Command::Render(a) => cmd::render::run(a),
         Command::Bench(b) => cmd::bench::run(b),
     }
 }

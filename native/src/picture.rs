@@ -1,0 +1,138 @@
+//! Pictures a person would rather look at: PNG images, animated GIFs and line plots (loss curves),
+//! all written atomically.
+
+// Loss-curve plots and GIFs are used by trajopt/train and trajectory renders as they land.
+#![allow(dead_code)]
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use dexdeform_core::render::Image;
+
+use crate::util::write_atomic;
+
+/// Encode an RGB8 image as PNG bytes.
+pub fn png_bytes(img: &Image) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, img.width as u32, img.height as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().context("PNG header")?;
+        w.write_image_data(&img.rgb).context("PNG data")?;
+    }
+    Ok(out)
+}
+
+/// Write an RGB8 image as a PNG file.
+pub fn save_png(img: &Image, path: &Path) -> Result<()> {
+    write_atomic(path, &png_bytes(img)?).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Write frames as an animated GIF (looping), `delay_cs` hundredths of a second per frame.
+pub fn save_gif(frames: &[Image], delay_cs: u16, path: &Path) -> Result<()> {
+    let first = frames.first().context("no frames to write")?;
+    let mut out = Vec::new();
+    {
+        let mut enc = gif::Encoder::new(&mut out, first.width as u16, first.height as u16, &[])
+            .context("GIF header")?;
+        enc.set_repeat(gif::Repeat::Infinite).context("GIF loop")?;
+        for (i, f) in frames.iter().enumerate() {
+            anyhow::ensure!(
+                f.width == first.width && f.height == first.height,
+                "frame {i} is {}x{}, the first is {}x{}",
+                f.width,
+                f.height,
+                first.width,
+                first.height
+            );
+            let mut frame = gif::Frame::from_rgb_speed(f.width as u16, f.height as u16, &f.rgb, 10);
+            frame.delay = delay_cs;
+            enc.write_frame(&frame).with_context(|| format!("GIF frame {i}"))?;
+        }
+    }
+    write_atomic(path, &out).with_context(|| format!("writing {}", path.display()))
+}
+
+/// One named series of a line plot.
+pub struct Series<'a> {
+    /// y values, one per x = 0, 1, 2, …
+    pub values: &'a [f64],
+    /// Colour, RGB.
+    pub color: [u8; 3],
+}
+
+/// Render series as a line plot (linear x, linear or log y) with axes and tick marks. Legends are the
+/// colours in order; the caller names them in the file name or a JSON beside it.
+pub fn line_plot(series: &[Series<'_>], log_y: bool, width: usize, height: usize) -> Image {
+    let mut img = Image { width, height, rgb: vec![255; width * height * 3] };
+    let (l, r, t, b) = (50usize, 15usize, 15usize, 35usize);
+    let tf = |v: f64| if log_y { v.max(1e-300).log10() } else { v };
+    let finite: Vec<f64> =
+        series.iter().flat_map(|s| s.values.iter().copied().filter(|v| v.is_finite())).collect();
+    let n = series.iter().map(|s| s.values.len()).max().unwrap_or(0).max(2);
+    let (mut lo, mut hi) =
+        finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(tf(v)), b.max(tf(v))));
+    if !lo.is_finite() || !hi.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    if hi - lo < 1e-12 {
+        hi = lo + 1.0;
+    }
+    let pw = (width - l - r) as f64;
+    let ph = (height - t - b) as f64;
+    let to_px = |i: usize, v: f64| -> (f64, f64) {
+        (l as f64 + pw * i as f64 / (n - 1) as f64, t as f64 + ph * (1.0 - (tf(v) - lo) / (hi - lo)))
+    };
+    // Axes and ticks.
+    let grey = [90, 90, 90];
+    draw_line(&mut img, (l as f64, t as f64), (l as f64, (height - b) as f64), grey);
+    draw_line(&mut img, (l as f64, (height - b) as f64), ((width - r) as f64, (height - b) as f64), grey);
+    for k in 0..=4 {
+        let y = t as f64 + ph * k as f64 / 4.0;
+        draw_line(&mut img, (l as f64 - 5.0, y), (l as f64, y), grey);
+        let x = l as f64 + pw * k as f64 / 4.0;
+        draw_line(&mut img, (x, (height - b) as f64), (x, (height - b) as f64 + 5.0), grey);
+    }
+    for s in series {
+        for i in 1..s.values.len() {
+            let (a, c) = (s.values[i - 1], s.values[i]);
+            if a.is_finite() && c.is_finite() {
+                draw_line(&mut img, to_px(i - 1, a), to_px(i, c), s.color);
+            }
+        }
+    }
+    img
+}
+
+fn draw_line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for s in 0..=steps {
+        let u = s as f64 / steps as f64;
+        let (x, y) = (a.0 + (b.0 - a.0) * u, a.1 + (b.1 - a.1) * u);
+        for (dx, dy) in [(0, 0), (1, 0), (0, 1)] {
+            let (px, py) = (x.round() as isize + dx, y.round() as isize + dy);
+            if px >= 0 && py >= 0 && (px as usize) < img.width && (py as usize) < img.height {
+                let k = (py as usize * img.width + px as usize) * 3;
+                img.rgb[k..k + 3].copy_from_slice(&c);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plot_draws_the_series_colour_and_png_decodes() {
+        let v: Vec<f64> = (0..50).map(|i| 1.0 / (1.0 + i as f64)).collect();
+        let img = line_plot(&[Series { values: &v, color: [200, 30, 30] }], true, 320, 200);
+        let red = img.rgb.chunks(3).filter(|p| p == &[200, 30, 30]).count();
+        assert!(red > 200, "{red} red pixels");
+        let bytes = png_bytes(&img).unwrap();
+        let dec = png::Decoder::new(std::io::Cursor::new(bytes));
+        let reader = dec.read_info().unwrap();
+        assert_eq!(reader.info().width, 320);
+    }
+}
