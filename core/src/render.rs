@@ -78,24 +78,29 @@ pub struct Scene<'a> {
     pub colliders: &'a [(Shape, Pose)],
 }
 
-/// Render `scene` from `camera` at `width × height`.
-pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -> Image {
+/// What a pixel sees.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Hit {
+    /// Particle index.
+    Particle(usize),
+    /// Collider index and the world point hit on its surface.
+    Collider(usize, Vec3),
+}
+
+struct Pixel {
+    hit: Hit,
+    normal: Vec3,
+}
+
+/// Per pixel, the nearest particle impostor or collider surface (`None`: background).
+fn rasterize(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -> Vec<Option<Pixel>> {
     let f = camera.frame();
     let aspect = width as f32 / height as f32;
     let mut depth = vec![f32::INFINITY; width * height];
-    let mut rgb = vec![0u8; width * height * 3];
-    let light = Vec3::new(-0.4, 1.0, -0.5).normalize();
-    // Background: a floor-like gradient.
-    for y in 0..height {
-        let t = y as f32 / height as f32;
-        let c = [0.16 + 0.10 * t, 0.17 + 0.10 * t, 0.20 + 0.10 * t];
-        for x in 0..width {
-            put(&mut rgb, width, x, y, c);
-        }
-    }
+    let mut out: Vec<Option<Pixel>> = (0..width * height).map(|_| None).collect();
     let half_h = 0.5 * height as f32;
     let focal = half_h / f.tan;
-    // Particles: project, splat a shaded disc with depth test.
+    // Particles: project, splat a disc with depth test.
     for (i, &p) in scene.points.iter().enumerate() {
         let d = p - camera.eye;
         let z = d.dot(f.fwd);
@@ -105,9 +110,8 @@ pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -
         let sx = 0.5 * width as f32 + focal * d.dot(f.right) / z;
         let sy = half_h - focal * d.dot(f.up) / z;
         let r = (focal * scene.point_radius / z).max(0.7);
-        let base = object_color(scene.objects.get(i).copied().unwrap_or(0));
-        let (x0, x1) = (libm::floorf(sx - r).max(0.0) as usize, (libm::ceilf(sx + r) as usize).min(width));
-        let (y0, y1) = (libm::floorf(sy - r).max(0.0) as usize, (libm::ceilf(sy + r) as usize).min(height));
+        let (x0, x1) = (libm::floorf(sx - r).max(0.0) as usize, (libm::ceilf(sx + r).max(0.0) as usize).min(width));
+        let (y0, y1) = (libm::floorf(sy - r).max(0.0) as usize, (libm::ceilf(sy + r).max(0.0) as usize).min(height));
         for py in y0..y1 {
             for px in x0..x1 {
                 let u = (px as f32 + 0.5 - sx) / r;
@@ -121,14 +125,14 @@ pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -
                 let k = py * width + px;
                 if zz < depth[k] {
                     depth[k] = zz;
-                    let n = (f.right * u - f.up * v - f.fwd * nz).normalize_or_zero();
-                    put(&mut rgb, width, px, py, shade(base, n, light));
+                    let normal = (f.right * u - f.up * v - f.fwd * nz).normalize_or_zero();
+                    out[k] = Some(Pixel { hit: Hit::Particle(i), normal });
                 }
             }
         }
     }
     if scene.colliders.is_empty() {
-        return Image { width, height, rgb };
+        return out;
     }
     // Colliders: sphere tracing of the union SDF, with per-ray bounding-sphere culling.
     let bounds: Vec<(Vec3, f32)> =
@@ -163,30 +167,70 @@ pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -
                     break;
                 }
                 let x = camera.eye + dir * t;
-                let d = union_sdf(scene.colliders, &live, x);
+                let (d, j) = union_sdf(scene.colliders, &live, x);
                 if d < 2e-4 {
-                    let n = sdf_normal(scene.colliders, &live, x);
-                    depth[k] = t * dir.dot(f.fwd);
-                    put(&mut rgb, width, px, py, shade([0.62, 0.64, 0.70], n, light));
+                    let normal = sdf_normal(scene.colliders, &live, x);
+                    out[k] = Some(Pixel { hit: Hit::Collider(j, x), normal });
                     break;
                 }
                 t += d;
             }
         }
     }
+    out
+}
+
+/// Render `scene` from `camera` at `width × height`.
+pub fn render(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -> Image {
+    let light = Vec3::new(-0.4, 1.0, -0.5).normalize();
+    let mut rgb = vec![0u8; width * height * 3];
+    for (k, px) in rasterize(scene, camera, width, height).iter().enumerate() {
+        let (x, y) = (k % width, k / width);
+        let c = match px {
+            None => {
+                // Background: a floor-like gradient.
+                let t = y as f32 / height as f32;
+                [0.16 + 0.10 * t, 0.17 + 0.10 * t, 0.20 + 0.10 * t]
+            }
+            Some(Pixel { hit: Hit::Particle(i), normal }) => {
+                shade(object_color(scene.objects.get(*i).copied().unwrap_or(0)), *normal, light)
+            }
+            Some(Pixel { hit: Hit::Collider(..), normal }) => shade([0.62, 0.64, 0.70], *normal, light),
+        };
+        put(&mut rgb, width, x, y, c);
+    }
     Image { width, height, rgb }
 }
 
-fn union_sdf(colliders: &[(Shape, Pose)], live: &[usize], x: Vec3) -> f32 {
-    live.iter().fold(f32::INFINITY, |m, &j| {
+/// What each pixel of a `width × height` view sees (background pixels omitted), in pixel order:
+/// the basis of the partial point-cloud observations.
+pub fn visible(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) -> Vec<Hit> {
+    rasterize(scene, camera, width, height).into_iter().flatten().map(|p| p.hit).collect()
+}
+
+/// The four virtual depth cameras of the partial observations: front, back, left and right of the
+/// table, raised and looking at the middle of the workspace.
+pub fn table_cameras() -> [Camera; 4] {
+    let target = Vec3::new(0.5, 0.08, 0.55);
+    let eye = |dx: f32, dz: f32| Camera { eye: Vec3::new(0.5 + dx, 0.55, 0.55 + dz), target, fov_y: 0.9 };
+    [eye(0.0, -0.6), eye(0.0, 0.6), eye(-0.6, 0.0), eye(0.6, 0.0)]
+}
+
+fn union_sdf(colliders: &[(Shape, Pose)], live: &[usize], x: Vec3) -> (f32, usize) {
+    live.iter().fold((f32::INFINITY, 0), |(m, k), &j| {
         let (s, p) = &colliders[j];
-        m.min(s.sdf(p.inverse_transform_point(x)))
+        let d = s.sdf(p.inverse_transform_point(x));
+        if d < m {
+            (d, j)
+        } else {
+            (m, k)
+        }
     })
 }
 
 fn sdf_normal(colliders: &[(Shape, Pose)], live: &[usize], x: Vec3) -> Vec3 {
     let h = 1e-4;
-    let g = |d: Vec3| union_sdf(colliders, live, x + d) - union_sdf(colliders, live, x - d);
+    let g = |d: Vec3| union_sdf(colliders, live, x + d).0 - union_sdf(colliders, live, x - d).0;
     Vec3::new(g(Vec3::X * h), g(Vec3::Y * h), g(Vec3::Z * h)).normalize_or_zero()
 }
 
