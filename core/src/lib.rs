@@ -19,6 +19,7 @@ compile_error!("feature `learn` needs feature `std`");
 
 pub mod digest;
 pub mod geom;
+pub mod hand;
 pub mod io;
 pub mod mpm;
 pub mod render;

@@ -27,6 +27,11 @@ enum Command {
     /// Benchmarks (`--json` prints one object per case).
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
+    /// Shadow hands: inspect kinematics and colliders (`hand pose`).
+    #[command(subcommand)]
+    Hand(cmd::hand::Hand),
+    /// Retarget human hand keypoints (JSON lines) to a task's action trajectory (.npz).
+    Retarget(cmd::retarget::Args),
 }
 
 fn main() -> Result<()> {
@@ -38,5 +43,7 @@ fn main() -> Result<()> {
         Command::Sample(a) => cmd::sample::run(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Bench(b) => cmd::bench::run(b),
+        Command::Hand(h) => cmd::hand::run(h),
+        Command::Retarget(a) => cmd::retarget::run(a),
     }
 }

@@ -1,0 +1,227 @@
+//! `dexdeform retarget FRAMES.jsonl --task T -o actions.npz`: human hand keypoints → an action
+//! trajectory for the task's hands that replays in the simulator.
+//!
+//! Input: JSON lines, one frame per line (blank lines skipped):
+//! `{"right": [[x, y, z], … 21 points], "left": [[x, y, z], …]}` — the hands the task uses must be
+//! present; points in metres, MediaPipe / Leap order (0 wrist; thumb 1–4; index 5–8; middle 9–12;
+//! ring 13–16; little 17–20), axes as the simulator's (y up). Other fields (e.g. `"t"`) are ignored.
+//!
+//! Output (`.npz`, numpy loads it): `actions` (frames × action_dim, f32), `qpos_targets`
+//! (frames × hands × 24) and `base_targets` (frames × hands × 7: position, quaternion x y z w).
+//! A path ending in `.npy` gets `actions` alone.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use dexdeform_core::hand::retarget::{retarget_frames, Anchor, FrameKeypoints, RetargetParams};
+use dexdeform_core::hand::HandTask;
+use serde_json::Value;
+
+/// Arguments of `dexdeform retarget`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Keypoint frames, JSON lines.
+    pub frames: PathBuf,
+    /// Task: folding, wrap, flip, bun, rope or dumpling.
+    #[arg(long)]
+    pub task: String,
+    /// Output `.npz` (or `.npy` for the actions alone).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Keypoints are absolute (world position ÷ task scale) instead of relative to the first frame.
+    #[arg(long)]
+    pub absolute: bool,
+    /// Cap |base action| per component per step (default: unclamped, like the original's control).
+    #[arg(long)]
+    pub max_base_action: Option<f32>,
+}
+
+fn points(v: &Value, path: &Path, line: usize, hand: &str) -> Result<Vec<[f32; 3]>> {
+    let arr = v.as_array().with_context(|| {
+        format!("{}:{line}: field {hand:?} must be an array of [x, y, z] keypoints", path.display())
+    })?;
+    arr.iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let xyz = p.as_array().filter(|a| a.len() == 3).with_context(|| {
+                format!("{}:{line}: {hand}[{i}] must be [x, y, z], found {p}", path.display())
+            })?;
+            let mut out = [0.0f32; 3];
+            for (c, x) in xyz.iter().enumerate() {
+                // JSON has no NaN; null is how most writers encode it
+                out[c] = match x {
+                    Value::Null => f32::NAN,
+                    _ => x.as_f64().with_context(|| {
+                        format!("{}:{line}: {hand}[{i}][{c}] is not a number: {x}", path.display())
+                    })? as f32,
+                };
+            }
+            Ok(out)
+        })
+        .collect()
+}
+
+/// Read a JSON-lines keypoint file.
+pub fn read_frames(path: &Path) -> Result<Vec<FrameKeypoints>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut frames = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: Value = serde_json::from_str(line)
+            .with_context(|| format!("{}:{}: not valid JSON", path.display(), i + 1))?;
+        if !v.is_object() {
+            bail!(
+                "{}:{}: each line must be a JSON object with \"right\" and/or \"left\"",
+                path.display(),
+                i + 1
+            );
+        }
+        let get = |k: &str| -> Result<Option<Vec<[f32; 3]>>> {
+            match v.get(k) {
+                None | Some(Value::Null) => Ok(None),
+                Some(h) => points(h, path, i + 1, k).map(Some),
+            }
+        };
+        frames.push(FrameKeypoints { right: get("right")?, left: get("left")? });
+    }
+    if frames.is_empty() {
+        bail!("{}: no frames", path.display());
+    }
+    Ok(frames)
+}
+
+/// Run `dexdeform retarget`.
+pub fn run(a: Args) -> Result<()> {
+    let task = HandTask::by_name(&a.task)?;
+    let frames = read_frames(&a.frames)?;
+    let params = RetargetParams {
+        anchor: if a.absolute { Anchor::Absolute } else { Anchor::Relative },
+        max_base_action: a.max_base_action,
+        ..RetargetParams::default()
+    };
+    let r = retarget_frames(task, &frames, &params).with_context(|| {
+        format!("retargeting {} (frames counted from 0, blank lines skipped)", a.frames.display())
+    })?;
+    let n = frames.len();
+    let hands = task.hands.len();
+    let dim = r.actions.len() / n;
+    let qpos: Vec<f32> = r.targets.iter().flatten().flatten().copied().collect();
+    let base: Vec<f32> = r
+        .base_targets
+        .iter()
+        .flatten()
+        .flat_map(|p| {
+            let q = p.rotation;
+            [p.position.x, p.position.y, p.position.z, q.x, q.y, q.z, q.w]
+        })
+        .collect();
+    let bytes = if a.output.extension().is_some_and(|e| e == "npy") {
+        npy_f32(&[n, dim], &r.actions)
+    } else {
+        npz_stored(&[
+            ("actions.npy", npy_f32(&[n, dim], &r.actions)),
+            ("qpos_targets.npy", npy_f32(&[n, hands, 24], &qpos)),
+            ("base_targets.npy", npy_f32(&[n, hands, 7], &base)),
+        ])
+    };
+    crate::util::write_atomic(&a.output, &bytes)?;
+    println!("wrote {n} actions of {dim} values for task {} to {}", task.name, a.output.display());
+    Ok(())
+}
+
+// A minimal .npy (format 1.0, little-endian f32, C order) and stored (uncompressed) .npz writer,
+// local until the shared `core::io::npz` lands.
+
+fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_s}, }}");
+    let total = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - total % 64) % 64));
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + 4 * data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = 0xFFFF_FFFFu32;
+    for &b in data {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
+}
+
+fn npz_stored(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut central = Vec::new();
+    for (name, data) in entries {
+        let offset = out.len() as u32;
+        let crc = crc32(data);
+        let size = data.len() as u32;
+        let mut local = Vec::new();
+        local.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
+        local.extend_from_slice(&20u16.to_le_bytes()); // version needed
+        local.extend_from_slice(&0u16.to_le_bytes()); // flags
+        local.extend_from_slice(&0u16.to_le_bytes()); // stored
+        local.extend_from_slice(&0u16.to_le_bytes()); // time
+        local.extend_from_slice(&0x21u16.to_le_bytes()); // date 1980-01-01
+        local.extend_from_slice(&crc.to_le_bytes());
+        local.extend_from_slice(&size.to_le_bytes());
+        local.extend_from_slice(&size.to_le_bytes());
+        local.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        local.extend_from_slice(&0u16.to_le_bytes());
+        local.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(&local);
+        out.extend_from_slice(data);
+        central.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
+        central.extend_from_slice(&20u16.to_le_bytes()); // made by
+        central.extend_from_slice(&local[4..30]);
+        central.extend_from_slice(&0u16.to_le_bytes()); // comment length
+        central.extend_from_slice(&0u16.to_le_bytes()); // disk
+        central.extend_from_slice(&0u16.to_le_bytes()); // internal attributes
+        central.extend_from_slice(&0u32.to_le_bytes()); // external attributes
+        central.extend_from_slice(&offset.to_le_bytes());
+        central.extend_from_slice(name.as_bytes());
+    }
+    let cd_offset = out.len() as u32;
+    let cd_size = central.len() as u32;
+    out.extend_from_slice(&central);
+    out.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
+    out.extend_from_slice(&0u16.to_le_bytes());
+    out.extend_from_slice(&0u16.to_le_bytes());
+    out.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    out.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    out.extend_from_slice(&cd_size.to_le_bytes());
+    out.extend_from_slice(&cd_offset.to_le_bytes());
+    out.extend_from_slice(&0u16.to_le_bytes());
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crc_of_known_string() {
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+    }
+
+    #[test]
+    fn npy_header_is_aligned() {
+        let b = npy_f32(&[2, 3], &[0.0; 6]);
+        let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
+        assert_eq!((10 + hl) % 64, 0);
+        assert_eq!(b.len(), 10 + hl + 24);
+    }
+}
