@@ -7,6 +7,7 @@
 //! the same way ([`control::Rig::backward`]).
 
 pub mod control;
+pub mod coupling;
 pub mod kinematics;
 pub mod model;
 pub mod observe;
