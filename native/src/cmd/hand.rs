@@ -1,5 +1,6 @@
 //! `dexdeform hand pose`: every collider's type, size and world pose and every joint's angle for a
-//! task's hands, so the model can be compared with other tools (MuJoCo, the original).
+//! task's hands, so the model can be compared with other tools (MuJoCo, the original). The JSON also
+//! lists the 21 keypoints (MediaPipe order, simulation units) that retargeting matches.
 
 use std::path::{Path, PathBuf};
 
@@ -148,6 +149,9 @@ fn pose(a: PoseArgs) -> Result<()> {
                 })
             })
             .collect();
+        let fk = dexdeform_core::hand::kinematics::forward(&h.model, &s.base, &s.qpos);
+        let keypoints: Vec<[f32; 3]> =
+            dexdeform_core::hand::kinematics::keypoints(&h.model, &fk).iter().map(|p| p.to_array()).collect();
         let b = s.base;
         hands.push(json!({
             "side": h.model.side.name(),
@@ -155,6 +159,7 @@ fn pose(a: PoseArgs) -> Result<()> {
             "base": {"position": b.position.to_array(), "quat_wxyz": [b.rotation.w, b.rotation.x, b.rotation.y, b.rotation.z]},
             "joints": joints,
             "colliders": colliders,
+            "keypoints": keypoints,
         }));
     }
     let conv_name = match conv {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use dexdeform_core::hand::retarget::{retarget_frames, Anchor, FrameKeypoints, RetargetParams};
-use dexdeform_core::hand::HandTask;
+use dexdeform_core::hand::{HandError, HandTask};
 use serde_json::Value;
 
 /// Arguments of `dexdeform retarget`.
@@ -61,10 +61,11 @@ fn points(v: &Value, path: &Path, line: usize, hand: &str) -> Result<Vec<[f32; 3
         .collect()
 }
 
-/// Read a JSON-lines keypoint file.
-pub fn read_frames(path: &Path) -> Result<Vec<FrameKeypoints>> {
+/// Read a JSON-lines keypoint file: the frames and the 1-based line each came from.
+pub fn read_frames(path: &Path) -> Result<(Vec<FrameKeypoints>, Vec<usize>)> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut frames = Vec::new();
+    let mut lines = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
             continue;
@@ -85,24 +86,29 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameKeypoints>> {
             }
         };
         frames.push(FrameKeypoints { right: get("right")?, left: get("left")? });
+        lines.push(i + 1);
     }
     if frames.is_empty() {
         bail!("{}: no frames", path.display());
     }
-    Ok(frames)
+    Ok((frames, lines))
 }
 
 /// Run `dexdeform retarget`.
 pub fn run(a: Args) -> Result<()> {
     let task = HandTask::by_name(&a.task)?;
-    let frames = read_frames(&a.frames)?;
+    let (frames, lines) = read_frames(&a.frames)?;
     let params = RetargetParams {
         anchor: if a.absolute { Anchor::Absolute } else { Anchor::Relative },
         max_base_action: a.max_base_action,
         ..RetargetParams::default()
     };
-    let r = retarget_frames(task, &frames, &params).with_context(|| {
-        format!("retargeting {} (frames counted from 0, blank lines skipped)", a.frames.display())
+    let r = retarget_frames(task, &frames, &params).map_err(|e| {
+        let at = match &e {
+            HandError::Keypoints { frame, .. } => format!("{}:{}", a.frames.display(), lines[*frame]),
+            _ => a.frames.display().to_string(),
+        };
+        anyhow::Error::new(e).context(format!("retargeting {at} for task {}", task.name))
     })?;
     let n = frames.len();
     let hands = task.hands.len();
@@ -211,6 +217,43 @@ fn npz_stored(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Keypoints made by `dexdeform hand pose --json` (÷ task scale) for a hand closing its fingers
+    /// over 30 frames, and the joint angles that made them.
+    const FRAMES: &str = include_str!("../../../core/src/hand/testdata/folding_close.jsonl");
+    const QPOS: &str = include_str!("../../../core/src/hand/testdata/folding_close_qpos.json");
+
+    fn temp(name: &str, text: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("dexdeform-retarget-{}-{name}", std::process::id()));
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn fixture_frames_retarget_to_the_angles_that_made_them() {
+        let (frames, lines) = read_frames(&temp("ok.jsonl", FRAMES)).unwrap();
+        assert_eq!((frames.len(), lines[29]), (30, 30));
+        let truth: Vec<Vec<f32>> = serde_json::from_str(QPOS).unwrap();
+        let params = RetargetParams { anchor: Anchor::Absolute, ..Default::default() };
+        let r = retarget_frames(HandTask::by_name("folding").unwrap(), &frames, &params).unwrap();
+        for (k, (t, q)) in r.targets.iter().zip(&truth).enumerate() {
+            let worst = t[0].iter().zip(q).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(worst < 1e-4, "frame {k}: {worst} rad");
+        }
+    }
+
+    #[test]
+    fn json_problems_name_the_line_and_field() {
+        let e = read_frames(&temp("a.jsonl", "\n{\"right\": [[0, 0]]}\n")).unwrap_err().to_string();
+        assert!(e.ends_with(":2: right[0] must be [x, y, z], found [0,0]"), "{e}");
+        let e = read_frames(&temp("b.jsonl", "[1, 2]\n")).unwrap_err().to_string();
+        assert!(e.ends_with(":1: each line must be a JSON object with \"right\" and/or \"left\""), "{e}");
+        let e = read_frames(&temp("c.jsonl", "{\"left\": [[0, \"a\", 0]]}\n")).unwrap_err().to_string();
+        assert!(e.ends_with(":1: left[0][1] is not a number: \"a\""), "{e}");
+        // null coordinates become NaN and are reported by the retargeter
+        let (f, _) = read_frames(&temp("d.jsonl", "{\"right\": [[0, null, 0]]}\n")).unwrap();
+        assert!(f[0].right.as_ref().unwrap()[0][1].is_nan());
+    }
 
     #[test]
     fn crc_of_known_string() {
