@@ -501,3 +501,33 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod interpolation_tests {
+    //! How far the simulator's interpolation of boundary poses strays from the original's per-substep
+    //! kinematics within one environment step at full action.
+    use super::*;
+    use crate::hand::task::HandTask;
+
+    #[test]
+    fn boundary_interpolation_stays_close_to_substep_kinematics() {
+        let task = HandTask::by_name("folding").unwrap();
+        let rig = Rig::for_task(task, CapsuleConvention::Original);
+        let s0 = Rig::initial_states(task);
+        let mut a = alloc::vec![1.0f32; 26];
+        a[1] = -1.0; // keep WRJ0 off its limit
+        let start = rig.colliders(&s0);
+        let end = rig.colliders(&rig.step(&s0, &a).unwrap());
+        let mut worst = 0.0f32;
+        for t in 1..rig.params.substeps {
+            let alpha = t as f32 / rig.params.substeps as f32;
+            let exact = rig.substep_colliders(&s0, &a, t).unwrap();
+            for c in 0..start.len() {
+                let lerp = start[c].position.lerp(end[c].position, alpha);
+                worst = worst.max(lerp.distance(exact[c].position));
+            }
+        }
+        // measured 2.7e-4 (simulation units) for this pose; a grid cell is 1/64 ≈ 0.0156
+        assert!(worst > 0.0 && worst < 5e-4, "{worst}");
+    }
+}

@@ -4,8 +4,9 @@
 //!
 //! The simulator interpolates each collider between consecutive boundary poses (lerp, nlerp) across
 //! the substeps; the original instead evaluates the hand's kinematics at every substep. The two agree
-//! at the boundaries and differ inside a step by the curvature of the joint motion (at most 0.0264 rad
-//! of joint travel per step).
+//! at the boundaries; inside a step at full action the collider positions differ by up to 2.7e-4
+//! simulation units (a 64³ grid cell is 0.0156; `boundary_interpolation_stays_close_to_substep_kinematics`
+//! in `control.rs`).
 
 use alloc::vec::Vec;
 

@@ -519,8 +519,9 @@ mod tests {
                 let k = validate(0, side, &pts, &params).unwrap();
                 let t = rt.solve(&k, &crate::hand::model::DEFAULT_INITIAL_QPOS);
                 let worst = (0..NUM_JOINTS).map(|j| (t.qpos[j] - q[j]).abs()).fold(0.0, f32::max);
+                // measured: worst 2.5e-6 rad over these 40 trials
                 assert!(
-                    worst < 2e-3,
+                    worst < 1e-4,
                     "{side:?} trial {trial}: worst joint error {worst} rad\n{q:?}\n{:?}",
                     t.qpos
                 );
@@ -528,10 +529,10 @@ mod tests {
                     t.base.position.distance(base.position) < 1e-5,
                     "{side:?} trial {trial}: base position"
                 );
-                assert!(
-                    t.base.rotation.angle_between(base.rotation) < 1e-3,
-                    "{side:?} trial {trial}: base rotation"
-                );
+                // rotation error as 2·|vec(q_true⁻¹ q)| (acos near 1 is too coarse in f32)
+                let rel = base.rotation.conjugate() * t.base.rotation;
+                let err = 2.0 * Vec3::new(rel.x, rel.y, rel.z).length();
+                assert!(err < 1e-5, "{side:?} trial {trial}: base rotation off by {err} rad");
             }
         }
     }

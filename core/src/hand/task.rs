@@ -197,4 +197,17 @@ mod tests {
         let r = HandTask::by_name("flip").unwrap().hands[0].base_pose().rotation * Vec3::X;
         assert!((r + Vec3::X).length() < 1e-6);
     }
+
+    #[test]
+    fn agrees_with_the_task_specs() {
+        for t in &TASKS {
+            let spec = crate::task::TaskKind::from_name(t.name).unwrap().spec();
+            assert_eq!(spec.hand_scale, t.scale, "{}", t.name);
+            assert_eq!(spec.fixed_base, t.fixed_base, "{}", t.name);
+            assert_eq!(spec.hand_friction, t.hand_friction, "{}", t.name);
+            assert_eq!(spec.hand_count(), t.hands.len(), "{}", t.name);
+            let rig = crate::hand::Rig::for_task(t, crate::hand::CapsuleConvention::Original);
+            assert_eq!(spec.action_dim(), rig.action_dim(), "{}", t.name);
+        }
+    }
 }
