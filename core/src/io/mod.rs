@@ -1,5 +1,7 @@
 //! File formats other tools read: PLY point clouds (and, beside them, `.npy`/`.npz` arrays).
 
+pub mod npy;
+pub mod npz;
 pub mod ply;
 
 /// What went wrong reading or writing one of the project's files.
