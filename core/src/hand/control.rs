@@ -270,7 +270,11 @@ impl Rig {
     pub fn rollout(&self, initial: &[HandState], actions: &[f32]) -> Result<Rollout, HandError> {
         let dim = self.action_dim();
         if dim == 0 || actions.len() % dim != 0 {
-            return Err(HandError::ActionSize { expected: dim, found: actions.len() % dim.max(1) });
+            return Err(HandError::Length {
+                what: "actions (a whole number of steps of the rig's action size)",
+                expected: dim,
+                found: actions.len(),
+            });
         }
         let mut states = Vec::with_capacity(actions.len() / dim + 1);
         states.push(initial.to_vec());

@@ -538,6 +538,43 @@ mod tests {
     }
 
     #[test]
+    fn other_finger_lengths_and_tracker_noise_give_close_angles() {
+        // A "human" made from the robot: every finger segment 25 % longer (directions kept, as the IK
+        // matches directions) and 1 mm of tracker noise on every keypoint.
+        let mut rng = Pcg32::new(77, 0);
+        let params = RetargetParams::default();
+        let model = HandModel::new(Side::Right, 1.0, CapsuleConvention::Original);
+        let wrist = [-0.1, 0.2];
+        let rt = Retargeter::new(Side::Right, wrist, params);
+        let mut worst = 0.0f32;
+        for _ in 0..10 {
+            let q = random_q(&model, &mut rng, wrist);
+            let k = keypoints(&model, &forward(&model, &Pose::IDENTITY, &q));
+            let mut human = k;
+            for (segs, _) in FINGERS.iter() {
+                for &(a, b) in segs.iter().filter(|(a, _)| *a != 0) {
+                    let grow = (k[b] - k[a]) * 0.25;
+                    // keypoints b.. up to the end of this finger (fingers are 4 consecutive indices)
+                    for (i, h) in human.iter_mut().enumerate() {
+                        // move the segment's end and everything distal to it
+                        if i >= b && i < (b - 1) / 4 * 4 + 5 {
+                            *h += grow;
+                        }
+                    }
+                }
+            }
+            for h in human.iter_mut() {
+                *h += Vec3::new(rng.normal_f32(), rng.normal_f32(), rng.normal_f32()) * 1e-3;
+            }
+            let pts: Vec<[f32; 3]> = human.iter().map(|p| p.to_array()).collect();
+            let t = rt.solve(&validate(0, Side::Right, &pts, &params).unwrap(), &q);
+            worst = worst.max((2..NUM_JOINTS).map(|j| (t.qpos[j] - q[j]).abs()).fold(0.0, f32::max));
+        }
+        // measured 0.16 rad (mostly 1 mm of noise on the 26 mm distal segments)
+        assert!(worst < 0.25, "worst joint error {worst} rad");
+    }
+
+    #[test]
     fn malformed_frames_are_named() {
         let p = RetargetParams::default();
         let model = HandModel::new(Side::Right, 1.0, CapsuleConvention::Original);

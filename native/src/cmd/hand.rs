@@ -51,6 +51,16 @@ pub struct PoseArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Also write this many seeded points on each hand's collider surfaces to `--ply` (label = hand
+    /// index in the task, 0 first).
+    #[arg(long, default_value_t = 2000)]
+    pub points: usize,
+    /// PLY file for the surface points (none written without it).
+    #[arg(long)]
+    pub ply: Option<PathBuf>,
+    /// Seed of the surface points.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// Run `dexdeform hand …`.
@@ -130,6 +140,17 @@ fn pose(a: PoseArgs) -> Result<()> {
     }
     let poses = rig.colliders(&states);
     let shapes = rig.shapes();
+    if let Some(path) = &a.ply {
+        let labels: Vec<u8> = (0..rig.hands.len() as u8).collect();
+        let (pts, lab) =
+            dexdeform_core::hand::observe::hand_points(&shapes, &poses, a.points, &labels, a.seed);
+        let cloud = dexdeform_core::io::ply::PointCloud {
+            points: pts.iter().map(|p| p.to_array()).collect(),
+            labels: lab,
+        };
+        crate::util::write_atomic(path, &dexdeform_core::io::ply::write(&cloud))?;
+        eprintln!("wrote {} hand surface points to {}", cloud.points.len(), path.display());
+    }
     let mut hands = Vec::new();
     for (i, (h, s)) in rig.hands.iter().zip(&states).enumerate() {
         let joints: Vec<Value> = (0..NUM_JOINTS)

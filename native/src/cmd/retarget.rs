@@ -243,6 +243,38 @@ mod tests {
     }
 
     #[test]
+    fn retargeted_actions_replay_in_the_simulator() {
+        use dexdeform_core::hand::coupling;
+        use dexdeform_core::hand::{CapsuleConvention, Rig};
+        use dexdeform_core::mpm::{Material, Params, Simulator, State};
+        use dexdeform_core::sampling::Solid;
+        let (frames, _) = read_frames(&temp("replay.jsonl", FRAMES)).unwrap();
+        let task = HandTask::by_name("folding").unwrap();
+        let r = retarget_frames(task, &frames[..10], &RetargetParams::default()).unwrap();
+        let rig = Rig::for_task(task, CapsuleConvention::Original);
+        // the Folding wrapper, sparsely sampled
+        let solid = Solid::Cylinder { center: [0.5, 0.061875, 0.6], radius: 0.16, half_height: 0.01 };
+        let x: Vec<[f32; 3]> = solid
+            .sample(300, &mut dexdeform_core::rng::Pcg32::new(1, 0))
+            .iter()
+            .map(|p| p.to_array())
+            .collect();
+        let mut sim = Simulator::<32>::new(
+            Params::default(),
+            vec![Material::default()],
+            coupling::mpm_colliders(&rig, task.hand_friction),
+            vec![0; x.len()],
+        )
+        .unwrap();
+        let ep =
+            coupling::run(&rig, &mut sim, &Rig::initial_states(task), State::at_rest(x), &r.actions).unwrap();
+        assert_eq!(ep.episode.steps(), 10);
+        // the fingers closed as the keypoints did
+        let (q0, q1) = (&ep.rollout.states[0][0].qpos, &ep.rollout.states[10][0].qpos);
+        assert!(q1[3] > q0[3] + 0.1, "FFJ2 {} → {}", q0[3], q1[3]);
+    }
+
+    #[test]
     fn json_problems_name_the_line_and_field() {
         let e = read_frames(&temp("a.jsonl", "\n{\"right\": [[0, 0]]}\n")).unwrap_err().to_string();
         assert!(e.ends_with(":2: right[0] must be [x, y, z], found [0,0]"), "{e}");
