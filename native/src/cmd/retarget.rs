@@ -6,7 +6,7 @@
 //! present; points in metres, MediaPipe / Leap order (0 wrist; thumb 1–4; index 5–8; middle 9–12;
 //! ring 13–16; little 17–20), axes as the simulator's (y up). Other fields (e.g. `"t"`) are ignored.
 //!
-//! Output (`.npz`, numpy loads it): `actions` (frames × action_dim, f32), `qpos_targets`
+//! Output (`.npz` via `core::io::npz`, numpy loads it): `actions` (frames × action_dim, f32), `qpos_targets`
 //! (frames × hands × 24) and `base_targets` (frames × hands × 7: position, quaternion x y z w).
 //! A path ending in `.npy` gets `actions` alone.
 
@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use dexdeform_core::hand::retarget::{retarget_frames, Anchor, FrameKeypoints, RetargetParams};
 use dexdeform_core::hand::{HandError, HandTask};
+use dexdeform_core::io::{npy, npz::NpzWriter};
 use serde_json::Value;
 
 /// Arguments of `dexdeform retarget`.
@@ -124,94 +125,17 @@ pub fn run(a: Args) -> Result<()> {
         })
         .collect();
     let bytes = if a.output.extension().is_some_and(|e| e == "npy") {
-        npy_f32(&[n, dim], &r.actions)
+        npy::write(&npy::Array::from_f32(&[n, dim], &r.actions))
     } else {
-        npz_stored(&[
-            ("actions.npy", npy_f32(&[n, dim], &r.actions)),
-            ("qpos_targets.npy", npy_f32(&[n, hands, 24], &qpos)),
-            ("base_targets.npy", npy_f32(&[n, hands, 7], &base)),
-        ])
+        NpzWriter::new()
+            .f32("actions", &[n, dim], &r.actions)
+            .f32("qpos_targets", &[n, hands, 24], &qpos)
+            .f32("base_targets", &[n, hands, 7], &base)
+            .finish()
     };
     crate::util::write_atomic(&a.output, &bytes)?;
     println!("wrote {n} actions of {dim} values for task {} to {}", task.name, a.output.display());
     Ok(())
-}
-
-// A minimal .npy (format 1.0, little-endian f32, C order) and stored (uncompressed) .npz writer,
-// local until the shared `core::io::npz` lands.
-
-fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_s}, }}");
-    let total = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - total % 64) % 64));
-    header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + 4 * data.len());
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
-}
-
-fn crc32(data: &[u8]) -> u32 {
-    let mut crc = 0xFFFF_FFFFu32;
-    for &b in data {
-        crc ^= u32::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    !crc
-}
-
-fn npz_stored(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {
-    let mut out = Vec::new();
-    let mut central = Vec::new();
-    for (name, data) in entries {
-        let offset = out.len() as u32;
-        let crc = crc32(data);
-        let size = data.len() as u32;
-        let mut local = Vec::new();
-        local.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
-        local.extend_from_slice(&20u16.to_le_bytes()); // version needed
-        local.extend_from_slice(&0u16.to_le_bytes()); // flags
-        local.extend_from_slice(&0u16.to_le_bytes()); // stored
-        local.extend_from_slice(&0u16.to_le_bytes()); // time
-        local.extend_from_slice(&0x21u16.to_le_bytes()); // date 1980-01-01
-        local.extend_from_slice(&crc.to_le_bytes());
-        local.extend_from_slice(&size.to_le_bytes());
-        local.extend_from_slice(&size.to_le_bytes());
-        local.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        local.extend_from_slice(&0u16.to_le_bytes());
-        local.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(&local);
-        out.extend_from_slice(data);
-        central.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
-        central.extend_from_slice(&20u16.to_le_bytes()); // made by
-        central.extend_from_slice(&local[4..30]);
-        central.extend_from_slice(&0u16.to_le_bytes()); // comment length
-        central.extend_from_slice(&0u16.to_le_bytes()); // disk
-        central.extend_from_slice(&0u16.to_le_bytes()); // internal attributes
-        central.extend_from_slice(&0u32.to_le_bytes()); // external attributes
-        central.extend_from_slice(&offset.to_le_bytes());
-        central.extend_from_slice(name.as_bytes());
-    }
-    let cd_offset = out.len() as u32;
-    let cd_size = central.len() as u32;
-    out.extend_from_slice(&central);
-    out.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
-    out.extend_from_slice(&0u16.to_le_bytes());
-    out.extend_from_slice(&0u16.to_le_bytes());
-    out.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    out.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    out.extend_from_slice(&cd_size.to_le_bytes());
-    out.extend_from_slice(&cd_offset.to_le_bytes());
-    out.extend_from_slice(&0u16.to_le_bytes());
-    out
 }
 
 #[cfg(test)]
@@ -288,15 +212,23 @@ mod tests {
     }
 
     #[test]
-    fn crc_of_known_string() {
-        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
-    }
-
-    #[test]
-    fn npy_header_is_aligned() {
-        let b = npy_f32(&[2, 3], &[0.0; 6]);
-        let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
-        assert_eq!((10 + hl) % 64, 0);
-        assert_eq!(b.len(), 10 + hl + 24);
+    fn cli_writes_an_npz_numpy_can_read() {
+        let out = std::env::temp_dir().join(format!("dexdeform-retarget-{}-out.npz", std::process::id()));
+        run(Args {
+            frames: temp("cli.jsonl", FRAMES),
+            task: "folding".into(),
+            output: out.clone(),
+            absolute: true,
+            max_base_action: None,
+        })
+        .unwrap();
+        let z = dexdeform_core::io::npz::Npz::read(&std::fs::read(&out).unwrap()).unwrap();
+        let (a, shape) = z.f32("actions", &[Some(30), Some(26)]).unwrap();
+        assert_eq!(shape, [30, 26]);
+        assert!(a.iter().all(|v| v.is_finite()));
+        let (q, _) = z.f32("qpos_targets", &[Some(30), Some(1), Some(24)]).unwrap();
+        let truth: Vec<Vec<f32>> = serde_json::from_str(QPOS).unwrap();
+        assert!((q[29 * 24 + 3] - truth[29][3]).abs() < 1e-4);
+        z.f32("base_targets", &[Some(30), Some(1), Some(7)]).unwrap();
     }
 }
