@@ -575,6 +575,47 @@ mod tests {
     }
 
     #[test]
+    fn dual_hand_frames_drive_both_hands() {
+        // Rope: left then right hand; keypoints by FK of both hands moving apart, absolute anchor
+        let task = HandTask::by_name("rope").unwrap();
+        let init = Rig::initial_states(task);
+        let models: Vec<HandModel> =
+            task.hands.iter().map(|h| HandModel::new(h.side, 1.0, CapsuleConvention::Original)).collect();
+        let mut frames = Vec::new();
+        let mut goal = Vec::new();
+        for k in 0..5 {
+            let mut f = FrameKeypoints::default();
+            let mut g = Vec::new();
+            for (i, m) in models.iter().enumerate() {
+                let shift = Vec3::new(if i == 0 { -0.004 } else { 0.004 } * k as f32, 0.0, 0.0);
+                let base = Pose::new((init[i].base.position + shift) / task.scale, init[i].base.rotation);
+                let mut q = init[i].qpos;
+                m.clip(&mut q);
+                let kp: Vec<[f32; 3]> =
+                    keypoints(m, &forward(m, &base, &q)).iter().map(|p| p.to_array()).collect();
+                match m.side {
+                    Side::Left => f.left = Some(kp),
+                    Side::Right => f.right = Some(kp),
+                }
+                g.push(base.position * task.scale);
+            }
+            frames.push(f);
+            goal.push(g);
+        }
+        let params = RetargetParams { anchor: Anchor::Absolute, ..Default::default() };
+        let r = retarget_frames(task, &frames, &params).unwrap();
+        assert_eq!(r.actions.len(), 5 * 52);
+        let rig = Rig::for_task(task, CapsuleConvention::Original);
+        let roll = rig.rollout(&init, &r.actions).unwrap();
+        for k in 0..5 {
+            for i in 0..2 {
+                let d = roll.states[k + 1][i].base.position.distance(goal[k][i]);
+                assert!(d < 1e-4, "step {k} hand {i}: base {d} from its keypoints");
+            }
+        }
+    }
+
+    #[test]
     fn malformed_frames_are_named() {
         let p = RetargetParams::default();
         let model = HandModel::new(Side::Right, 1.0, CapsuleConvention::Original);

@@ -241,6 +241,26 @@ mod tests {
     const FIXTURE: &str = include_str!("../../../core/src/hand/testdata/original_colliders.json");
 
     #[test]
+    fn qpos_files_by_array_by_name_and_per_hand() {
+        let dir = std::env::temp_dir();
+        let write = |name: &str, text: &str| {
+            let p = dir.join(format!("dexdeform-hand-{}-{name}", std::process::id()));
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let task = HandTask::by_name("bun").unwrap();
+        let sides = [Side::Left, Side::Right];
+        let mut s = Rig::initial_states(task);
+        load_qpos(&write("a.json", r#"{"right": {"FFJ2": 0.5}, "left": [0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]}"#), &mut s, &sides).unwrap();
+        assert_eq!((s[1].qpos[3], s[1].qpos[2]), (0.5, task.hands[1].init_qpos[2]));
+        assert!(s[0].qpos.iter().all(|&q| q == 0.1));
+        let e = load_qpos(&write("b.json", "[1, 2]"), &mut s, &sides).unwrap_err().to_string();
+        assert!(e.ends_with("qpos has 2 angles, expected 24"), "{e}");
+        let e = load_qpos(&write("c.json", r#"{"FFJ9": 1}"#), &mut s, &sides).unwrap_err().to_string();
+        assert!(e.ends_with("qpos: no joint called \"FFJ9\""), "{e}");
+    }
+
+    #[test]
     fn initial_colliders_match_the_original() {
         let fx: Value = serde_json::from_str(FIXTURE).unwrap();
         for task in dexdeform_core::hand::task::TASKS.iter() {
