@@ -119,6 +119,9 @@ pub struct RolloutGrad {
 }
 
 /// `exp` of an axis-angle vector as a unit quaternion (x, y, z, w); f64 inside, with a series near 0.
+/// Same values as the original's `(cos(w/2), r/max(w, 1e-7)·sin(w/2))`, `w = sqrt(|r|² + 1e-16)`; we
+/// deviate in the derivative only at exactly `r = 0`, where the original's is 10× too small
+/// (`sin(5e-9)/1e-7`) and ours is the true ½.
 fn expmap(r: Vec3) -> Vec4 {
     let (x, y, z) = (f64::from(r.x), f64::from(r.y), f64::from(r.z));
     let w = libm::sqrt(x * x + y * y + z * z);

@@ -312,10 +312,13 @@ mod tests {
             let fist = drive(&m, Synergies { closure: 1.0, ..Default::default() }, 80);
             let pinch = drive(&m, Synergies { pinch: 1.0, ..Default::default() }, 80);
             let spread = drive(&m, Synergies { spread: 1.0, ..Default::default() }, 80);
+            let oppose = drive(&m, Synergies { opposition: 1.0, ..Default::default() }, 80);
             // closing brings the middle fingertip (12) toward the wrist (0)
             assert!(tip_distance(&m, &fist, 12, 0) < 0.6 * tip_distance(&m, &open, 12, 0));
             // pinching brings thumb tip (4) and index tip (8) together
             assert!(tip_distance(&m, &pinch, 4, 8) < 0.5 * tip_distance(&m, &open, 4, 8), "{side:?}");
+            // opposition swings the thumb tip (4) toward the little finger's tip (20)
+            assert!(tip_distance(&m, &oppose, 4, 20) < 0.8 * tip_distance(&m, &open, 4, 20), "{side:?}");
             // spreading separates index (8) and little (20) tips
             assert!(tip_distance(&m, &spread, 8, 20) > 1.2 * tip_distance(&m, &open, 8, 20), "{side:?}");
         }
