@@ -21,6 +21,7 @@ pub mod digest;
 pub mod geom;
 pub mod hand;
 pub mod io;
+pub mod metric;
 pub mod mpm;
 pub mod render;
 pub mod rng;

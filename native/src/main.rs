@@ -24,6 +24,8 @@ enum Command {
     Sample(cmd::sample::Args),
     /// Render a point cloud (PNG) from the fixed camera with the software renderer.
     Render(cmd::render::Args),
+    /// Sinkhorn score (geomloss p=1, blur 1e-4) between two PLY point clouds.
+    Emd(cmd::emd::Args),
     /// Benchmarks (`--json` prints one object per case).
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
@@ -42,6 +44,7 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Sample(a) => cmd::sample::run(a),
         Command::Render(a) => cmd::render::run(a),
+        Command::Emd(a) => cmd::emd::run(a),
         Command::Bench(b) => cmd::bench::run(b),
         Command::Hand(h) => cmd::hand::run(h),
         Command::Retarget(a) => cmd::retarget::run(a),

@@ -1,5 +1,6 @@
 //! One module per subcommand.
 pub mod bench;
+pub mod emd;
 pub mod hand;
 pub mod render;
 pub mod retarget;

@@ -1,0 +1,770 @@
+//! The debiased Sinkhorn divergence of geomloss `SamplesLoss("sinkhorn", p=1, blur=1e-4)`
+//! (REFERENCE.md, "Score"), computed on the fly for clouds of tens of thousands of points.
+//!
+//! The algorithm is geomloss 0.3.1's `sinkhorn_tensorized` + `sinkhorn_loop`, step for step:
+//! - cost `C(x, y) = sqrt(max(|x - y|², 1e-8))` (p = 1, so geomloss's `1/p` factor is 1; the clamp
+//!   is its `distances` routine's `clamp_min(·, 1e-8)`, which makes `C(x, x) = 1e-4`);
+//! - uniform weights, `log a_i = ln(1/N)`;
+//! - the ε schedule of `epsilon_schedule`: `[d, exp(arange(ln d, ln blur, ln scaling))…, blur]`
+//!   with `d` the diagonal of the two clouds' joint bounding box;
+//! - initial potentials by one softmin at `ε = d`, then for each ε a symmetric update of the four
+//!   potentials (`a↔b`, `b↔a`, `a↔a`, `b↔b`) averaged with the previous value, then one final
+//!   plain update at `ε = blur`;
+//! - `S = ⟨a, f_ba − f_aa⟩ + ⟨b, g_ab − g_bb⟩`.
+//!
+//! The softmin `f_i = −ε log Σ_j exp(h_j − C_ij / ε)` runs over f32 structure-of-arrays blocks of
+//! [`BLOCK`] points sorted along a Morton curve, with a block-wise max-shifted log-sum-exp whose
+//! sums are carried in f64. Blocks whose every term lies more than [`SinkhornParams::truncation`]
+//! below the row's running maximum (an upper bound from the blocks' bounding boxes) are skipped:
+//! each skipped term is below `e^-truncation` of the largest one, under f32 resolution at the
+//! default. Potentials and all final sums are f64, reduced in a fixed order, so the result is
+//! the same bits on one thread or many, with or without SIMD, natively and in wasm.
+
+use alloc::string::String;
+use alloc::vec;
+use alloc::vec::Vec;
+
+use crate::rng::Pcg32;
+
+/// Points per structure-of-arrays block (columns) and per row group (rows).
+pub const BLOCK: usize = 64;
+/// Lanes of the f32 partial sums inside a block; fixes the order of the additions on every target.
+const LANES: usize = 16;
+
+/// Tunables of the Sinkhorn divergence. Defaults are geomloss's as DexDeform calls it.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SinkhornParams {
+    /// Target blur radius (metres); the final temperature is `ε = blur^p = blur`.
+    /// Default 1e-4, the value DexDeform passes to geomloss.
+    pub blur: f64,
+    /// Ratio between successive blur radii of the ε-scaling descent, in (0, 1).
+    /// Default 0.5, geomloss's default.
+    pub scaling: f64,
+    /// Lower clamp of the squared distance (m²) inside the cost, as geomloss's tensorized
+    /// `distances` does (`clamp_min(·, 1e-8)`). Default 1e-8. Set 0 for the KeOps backends' cost.
+    pub min_sq_distance: f32,
+    /// Log-domain cut-off (dimensionless): blocks whose every exponent is more than this below the
+    /// row's running maximum are skipped. Default 32 (e^-32 ≈ 1.3e-14, far below f32 resolution);
+    /// `f32::INFINITY` evaluates every pair.
+    pub truncation: f32,
+}
+
+impl Default for SinkhornParams {
+    fn default() -> Self {
+        Self { blur: 1e-4, scaling: 0.5, min_sq_distance: 1e-8, truncation: 32.0 }
+    }
+}
+
+/// Why a Sinkhorn divergence could not be computed.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum SinkhornError {
+    /// One of the clouds has no points.
+    #[error("point cloud {cloud} is empty")]
+    EmptyCloud {
+        /// Which cloud: "a" (first argument) or "b".
+        cloud: &'static str,
+    },
+    /// A coordinate is NaN or infinite.
+    #[error("point {index} of cloud {cloud} has a non-finite coordinate")]
+    NonFinite {
+        /// Which cloud: "a" or "b".
+        cloud: &'static str,
+        /// Index of the point in the input.
+        index: usize,
+    },
+    /// A parameter is outside its allowed range.
+    #[error("invalid Sinkhorn parameter: {what}")]
+    InvalidParams {
+        /// Which parameter and why.
+        what: String,
+    },
+}
+
+/// geomloss's `epsilon_schedule` for p = 1: `[d] + [exp(e) for e in arange(ln d, ln blur, ln scaling)]
+/// + [blur]`, reproducing numpy's `arange` (length `ceil((stop − start)/step)`, values
+/// `start + i·((start + step) − start)`). A diameter below `blur` is raised to `blur`.
+pub fn epsilon_schedule(diameter: f64, blur: f64, scaling: f64) -> Vec<f64> {
+    let diameter = if diameter > blur { diameter } else { blur };
+    let start = libm::log(diameter);
+    let stop = libm::log(blur);
+    let step = libm::log(scaling);
+    let len = libm::ceil((stop - start) / step);
+    let len = if len > 0.0 { len as usize } else { 0 };
+    let mut eps = Vec::with_capacity(len + 2);
+    eps.push(diameter);
+    let second = start + step;
+    let delta = second - start;
+    for i in 0..len {
+        let e = match i {
+            0 => start,
+            1 => second,
+            _ => start + i as f64 * delta,
+        };
+        eps.push(libm::exp(e));
+    }
+    eps.push(blur);
+    eps
+}
+
+/// The diagonal of the joint bounding box of two clouds, in f32 as geomloss's `max_diameter`
+/// computes it on float32 tensors.
+pub fn max_diameter(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in a.iter().chain(b) {
+        for k in 0..3 {
+            lo[k] = if p[k] < lo[k] { p[k] } else { lo[k] };
+            hi[k] = if p[k] > hi[k] { p[k] } else { hi[k] };
+        }
+    }
+    let d = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    f64::from(sqrt32(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
+}
+
+/// `n` points drawn without replacement (partial Fisher–Yates on a PCG32 stream seeded by `seed`),
+/// in draw order. Returns the whole cloud, in its order, when `n >= points.len()`.
+pub fn subsample(points: &[[f32; 3]], n: usize, seed: u64) -> Vec<[f32; 3]> {
+    if n >= points.len() {
+        return points.to_vec();
+    }
+    let mut idx: Vec<u32> = (0..points.len() as u32).collect();
+    let mut rng = Pcg32::new(seed, 0x5ca1_ab1e);
+    for i in 0..n {
+        let j = i + rng.below((points.len() - i) as u32) as usize;
+        idx.swap(i, j);
+    }
+    idx[..n].iter().map(|&i| points[i as usize]).collect()
+}
+
+/// The debiased Sinkhorn divergence `S(a, b)` between two uniformly weighted clouds (metres),
+/// as geomloss `SamplesLoss("sinkhorn", p=1, blur, scaling, debias=True)` (tensorized backend).
+pub fn sinkhorn_divergence(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    params: &SinkhornParams,
+) -> Result<f64, SinkhornError> {
+    Sinkhorn::new(a, b, params)?.run()
+}
+
+/// A prepared problem: both clouds sorted into blocks, with the potential buffers reused across
+/// the ε schedule.
+struct Sinkhorn {
+    x: Cloud,
+    y: Cloud,
+    params: SinkhornParams,
+    eps_list: Vec<f64>,
+}
+
+impl Sinkhorn {
+    fn new(a: &[[f32; 3]], b: &[[f32; 3]], params: &SinkhornParams) -> Result<Self, SinkhornError> {
+        check_params(params)?;
+        for (name, c) in [("a", a), ("b", b)] {
+            if c.is_empty() {
+                return Err(SinkhornError::EmptyCloud { cloud: name });
+            }
+            if let Some(index) = c.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+                return Err(SinkhornError::NonFinite { cloud: name, index });
+            }
+        }
+        let eps_list = epsilon_schedule(max_diameter(a, b), params.blur, params.scaling);
+        Ok(Self { x: Cloud::new(a), y: Cloud::new(b), params: *params, eps_list })
+    }
+
+    fn run(&self) -> Result<f64, SinkhornError> {
+        let (n, m) = (self.x.n, self.y.n);
+        let a_log = libm::log(1.0 / n as f64);
+        let b_log = libm::log(1.0 / m as f64);
+        let (x, y) = (&self.x, &self.y);
+        let mut f_ba = vec![0.0; n];
+        let mut g_ab = vec![0.0; m];
+        let mut f_aa = vec![0.0; n];
+        let mut g_bb = vec![0.0; m];
+        let mut ft_ba = vec![0.0; n];
+        let mut gt_ab = vec![0.0; m];
+        let mut ft_aa = vec![0.0; n];
+        let mut gt_bb = vec![0.0; m];
+        let mut hx = vec![0.0f32; x.padded()];
+        let mut hy = vec![0.0f32; y.padded()];
+        let p = &self.params;
+
+        // Initial potentials at the coarsest temperature (h = log-weights only).
+        let eps0 = self.eps_list[0];
+        fill_h(&mut hx, n, a_log, None, eps0);
+        fill_h(&mut hy, m, b_log, None, eps0);
+        softmin(eps0, y, x, &hx, p, &mut g_ab);
+        softmin(eps0, x, y, &hy, p, &mut f_ba);
+        softmin(eps0, x, x, &hx, p, &mut f_aa);
+        softmin(eps0, y, y, &hy, p, &mut g_bb);
+
+        // ε-scaling descent with symmetric, averaged updates.
+        for &eps in &self.eps_list {
+            fill_h(&mut hy, m, b_log, Some(&g_ab), eps);
+            softmin(eps, x, y, &hy, p, &mut ft_ba);
+            fill_h(&mut hx, n, a_log, Some(&f_ba), eps);
+            softmin(eps, y, x, &hx, p, &mut gt_ab);
+            fill_h(&mut hx, n, a_log, Some(&f_aa), eps);
+            softmin(eps, x, x, &hx, p, &mut ft_aa);
+            fill_h(&mut hy, m, b_log, Some(&g_bb), eps);
+            softmin(eps, y, y, &hy, p, &mut gt_bb);
+            average(&mut f_ba, &ft_ba);
+            average(&mut g_ab, &gt_ab);
+            average(&mut f_aa, &ft_aa);
+            average(&mut g_bb, &gt_bb);
+        }
+
+        // Final plain update at ε = blur (geomloss's "last extrapolation").
+        let eps = *self.eps_list.last().expect("schedule is never empty");
+        fill_h(&mut hy, m, b_log, Some(&g_ab), eps);
+        softmin(eps, x, y, &hy, p, &mut ft_ba);
+        fill_h(&mut hx, n, a_log, Some(&f_ba), eps);
+        softmin(eps, y, x, &hx, p, &mut gt_ab);
+        fill_h(&mut hx, n, a_log, Some(&f_aa), eps);
+        softmin(eps, x, x, &hx, p, &mut ft_aa);
+        fill_h(&mut hy, m, b_log, Some(&g_bb), eps);
+        softmin(eps, y, y, &hy, p, &mut gt_bb);
+
+        let wa = 1.0 / n as f64;
+        let wb = 1.0 / m as f64;
+        let mut s = 0.0f64;
+        for i in 0..n {
+            s += wa * (ft_ba[i] - ft_aa[i]);
+        }
+        for j in 0..m {
+            s += wb * (gt_ab[j] - gt_bb[j]);
+        }
+        Ok(s)
+    }
+}
+
+fn check_params(p: &SinkhornParams) -> Result<(), SinkhornError> {
+    let bad = |what: &str| Err(SinkhornError::InvalidParams { what: what.into() });
+    if !(p.blur > 0.0 && p.blur.is_finite()) {
+        return bad("blur must be positive and finite");
+    }
+    if !(p.scaling > 0.0 && p.scaling < 1.0) {
+        return bad("scaling must lie in (0, 1)");
+    }
+    if !(p.min_sq_distance >= 0.0 && p.min_sq_distance.is_finite()) {
+        return bad("min_sq_distance must be non-negative and finite");
+    }
+    if p.truncation.is_nan() || p.truncation <= 0.0 {
+        return bad("truncation must be positive (or infinite)");
+    }
+    Ok(())
+}
+
+/// `h_j = log w + pot_j / ε` in sorted order (f32; `pot = None` means zero potentials), `-inf` on
+/// the padding so that padded columns never contribute.
+fn fill_h(h: &mut [f32], n: usize, log_w: f64, pot: Option<&[f64]>, eps: f64) {
+    match pot {
+        Some(pot) => {
+            for (hj, &pj) in h[..n].iter_mut().zip(pot) {
+                *hj = (log_w + pj / eps) as f32;
+            }
+        }
+        None => h[..n].fill(log_w as f32),
+    }
+    h[n..].fill(f32::NEG_INFINITY);
+}
+
+fn average(f: &mut [f64], ft: &[f64]) {
+    for (a, &b) in f.iter_mut().zip(ft) {
+        *a = 0.5 * (*a + b);
+    }
+}
+
+/// A cloud sorted along a Morton curve, in structure-of-arrays blocks of [`BLOCK`] points.
+struct Cloud {
+    n: usize,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Per-block bounding boxes (valid points only).
+    lo: Vec<[f32; 3]>,
+    hi: Vec<[f32; 3]>,
+}
+
+impl Cloud {
+    fn new(points: &[[f32; 3]]) -> Self {
+        let n = points.len();
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let mut keyed: Vec<(u32, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut q = [0u32; 3];
+                for k in 0..3 {
+                    let ext = hi[k] - lo[k];
+                    let t = if ext > 0.0 { (p[k] - lo[k]) / ext } else { 0.0 };
+                    q[k] = ((t * 1023.0) as u32).min(1023);
+                }
+                (morton3(q), i as u32)
+            })
+            .collect();
+        keyed.sort_unstable();
+        let nb = n.div_ceil(BLOCK);
+        let padded = nb * BLOCK;
+        let mut xs = vec![0.0; padded];
+        let mut ys = vec![0.0; padded];
+        let mut zs = vec![0.0; padded];
+        for s in 0..padded {
+            let p = points[keyed[s.min(n - 1)].1 as usize];
+            xs[s] = p[0];
+            ys[s] = p[1];
+            zs[s] = p[2];
+        }
+        let mut blo = Vec::with_capacity(nb);
+        let mut bhi = Vec::with_capacity(nb);
+        for b in 0..nb {
+            let mut l = [f32::INFINITY; 3];
+            let mut h = [f32::NEG_INFINITY; 3];
+            for s in b * BLOCK..((b + 1) * BLOCK).min(n) {
+                let p = [xs[s], ys[s], zs[s]];
+                for k in 0..3 {
+                    l[k] = l[k].min(p[k]);
+                    h[k] = h[k].max(p[k]);
+                }
+            }
+            blo.push(l);
+            bhi.push(h);
+        }
+        Self { n, xs, ys, zs, lo: blo, hi: bhi }
+    }
+
+    fn blocks(&self) -> usize {
+        self.lo.len()
+    }
+
+    fn padded(&self) -> usize {
+        self.xs.len()
+    }
+}
+
+fn morton3(q: [u32; 3]) -> u32 {
+    fn spread(mut v: u32) -> u32 {
+        v &= 0x3ff;
+        v = (v | (v << 16)) & 0x0300_00ff;
+        v = (v | (v << 8)) & 0x0300_f00f;
+        v = (v | (v << 4)) & 0x030c_30c3;
+        v = (v | (v << 2)) & 0x0924_9249;
+        v
+    }
+    spread(q[0]) | (spread(q[1]) << 1) | (spread(q[2]) << 2)
+}
+
+#[inline(always)]
+fn sqrt32(x: f32) -> f32 {
+    #[cfg(feature = "std")]
+    {
+        x.sqrt()
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        libm::sqrtf(x)
+    }
+}
+
+/// `e^x` for `x <= 0` in f32: Cephes `expf` (round to nearest `n = x/ln 2`, two-part `ln 2`,
+/// degree-6 polynomial), exactly 0 below -87. Written with plain adds and multiplies only, so it
+/// gives the same bits on every target and vectorises.
+#[inline(always)]
+fn exp_neg(x: f32) -> f32 {
+    const LO: f32 = -87.0;
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer in the mantissa
+    const LOG2E: f32 = core::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4; // 355/512, exact in f32
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let xc = if x < LO { LO } else { x };
+    let t = xc * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let ni = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let r = xc - n * LN2_HI;
+    let r = r - n * LN2_LO;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    let scale = f32::from_bits(((ni + 127) as u32) << 23);
+    if x < LO {
+        0.0
+    } else {
+        e * scale
+    }
+}
+
+/// Everything one row group needs, shared by every SIMD flavour of the kernel.
+struct Kernel<'a> {
+    rows: &'a Cloud,
+    cols: &'a Cloud,
+    h: &'a [f32],
+    hmax: &'a [f32],
+    inv_eps: f32,
+    eps: f64,
+    min_sq: f32,
+    cut: f32,
+}
+
+/// `out_i = −ε log Σ_j exp(h_j − C(x_i, y_j)/ε)` for every row `x_i` of `rows` (sorted order).
+fn softmin(eps: f64, rows: &Cloud, cols: &Cloud, h: &[f32], p: &SinkhornParams, out: &mut [f64]) {
+    debug_assert_eq!(h.len(), cols.padded());
+    let hmax: Vec<f32> = h
+        .chunks_exact(BLOCK)
+        .map(|c| c.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }))
+        .collect();
+    let k = Kernel {
+        rows,
+        cols,
+        h,
+        hmax: &hmax,
+        inv_eps: (1.0 / eps) as f32,
+        eps,
+        min_sq: p.min_sq_distance,
+        cut: p.truncation,
+    };
+    let nb = cols.blocks();
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        out.par_chunks_mut(BLOCK).enumerate().for_each_init(
+            || (vec![0.0f32; nb], vec![0u32; nb]),
+            |(ub, order), (g, o)| run_group(&k, g, o, ub, order),
+        );
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        let mut ub = vec![0.0f32; nb];
+        let mut order = vec![0u32; nb];
+        for (g, o) in out.chunks_mut(BLOCK).enumerate() {
+            run_group(&k, g, o, &mut ub, &mut order);
+        }
+    }
+}
+
+fn run_group(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], order: &mut [u32]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { group_avx512(k, g, out, ub, order) };
+            return;
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { group_avx2(k, g, out, ub, order) };
+            return;
+        }
+    }
+    group_generic(k, g, out, ub, order);
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+unsafe fn group_avx512(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], order: &mut [u32]) {
+    group_generic(k, g, out, ub, order)
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+unsafe fn group_avx2(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], order: &mut [u32]) {
+    group_generic(k, g, out, ub, order)
+}
+
+#[inline(always)]
+fn gap(lo: f32, hi: f32, l2: f32, h2: f32) -> f32 {
+    let a = l2 - hi;
+    let b = lo - h2;
+    let m = if a > b { a } else { b };
+    if m > 0.0 {
+        m
+    } else {
+        0.0
+    }
+}
+
+#[inline(always)]
+fn group_generic(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], order: &mut [u32]) {
+    let rows = k.rows;
+    let cols = k.cols;
+    let (glo, ghi) = (rows.lo[g], rows.hi[g]);
+    // Upper bound of every exponent in each column block, for the whole row group.
+    for (b, u) in ub.iter_mut().enumerate() {
+        let (lo, hi) = (cols.lo[b], cols.hi[b]);
+        let dx = gap(glo[0], ghi[0], lo[0], hi[0]);
+        let dy = gap(glo[1], ghi[1], lo[1], hi[1]);
+        let dz = gap(glo[2], ghi[2], lo[2], hi[2]);
+        let d2 = dx * dx + dy * dy + dz * dz;
+        let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
+        *u = k.hmax[b] - sqrt32(d2) * k.inv_eps;
+    }
+    for (i, o) in order.iter_mut().enumerate() {
+        *o = i as u32;
+    }
+    order.sort_unstable_by(|&p, &q| ub[q as usize].total_cmp(&ub[p as usize]).then(p.cmp(&q)));
+
+    let mut buf = [0.0f32; BLOCK];
+    for (r, o) in out.iter_mut().enumerate() {
+        let s = g * BLOCK + r;
+        let (px, py, pz) = (rows.xs[s], rows.ys[s], rows.zs[s]);
+        let mut m = f32::NEG_INFINITY;
+        let mut acc = [0.0f64; LANES];
+        for &b in order.iter() {
+            let b = b as usize;
+            if ub[b] < m - k.cut {
+                break;
+            }
+            // Per-row bound: distance from this point to the block's box.
+            let (lo, hi) = (cols.lo[b], cols.hi[b]);
+            let dx = gap(px, px, lo[0], hi[0]);
+            let dy = gap(py, py, lo[1], hi[1]);
+            let dz = gap(pz, pz, lo[2], hi[2]);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
+            if k.hmax[b] - sqrt32(d2) * k.inv_eps < m - k.cut {
+                continue;
+            }
+            let range = b * BLOCK..(b + 1) * BLOCK;
+            let bm = block_exponents(
+                px,
+                py,
+                pz,
+                &cols.xs[range.clone()],
+                &cols.ys[range.clone()],
+                &cols.zs[range.clone()],
+                &k.h[range],
+                k.inv_eps,
+                k.min_sq,
+                &mut buf,
+            );
+            if bm > m {
+                if m > f32::NEG_INFINITY {
+                    // Inline f32 exp: no call inside the hot loop (a call spills every vector).
+                    let scale = f64::from(exp_neg(m - bm));
+                    for a in &mut acc {
+                        *a *= scale;
+                    }
+                }
+                m = bm;
+            }
+            block_sum(&buf, m, &mut acc);
+        }
+        *o = -k.eps * (f64::from(m) + libm::log(reduce_lanes(acc)));
+    }
+}
+
+/// Sum of the lanes in a fixed pairwise order.
+#[inline(always)]
+fn reduce_lanes(mut acc: [f64; LANES]) -> f64 {
+    let mut w = LANES / 2;
+    while w > 0 {
+        for l in 0..w {
+            acc[l] += acc[l + w];
+        }
+        w /= 2;
+    }
+    acc[0]
+}
+
+/// Writes `h_j − C(p, y_j)/ε` for one block into `buf`; returns their maximum.
+#[inline(always)]
+fn block_exponents(
+    px: f32,
+    py: f32,
+    pz: f32,
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    h: &[f32],
+    inv_eps: f32,
+    min_sq: f32,
+    buf: &mut [f32; BLOCK],
+) -> f32 {
+    let (xs, ys, zs, h) = (&xs[..BLOCK], &ys[..BLOCK], &zs[..BLOCK], &h[..BLOCK]);
+    for j in 0..BLOCK {
+        let dx = xs[j] - px;
+        let dy = ys[j] - py;
+        let dz = zs[j] - pz;
+        let d2 = dx * dx + dy * dy + dz * dz;
+        let d2 = if d2 < min_sq { min_sq } else { d2 };
+        buf[j] = h[j] - sqrt32(d2) * inv_eps;
+    }
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    for c in buf.chunks_exact(LANES) {
+        for l in 0..LANES {
+            mx[l] = if c[l] > mx[l] { c[l] } else { mx[l] };
+        }
+    }
+    let mut w = LANES / 2;
+    while w > 0 {
+        for l in 0..w {
+            mx[l] = if mx[l + w] > mx[l] { mx[l + w] } else { mx[l] };
+        }
+        w /= 2;
+    }
+    mx[0]
+}
+
+/// `acc_l += Σ exp(buf_j − m)` over the block's entries `j ≡ l (mod LANES)`: f32 partial sums
+/// of a few terms, added into the f64 lanes.
+#[inline(always)]
+fn block_sum(buf: &[f32; BLOCK], m: f32, acc: &mut [f64; LANES]) {
+    let mut part = [0.0f32; LANES];
+    for c in buf.chunks_exact(LANES) {
+        for l in 0..LANES {
+            part[l] += exp_neg(c[l] - m);
+        }
+    }
+    for l in 0..LANES {
+        acc[l] += f64::from(part[l]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud(n: usize, seed: u64, lo: [f32; 3], hi: [f32; 3]) -> Vec<[f32; 3]> {
+        let mut r = Pcg32::new(seed, 11);
+        (0..n)
+            .map(|_| [r.range_f32(lo[0], hi[0]), r.range_f32(lo[1], hi[1]), r.range_f32(lo[2], hi[2])])
+            .collect()
+    }
+
+    fn s(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+        sinkhorn_divergence(a, b, &SinkhornParams::default()).unwrap()
+    }
+
+    #[test]
+    fn epsilon_schedule_matches_numpy() {
+        // numpy 2.4: [np.exp(e) for e in np.arange(np.log(d), np.log(1e-4), np.log(0.5))]
+        // for d = 0.5303300858899106: 13 values, first 0x1.0f876ccdf6cd9p-1, last 0x1.0f876ccdf6ce6p-13.
+        let d = 0.530_330_085_889_910_6;
+        let e = epsilon_schedule(d, 1e-4, 0.5);
+        assert_eq!(e.len(), 13 + 2);
+        assert_eq!(e[0], d);
+        assert_eq!(*e.last().unwrap(), 1e-4);
+        let first = f64::from_bits(0x3fe0_f876_ccdf_6cd9);
+        let last = f64::from_bits(0x3f20_f876_ccdf_6ce6);
+        assert!((e[1] / first - 1.0).abs() < 4e-16, "{:e}", e[1]);
+        assert!((e[13] / last - 1.0).abs() < 4e-16, "{:e} vs {last:e}", e[13]);
+        // d = sqrt(3): 15 values, d = 0.3: 12 values.
+        assert_eq!(epsilon_schedule(3f64.sqrt(), 1e-4, 0.5).len(), 15 + 2);
+        assert_eq!(epsilon_schedule(0.3, 1e-4, 0.5).len(), 12 + 2);
+        // Below the blur: only the blur itself (twice, as the loop and the final step use it).
+        assert_eq!(epsilon_schedule(0.0, 1e-4, 0.5), vec![1e-4, 1e-4]);
+    }
+
+    #[test]
+    fn exp_neg_is_accurate_and_exactly_zero_far_below() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x <= 0.0 {
+            let want = libm::exp(f64::from(x));
+            let got = f64::from(exp_neg(x));
+            worst = worst.max((got - want).abs() / want);
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_neg(0.0), 1.0);
+        assert_eq!(exp_neg(-87.5), 0.0);
+        assert_eq!(exp_neg(f32::NEG_INFINITY), 0.0);
+    }
+
+    #[test]
+    fn identical_clouds_give_zero() {
+        let a = cloud(400, 1, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let v = s(&a, &a);
+        assert!(v.abs() < 1e-6, "S(a, a) = {v:e}");
+    }
+
+    #[test]
+    fn rigid_translation_gives_its_length() {
+        // W1 between a cloud and its translate is exactly |t|. geomloss's one-update-per-scale
+        // ε-scaling stops short of convergence for p = 1 and lands somewhat below (its own value on
+        // the fixture's 300-point box translated by 3.7 cm is 0.82 |t|); ours must do the same.
+        let a = cloud(400, 2, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        for t in [[0.01f32, 0.0, 0.0], [0.02, 0.03, -0.01], [0.05, 0.0, 0.0], [0.0, 0.0, 0.1]] {
+            let b: Vec<[f32; 3]> = a.iter().map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]]).collect();
+            let len = f64::from((t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt());
+            let v = s(&a, &b);
+            assert!(v / len > 0.7 && v / len < 1.01, "S = {v} for |t| = {len}");
+        }
+    }
+
+    #[test]
+    fn symmetric_in_its_arguments() {
+        let a = cloud(300, 3, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let b = cloud(250, 4, [0.4, 0.1, 0.2], [0.6, 0.3, 0.6]);
+        let (ab, ba) = (s(&a, &b), s(&b, &a));
+        assert!(ab > 0.05, "{ab}");
+        assert!((ab - ba).abs() < 1e-6 * ab, "{ab} vs {ba}");
+    }
+
+    #[test]
+    fn truncation_changes_nothing_visible() {
+        let a = cloud(300, 5, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let b = cloud(300, 6, [0.35, 0.05, 0.3], [0.75, 0.25, 0.6]);
+        let exact = SinkhornParams { truncation: f32::INFINITY, ..SinkhornParams::default() };
+        let t = s(&a, &b);
+        let e = sinkhorn_divergence(&a, &b, &exact).unwrap();
+        assert!((t - e).abs() < 1e-9 * e, "{t} vs {e}");
+    }
+
+    #[test]
+    fn clamp_of_the_self_cost_matters_like_geomloss() {
+        // With geomloss's tensorized clamp C(x, x) = 1e-4 the value differs from the unclamped cost
+        // by about the blur: both are computed, and they are not the same.
+        let a = cloud(200, 7, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let b = cloud(200, 8, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let raw = SinkhornParams { min_sq_distance: 0.0, ..SinkhornParams::default() };
+        let v = s(&a, &b);
+        let w = sinkhorn_divergence(&a, &b, &raw).unwrap();
+        assert!((v - w).abs() > 1e-7 && (v - w).abs() < 1e-3, "{v} vs {w}");
+    }
+
+    #[test]
+    fn bad_inputs_are_named() {
+        let a = cloud(10, 9, [0.0; 3], [1.0; 3]);
+        let p = SinkhornParams::default();
+        assert_eq!(sinkhorn_divergence(&[], &a, &p), Err(SinkhornError::EmptyCloud { cloud: "a" }));
+        assert_eq!(sinkhorn_divergence(&a, &[], &p), Err(SinkhornError::EmptyCloud { cloud: "b" }));
+        let mut b = a.clone();
+        b[4][1] = f32::NAN;
+        assert_eq!(sinkhorn_divergence(&a, &b, &p), Err(SinkhornError::NonFinite { cloud: "b", index: 4 }));
+        let q = SinkhornParams { scaling: 1.0, ..p };
+        assert!(matches!(sinkhorn_divergence(&a, &a, &q), Err(SinkhornError::InvalidParams { .. })));
+    }
+
+    #[test]
+    fn subsample_is_seeded_and_without_replacement() {
+        let a: Vec<[f32; 3]> = (0..1000).map(|i| [i as f32, 0.0, 0.0]).collect();
+        let s1 = subsample(&a, 100, 3);
+        assert_eq!(s1, subsample(&a, 100, 3));
+        assert_ne!(s1, subsample(&a, 100, 4));
+        let mut ids: Vec<u32> = s1.iter().map(|p| p[0] as u32).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        assert_eq!(ids.len(), 100);
+        assert_eq!(subsample(&a, 5000, 3), a);
+    }
+
+    #[cfg(feature = "rayon")]
+    #[test]
+    fn one_and_two_threads_give_the_same_bits() {
+        let a = cloud(700, 10, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]);
+        let b = cloud(650, 11, [0.4, 0.1, 0.2], [0.6, 0.3, 0.6]);
+        let run =
+            |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| s(&a, &b));
+        assert_eq!(run(1).to_bits(), run(2).to_bits());
+        assert_eq!(run(1).to_bits(), run(3).to_bits());
+    }
+}
