@@ -21,11 +21,17 @@ pub mod digest;
 pub mod geom;
 pub mod hand;
 pub mod io;
+#[cfg(feature = "learn")]
+pub mod perception;
+#[cfg(feature = "learn")]
+pub mod plan;
 pub mod metric;
 pub mod mpm;
 pub mod render;
 pub mod rng;
 pub mod sampling;
+#[cfg(feature = "learn")]
+pub mod skill;
 pub mod task;
 
 /// The crate's version, written into every file the project produces.

@@ -1,0 +1,329 @@
+//! `.safetensors` checkpoints of a model's [`VarMap`] (plus optimiser state), written atomically and
+//! read back with every tensor's name, shape and dtype checked against the model being loaded.
+//! Also the Adam optimiser, here rather than candle's `AdamW` so that its moments are checkpointed
+//! and a resumed run continues exactly where it stopped. And [`seeded_var_builder`]: candle's own
+//! initialisers draw from the OS-seeded thread RNG, ours from [`Pcg32`] keyed by (seed, tensor name),
+//! so the same seed gives the same initial weights everywhere.
+
+use alloc::string::{String, ToString};
+use alloc::vec::Vec;
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::Shape;
+use candle_core::{backprop::GradStore, DType, Device, Result as CResult, Tensor, Var};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+
+use crate::rng::Pcg32;
+
+/// Prefix of optimiser tensors inside a checkpoint.
+pub const OPTIMIZER_PREFIX: &str = "__adam.";
+
+/// What went wrong reading or writing a checkpoint.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A tensor exists in both but with different shapes.
+    #[error("checkpoint {path}: tensor `{name}` has shape {found:?} but the model expects {expected:?}")]
+    ShapeMismatch {
+        /// The file.
+        path: String,
+        /// The tensor's name.
+        name: String,
+        /// Shape the model's configuration gives.
+        expected: Vec<usize>,
+        /// Shape stored in the file.
+        found: Vec<usize>,
+    },
+    /// A tensor exists in both but with different element types.
+    #[error("checkpoint {path}: tensor `{name}` is {found:?} but the model expects {expected:?}")]
+    DTypeMismatch {
+        /// The file.
+        path: String,
+        /// The tensor's name.
+        name: String,
+        /// The model's dtype.
+        expected: DType,
+        /// The file's dtype.
+        found: DType,
+    },
+    /// The model has a tensor the file lacks.
+    #[error("checkpoint {path}: tensor `{name}` (shape {expected:?}) is missing")]
+    Missing {
+        /// The file.
+        path: String,
+        /// The tensor's name.
+        name: String,
+        /// Shape the model expects.
+        expected: Vec<usize>,
+    },
+    /// The file has a tensor the model does not.
+    #[error("checkpoint {path}: tensor `{name}` (shape {found:?}) is not part of the model")]
+    Unexpected {
+        /// The file.
+        path: String,
+        /// The tensor's name.
+        name: String,
+        /// Its shape in the file.
+        found: Vec<usize>,
+    },
+    /// Reading, parsing or writing failed.
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        source: candle_core::Error,
+    },
+}
+
+fn io(path: &str) -> impl Fn(candle_core::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_string(), source }
+}
+
+/// Save the model's variables and `extra` tensors (e.g. [`Adam::state`]) to `path` atomically: a
+/// temporary file in the same folder, then a rename.
+pub fn save(path: &Path, vars: &VarMap, extra: &HashMap<String, Tensor>) -> Result<(), CheckpointError> {
+    let p = path.display().to_string();
+    let mut all: HashMap<String, Tensor> = extra.clone();
+    for (name, var) in vars.data().lock().expect("varmap lock").iter() {
+        all.insert(name.clone(), var.as_tensor().clone());
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let tmp = dir.join(alloc::format!(".{name}.tmp{}", std::process::id()));
+    candle_core::safetensors::save(&all, &tmp).map_err(io(&p))?;
+    std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Io { path: p.clone(), source: e.into() })?;
+    Ok(())
+}
+
+/// Load the tensors of `path` into `vars`, refusing any mismatch of names, shapes or dtypes (nothing
+/// is changed unless everything matches). Returns the tensors under [`OPTIMIZER_PREFIX`].
+pub fn load(path: &Path, vars: &VarMap) -> Result<HashMap<String, Tensor>, CheckpointError> {
+    let p = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: p.clone(), source: e.into() })?;
+    load_bytes(&bytes, &p, vars)
+}
+
+/// [`load`] from bytes in memory (e.g. fetched in the browser); `what` names the source in errors.
+pub fn load_bytes(
+    bytes: &[u8],
+    what: &str,
+    vars: &VarMap,
+) -> Result<HashMap<String, Tensor>, CheckpointError> {
+    let mut file = candle_core::safetensors::load_buffer(bytes, &Device::Cpu).map_err(io(what))?;
+    let extra: HashMap<String, Tensor> = file
+        .iter()
+        .filter(|(k, _)| k.starts_with(OPTIMIZER_PREFIX))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    file.retain(|k, _| !k.starts_with(OPTIMIZER_PREFIX));
+    let data = vars.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in &names {
+        let var = &data[*name];
+        let expected = var.dims().to_vec();
+        let Some(t) = file.get(*name) else {
+            return Err(CheckpointError::Missing {
+                path: what.to_string(),
+                name: name.to_string(),
+                expected,
+            });
+        };
+        if t.dims() != expected.as_slice() {
+            return Err(CheckpointError::ShapeMismatch {
+                path: what.to_string(),
+                name: name.to_string(),
+                expected,
+                found: t.dims().to_vec(),
+            });
+        }
+        if t.dtype() != var.dtype() {
+            return Err(CheckpointError::DTypeMismatch {
+                path: what.to_string(),
+                name: name.to_string(),
+                expected: var.dtype(),
+                found: t.dtype(),
+            });
+        }
+    }
+    let mut extra_names: Vec<&String> = file.keys().filter(|k| !data.contains_key(*k)).collect();
+    extra_names.sort();
+    if let Some(name) = extra_names.first() {
+        return Err(CheckpointError::Unexpected {
+            path: what.to_string(),
+            name: name.to_string(),
+            found: file[*name].dims().to_vec(),
+        });
+    }
+    for name in names {
+        data[name].set(&file[name]).map_err(io(what))?;
+    }
+    Ok(extra)
+}
+
+/// 64-bit FNV-1a of a tensor name (the RNG stream of its initial values).
+fn name_stream(name: &str) -> u64 {
+    name.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100000001b3))
+}
+
+/// Initial values of `shape` for candle's `init` hint, drawn from `Pcg32::new(seed, fnv(name))`:
+/// the same distributions as `Init::var` (uniform, normal, Kaiming with its fan and gain, constants).
+pub fn init_tensor(
+    shape: &Shape,
+    init: Init,
+    seed: u64,
+    name: &str,
+    dtype: DType,
+    dev: &Device,
+) -> CResult<Tensor> {
+    let n = shape.elem_count();
+    let mut rng = Pcg32::new(seed, name_stream(name));
+    let v: Vec<f32> = match init {
+        Init::Const(c) => alloc::vec![c as f32; n],
+        Init::Uniform { lo, up } => (0..n).map(|_| (lo + (up - lo) * rng.uniform_f64()) as f32).collect(),
+        Init::Randn { mean, stdev } => {
+            (0..n).map(|_| (mean + stdev * f64::from(rng.normal_f32())) as f32).collect()
+        }
+        Init::Kaiming { dist, fan, non_linearity } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                candle_nn::init::NormalOrUniform::Uniform => {
+                    let b = 3f64.sqrt() * std;
+                    (0..n).map(|_| (-b + 2.0 * b * rng.uniform_f64()) as f32).collect()
+                }
+                candle_nn::init::NormalOrUniform::Normal => {
+                    (0..n).map(|_| (std * f64::from(rng.normal_f32())) as f32).collect()
+                }
+            }
+        }
+    };
+    Tensor::from_vec(v, shape, dev)?.to_dtype(dtype)
+}
+
+struct SeededBackend {
+    vars: VarMap,
+    seed: u64,
+}
+
+impl SimpleBackend for SeededBackend {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> CResult<Tensor> {
+        let mut data = self.vars.data().lock().expect("varmap lock");
+        if let Some(v) = data.get(name) {
+            if v.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", v.shape());
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let var = Var::from_tensor(&init_tensor(&s, h, self.seed, name, dtype, dev)?)?;
+        let t = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> CResult<Tensor> {
+        let data = self.vars.data().lock().expect("varmap lock");
+        match data.get(name) {
+            Some(v) => Ok(v.as_tensor().clone()),
+            None => candle_core::bail!("no variable `{name}`"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.vars.data().lock().expect("varmap lock").contains_key(name)
+    }
+}
+
+/// A `VarBuilder` that creates missing variables in `vars` with seeded initial values.
+pub fn seeded_var_builder(vars: &VarMap, seed: u64, dtype: DType, dev: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(SeededBackend { vars: vars.clone(), seed }), dtype, dev.clone())
+}
+
+/// Adam (Kingma & Ba 2015) without weight decay, over a model's variables in name order.
+#[derive(Debug)]
+pub struct Adam {
+    params: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: u64,
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay (0.9).
+    pub beta1: f64,
+    /// Second-moment decay (0.999).
+    pub beta2: f64,
+    /// Denominator guard (1e-8).
+    pub eps: f64,
+}
+
+impl Adam {
+    /// Adam over every variable of `vars` with learning rate `lr`.
+    pub fn new(vars: &VarMap, lr: f64) -> CResult<Self> {
+        let mut params: Vec<(String, Var)> =
+            vars.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        Self::from_vars(params, lr)
+    }
+
+    /// Adam over named variables.
+    pub fn from_vars(params: Vec<(String, Var)>, lr: f64) -> CResult<Self> {
+        let m = params.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<CResult<Vec<_>>>()?;
+        let v = m.clone();
+        Ok(Self { params, m, v, step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 })
+    }
+
+    /// Steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+
+    /// One update from `grads`; variables without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore) -> CResult<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let c1 = 1.0 - self.beta1.powi(t);
+        let c2 = 1.0 - self.beta2.powi(t);
+        for (i, (_, var)) in self.params.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
+            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let upd = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
+            var.set(&(var.as_tensor() - (upd * self.lr)?)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(())
+    }
+
+    /// The moments and the step count as tensors named under [`OPTIMIZER_PREFIX`].
+    pub fn state(&self) -> CResult<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for (i, (name, _)) in self.params.iter().enumerate() {
+            out.insert(alloc::format!("{OPTIMIZER_PREFIX}m.{name}"), self.m[i].clone());
+            out.insert(alloc::format!("{OPTIMIZER_PREFIX}v.{name}"), self.v[i].clone());
+        }
+        // The step count as f64 (exact below 2^53).
+        out.insert(alloc::format!("{OPTIMIZER_PREFIX}step"), Tensor::new(&[self.step as f64], &Device::Cpu)?);
+        Ok(out)
+    }
+
+    /// Restore moments and step count saved by [`Adam::state`]; missing entries leave a fresh state.
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> CResult<()> {
+        for (i, (name, var)) in self.params.iter().enumerate() {
+            if let Some(m) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}m.{name}")) {
+                self.m[i] = m.to_dtype(var.dtype())?;
+            }
+            if let Some(v) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}v.{name}")) {
+                self.v[i] = v.to_dtype(var.dtype())?;
+            }
+        }
+        if let Some(s) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}step")) {
+            self.step = s.to_vec1::<f64>()?[0] as u64;
+        }
+        Ok(())
+    }
+}

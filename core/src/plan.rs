@@ -1,0 +1,199 @@
+//! Planning in skill space (the paper's Algorithm 1, `policy/skill/skill_planning.py`): J candidate
+//! sequences of M skills are drawn from N(0, I), chained through the skill dynamics from the current
+//! scene latent, decoded by the scene VAE and the occupancy decoder at the goal points, and optimised
+//! with Adam on the cross-entropy of "object" at those points; the best candidate's skills are decoded
+//! into M·K actions by the action decoder (feature `learn`).
+//!
+//! Open loop: without a simulator in the loop each skill's K actions are decoded at the latent the
+//! dynamics predict for the start of that skill. A closed-loop caller re-encodes the scene after every
+//! executed skill and plans again.
+
+use alloc::vec::Vec;
+
+use candle_core::{Result, Tensor, Var, D};
+
+use crate::perception::checkpoint::Adam;
+use crate::perception::decoder::{Queries, OBJECT};
+use crate::perception::{OccupancyDecoder, SceneVae};
+use crate::rng::Pcg32;
+use crate::skill::SkillModel;
+
+/// Parameters of the planner.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PlanConfig {
+    /// Candidate skill sequences J. Released: 10.
+    pub candidates: usize,
+    /// Skills per sequence M. Released: 5.
+    pub skills: usize,
+    /// Adam iterations. Released: 1000.
+    pub iterations: usize,
+    /// Adam learning rate. Released: 0.1.
+    pub lr: f64,
+    /// Seed of the initial skills.
+    pub seed: u64,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        Self { candidates: 10, skills: 5, iterations: 1000, lr: 0.1, seed: 0 }
+    }
+}
+
+/// The planner's result.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// Skills of the best candidate, `[M][Z]`.
+    pub skills: Vec<Vec<f32>>,
+    /// Its decoded actions, `[M·K][A]`.
+    pub actions: Vec<Vec<f32>>,
+    /// Index of the best candidate.
+    pub best: usize,
+    /// Objective of each candidate before optimisation.
+    pub initial: Vec<f32>,
+    /// Objective of each candidate after optimisation.
+    pub last: Vec<f32>,
+    /// Mean objective over candidates after every iteration.
+    pub history: Vec<f32>,
+}
+
+/// The models the planner needs.
+#[derive(Clone, Copy, Debug)]
+pub struct Planner<'a> {
+    /// Scene VAE (its decoder turns latents into triplanes).
+    pub vae: &'a SceneVae,
+    /// Occupancy decoder.
+    pub occupancy: &'a OccupancyDecoder,
+    /// Skill dynamics and action decoder.
+    pub skill: &'a SkillModel,
+}
+
+impl Planner<'_> {
+    /// Per-candidate objective `[J]`: −mean log p(object) at the goal points under the latent reached
+    /// by chaining T from `s0` `[1, S]` through skills `z` `[J, M, Z]`.
+    pub fn objective(&self, s0: &Tensor, z: &Tensor, goal: &Queries) -> Result<Tensor> {
+        let (j, m, _) = z.dims3()?;
+        let mut h = s0.broadcast_as((j, s0.dim(1)?))?.contiguous()?;
+        for i in 0..m {
+            h = self.skill.dynamics.forward(&h, &z.narrow(1, i, 1)?.squeeze(1)?)?;
+        }
+        let planes = self.vae.decode(&h)?;
+        let logits = self.occupancy.forward(&planes, goal)?;
+        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        logp.narrow(2, OBJECT as usize, 1)?.squeeze(2)?.mean(1)?.neg()
+    }
+
+    /// Plan from scene latent `s0` `[1, S]` towards `goal` (object points in the unit cube).
+    pub fn plan(&self, s0: &Tensor, goal: &[[f32; 3]], cfg: &PlanConfig) -> Result<Plan> {
+        let dcfg = self.occupancy.config();
+        let dev = s0.device();
+        let goals: Vec<Vec<[f32; 3]>> = (0..cfg.candidates).map(|_| goal.to_vec()).collect();
+        let q = Queries::new(&goals, dcfg.plane_reso, dcfg.padding, dev)?;
+        let zdim = self.skill.config().latent_dim;
+        let mut rng = Pcg32::new(cfg.seed, 0x504c414e);
+        let init: Vec<f32> = (0..cfg.candidates * cfg.skills * zdim).map(|_| rng.normal_f32()).collect();
+        let z = Var::from_tensor(
+            &Tensor::from_vec(init, (cfg.candidates, cfg.skills, zdim), dev)?.to_dtype(s0.dtype())?,
+        )?;
+        let mut opt = Adam::from_vars(alloc::vec![("z".into(), z.clone())], cfg.lr)?;
+        let initial: Vec<f32> =
+            self.objective(s0, z.as_tensor(), &q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let mut history = Vec::with_capacity(cfg.iterations);
+        for _ in 0..cfg.iterations {
+            let per = self.objective(s0, z.as_tensor(), &q)?;
+            let total = per.sum_all()?;
+            let grads = total.backward()?;
+            opt.step(&grads)?;
+            history
+                .push(total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / cfg.candidates as f32);
+        }
+        let last: Vec<f32> =
+            self.objective(s0, z.as_tensor(), &q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let best = last.iter().enumerate().fold(0, |b, (i, &v)| if v < last[b] { i } else { b });
+        let zb = z.as_tensor().narrow(0, best, 1)?.squeeze(0)?;
+        let actions = self.decode(s0, &zb)?;
+        let skills = zb.to_dtype(candle_core::DType::F32)?.to_vec2()?;
+        Ok(Plan { skills, actions, best, initial, last, history })
+    }
+
+    /// Decode skills `[M, Z]` from `s0` `[1, S]` into `[M·K][A]` actions (open loop).
+    pub fn decode(&self, s0: &Tensor, skills: &Tensor) -> Result<Vec<Vec<f32>>> {
+        let k = self.skill.config().horizon;
+        let mut s = s0.clone();
+        let mut out = Vec::new();
+        for i in 0..skills.dim(0)? {
+            let z = skills.narrow(0, i, 1)?;
+            let st = s.unsqueeze(1)?.broadcast_as((1, k, s.dim(1)?))?.contiguous()?;
+            let a = self.skill.decode_actions(&z, &st)?.squeeze(0)?;
+            out.extend(a.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()?);
+            s = self.skill.dynamics.forward(&s, &z)?;
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::perception::{OccupancyDecoderConfig, SceneVaeConfig};
+    use crate::skill::{SkillConfig, SkillEncoderKind};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn models(vm: &VarMap) -> (SceneVae, OccupancyDecoder, SkillModel) {
+        let vb = crate::perception::checkpoint::seeded_var_builder(vm, 0, DType::F32, &Device::Cpu);
+        let vae = SceneVae::new(
+            SceneVaeConfig {
+                c_dim: 8,
+                plane_reso: 8,
+                channels: alloc::vec![8, 16],
+                z_dim: 16,
+                kl_weight: 1e-4,
+            },
+            vb.pp("vae"),
+        )
+        .unwrap();
+        let occ = OccupancyDecoder::new(
+            OccupancyDecoderConfig { c_dim: 8, hidden: 16, blocks: 3, plane_reso: 8, padding: 0.1 },
+            vb.pp("occ"),
+        )
+        .unwrap();
+        let mut sc = SkillConfig::small(3);
+        sc.state_dim = 16;
+        sc.latent_dim = 8;
+        sc.encoder = SkillEncoderKind::Mlp;
+        sc.dynamics_hidden = alloc::vec![32, 32];
+        sc.decoder_hidden = alloc::vec![32, 32];
+        let skill = SkillModel::new(sc, vb.pp("skill")).unwrap();
+        (vae, occ, skill)
+    }
+
+    #[test]
+    fn planning_lowers_its_objective_and_is_deterministic() {
+        // Untrained models still define a smooth objective: 60 Adam steps (lr 0.1) on 4 candidates
+        // must lower the mean objective by at least 20 % and the chosen candidate must be no worse
+        // than the best initial one was.
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let mut rng = Pcg32::new(3, 0);
+        let s0 =
+            Tensor::from_vec((0..16).map(|_| rng.normal_f32()).collect::<Vec<f32>>(), (1, 16), &Device::Cpu)
+                .unwrap();
+        let goal: Vec<[f32; 3]> = (0..64)
+            .map(|_| [rng.range_f32(0.4, 0.6), rng.range_f32(0.0, 0.1), rng.range_f32(0.4, 0.6)])
+            .collect();
+        let cfg = PlanConfig { candidates: 4, skills: 2, iterations: 60, lr: 0.1, seed: 7 };
+        let plan = planner.plan(&s0, &goal, &cfg).unwrap();
+        let m0 = plan.initial.iter().sum::<f32>() / 4.0;
+        let m1 = plan.last.iter().sum::<f32>() / 4.0;
+        std::println!("objective {m0} → {m1}");
+        assert!(m1 < 0.8 * m0, "mean objective {m0} → {m1}");
+        let best0 = plan.initial.iter().copied().fold(f32::INFINITY, f32::min);
+        assert!(plan.last[plan.best] <= best0, "{:?} vs {:?}", plan.last, plan.initial);
+        assert_eq!(plan.actions.len(), 2 * 10);
+        assert_eq!(plan.actions[0].len(), 3);
+        assert_eq!(plan.skills.len(), 2);
+        let again = planner.plan(&s0, &goal, &cfg).unwrap();
+        assert_eq!(again.actions, plan.actions);
+    }
+}

@@ -1,0 +1,375 @@
+//! The skill model of DexDeform (feature `learn`), after SkiMo and the released `policy/skill`: a
+//! skill is K = 10 consecutive actions; a [`SkillEncoder`] embeds the actions and scene latents of one
+//! skill into z ∈ R^Z; [`SkillDynamics`] predicts the scene latent K steps later, T(z, s) → s′; an
+//! [`ActionDecoder`] π(a | z, s) reproduces each action. Trained jointly ([`SkillModel::loss`]):
+//! action MSE + β·KL + the MSE of the latent dynamics chained over the N skills of a sample.
+//!
+//! Departures from the released code: no BatchNorm (the planner runs batch-size-1 chains), zero
+//! initial LSTM states (the original draws them at random each call), and the KL term averaged over
+//! the B·N skills of a batch (the original sums it) so that β does not depend on the batch size.
+
+use alloc::vec::Vec;
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::rnn::{LSTMConfig, LSTM, RNN};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::perception::vae::{kl_normal, normal_like};
+use crate::rng::Pcg32;
+
+/// Which skill encoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SkillEncoderKind {
+    /// The paper's: a stacked LSTM over (action, state) steps.
+    Lstm,
+    /// The released default: per-step MLP embeddings of actions and states, concatenated.
+    Mlp,
+}
+
+/// Sizes of the skill model.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SkillConfig {
+    /// Scene latent size (the VAE's `z_dim`). Paper: 128.
+    pub state_dim: usize,
+    /// Action size. Paper: 26 per hand.
+    pub act_dim: usize,
+    /// Skill embedding size. Paper: 128.
+    pub latent_dim: usize,
+    /// Steps per skill K. Paper: 10.
+    pub horizon: usize,
+    /// Skills per training sample N. Paper: 5 (released configs: 3).
+    pub skills: usize,
+    /// Encoder variant.
+    pub encoder: SkillEncoderKind,
+    /// LSTM layers (paper: 5) and hidden size (paper: 128).
+    pub lstm: (usize, usize),
+    /// Per-step MLP widths of the `Mlp` encoder: hidden (256) and embedding (64).
+    pub step_mlp: (usize, usize),
+    /// Width of the encoder's head (256).
+    pub head: usize,
+    /// Hidden widths of T(z, s). Paper: 512, 256 (output: state_dim).
+    pub dynamics_hidden: Vec<usize>,
+    /// Hidden widths of π(a | z, s). Paper: 512, 256 (output: act_dim).
+    pub decoder_hidden: Vec<usize>,
+    /// KL weight β. Released configs: 1e-4.
+    pub kl_weight: f64,
+}
+
+impl SkillConfig {
+    /// The original's sizes with the paper's LSTM encoder.
+    pub fn paper(act_dim: usize) -> Self {
+        Self {
+            state_dim: 128,
+            act_dim,
+            latent_dim: 128,
+            horizon: 10,
+            skills: 5,
+            encoder: SkillEncoderKind::Lstm,
+            lstm: (5, 128),
+            step_mlp: (256, 64),
+            head: 256,
+            dynamics_hidden: alloc::vec![512, 256],
+            decoder_hidden: alloc::vec![512, 256],
+            kl_weight: 1e-4,
+        }
+    }
+
+    /// The default: the released MLP encoder with halved widths (step MLP 128 → 32, head 128,
+    /// dynamics and decoder 256, 128), latent 64, K = 10, N = 5, state 128 (the small VAE's latent).
+    pub fn small(act_dim: usize) -> Self {
+        Self {
+            state_dim: 128,
+            act_dim,
+            latent_dim: 64,
+            horizon: 10,
+            skills: 5,
+            encoder: SkillEncoderKind::Mlp,
+            lstm: (2, 64),
+            step_mlp: (128, 32),
+            head: 128,
+            dynamics_hidden: alloc::vec![256, 128],
+            decoder_hidden: alloc::vec![256, 128],
+            kl_weight: 1e-4,
+        }
+    }
+}
+
+/// Linear layers with ReLU between them (none after the last).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// `sizes[0] → sizes[1] → … → sizes[last]`, layers named `l0`, `l1`, … under `vb`.
+    pub fn new(sizes: &[usize], vb: VarBuilder) -> Result<Self> {
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(alloc::format!("l{i}"))))
+            .collect::<Result<_>>()?;
+        Ok(Self { layers })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+#[derive(Clone, Debug)]
+enum EncoderBody {
+    Lstm(Vec<LSTM>),
+    Mlp { act: Mlp, state: Mlp },
+}
+
+/// q(z | a₁…a_K, s₁…s_K): the skill posterior.
+#[derive(Clone, Debug)]
+pub struct SkillEncoder {
+    body: EncoderBody,
+    head: Mlp,
+    fc_mu: Linear,
+    fc_logvar: Linear,
+}
+
+impl SkillEncoder {
+    /// Build under `vb`.
+    pub fn new(cfg: &SkillConfig, vb: VarBuilder) -> Result<Self> {
+        let (a, s, k) = (cfg.act_dim, cfg.state_dim, cfg.horizon);
+        let (body, flat) = match cfg.encoder {
+            SkillEncoderKind::Lstm => {
+                let (layers, h) = cfg.lstm;
+                let cells = (0..layers)
+                    .map(|i| {
+                        candle_nn::rnn::lstm(
+                            if i == 0 { a + s } else { h },
+                            h,
+                            LSTMConfig::default(),
+                            vb.pp(alloc::format!("lstm{i}")),
+                        )
+                    })
+                    .collect::<Result<_>>()?;
+                (EncoderBody::Lstm(cells), h * k)
+            }
+            SkillEncoderKind::Mlp => {
+                let (h, e) = cfg.step_mlp;
+                let act = Mlp::new(&[a, h, h, e], vb.pp("act_encoder"))?;
+                let state = Mlp::new(&[s, h, h, e], vb.pp("state_encoder"))?;
+                (EncoderBody::Mlp { act, state }, 2 * e * k)
+            }
+        };
+        let head = Mlp::new(&[flat, cfg.head, cfg.head], vb.pp("head"))?;
+        let fc_mu = candle_nn::linear(cfg.head, cfg.latent_dim, vb.pp("fc_mu"))?;
+        let fc_logvar = candle_nn::linear(cfg.head, cfg.latent_dim, vb.pp("fc_logvar"))?;
+        Ok(Self { body, head, fc_mu, fc_logvar })
+    }
+
+    /// Posterior mean and log-variance `[B, Z]` of actions `[B, K, A]` and states `[B, K, S]`.
+    pub fn encode(&self, actions: &Tensor, states: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, k, _) = actions.dims3()?;
+        let h = match &self.body {
+            EncoderBody::Lstm(cells) => {
+                let mut x = Tensor::cat(&[actions, states], 2)?;
+                for cell in cells {
+                    let st = cell.seq(&x)?;
+                    x = cell.states_to_tensor(&st)?;
+                }
+                x.reshape((b, ()))?
+            }
+            EncoderBody::Mlp { act, state } => {
+                let ea = act.forward(&actions.reshape((b * k, ()))?)?.reshape((b, k, ()))?;
+                let es = state.forward(&states.reshape((b * k, ()))?)?.reshape((b, k, ()))?;
+                // The original concatenates all action embeddings, then all state embeddings.
+                Tensor::cat(&[ea.reshape((b, ()))?, es.reshape((b, ()))?], 1)?
+            }
+        };
+        let h = self.head.forward(&h)?;
+        Ok((self.fc_mu.forward(&h)?, self.fc_logvar.forward(&h)?))
+    }
+}
+
+/// T(z, s): the scene latent after executing skill z for K steps from latent s.
+#[derive(Clone, Debug)]
+pub struct SkillDynamics {
+    mlp: Mlp,
+}
+
+impl SkillDynamics {
+    /// Build under `vb`.
+    pub fn new(cfg: &SkillConfig, vb: VarBuilder) -> Result<Self> {
+        let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim];
+        sizes.extend(&cfg.dynamics_hidden);
+        sizes.push(cfg.state_dim);
+        Ok(Self { mlp: Mlp::new(&sizes, vb)? })
+    }
+
+    /// `[B, S]`, `[B, Z]` → `[B, S]`.
+    pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
+        self.mlp.forward(&Tensor::cat(&[state, z], 1)?)
+    }
+}
+
+/// π(a | z, s): one action of skill z in scene latent s.
+#[derive(Clone, Debug)]
+pub struct ActionDecoder {
+    mlp: Mlp,
+}
+
+impl ActionDecoder {
+    /// Build under `vb`.
+    pub fn new(cfg: &SkillConfig, vb: VarBuilder) -> Result<Self> {
+        let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim];
+        sizes.extend(&cfg.decoder_hidden);
+        sizes.push(cfg.act_dim);
+        Ok(Self { mlp: Mlp::new(&sizes, vb)? })
+    }
+
+    /// `[M, S]`, `[M, Z]` → `[M, A]`.
+    pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
+        self.mlp.forward(&Tensor::cat(&[state, z], 1)?)
+    }
+}
+
+/// A batch of skill training samples: N·K actions and the scene latents of the N·K + 1 frames.
+#[derive(Clone, Debug)]
+pub struct SkillBatch {
+    /// `[B, N·K, A]`.
+    pub actions: Tensor,
+    /// `[B, N·K + 1, S]`.
+    pub states: Tensor,
+}
+
+impl SkillBatch {
+    /// Stack samples: per sample `actions` `[N·K][A]` and `states` `[N·K + 1][S]`.
+    pub fn new(actions: &[&[Vec<f32>]], states: &[&[Vec<f32>]], dev: &candle_core::Device) -> Result<Self> {
+        let b = actions.len();
+        let t = actions.first().map_or(0, |a| a.len());
+        let a = actions.first().and_then(|a| a.first()).map_or(0, Vec::len);
+        let s = states.first().and_then(|s| s.first()).map_or(0, Vec::len);
+        if states.len() != b
+            || states.iter().any(|x| x.len() != t + 1)
+            || actions.iter().any(|x| x.len() != t)
+        {
+            candle_core::bail!("SkillBatch::new: every sample needs {t} actions and {} states", t + 1);
+        }
+        let av: Vec<f32> = actions.iter().flat_map(|x| x.iter().flatten().copied()).collect();
+        let sv: Vec<f32> = states.iter().flat_map(|x| x.iter().flatten().copied()).collect();
+        Ok(Self {
+            actions: Tensor::from_vec(av, (b, t, a), dev)?,
+            states: Tensor::from_vec(sv, (b, t + 1, s), dev)?,
+        })
+    }
+}
+
+/// The losses of one batch.
+#[derive(Clone, Debug)]
+pub struct SkillLoss {
+    /// act + β·kl + dyn.
+    pub total: Tensor,
+    /// Σ (â − a)² / (B·N·K).
+    pub act: Tensor,
+    /// KL of the skill posteriors from N(0, I), averaged over the B·N skills.
+    pub kl: Tensor,
+    /// Σ (ŝ − s)² / (B·N·S) of the chained dynamics.
+    pub dynamics: Tensor,
+}
+
+/// Encoder, dynamics and action decoder.
+#[derive(Clone, Debug)]
+pub struct SkillModel {
+    cfg: SkillConfig,
+    /// q(z | a, s).
+    pub encoder: SkillEncoder,
+    /// T(z, s).
+    pub dynamics: SkillDynamics,
+    /// π(a | z, s).
+    pub decoder: ActionDecoder,
+}
+
+impl SkillModel {
+    /// Build under `vb` (`encoder.*`, `dynamics.*`, `decoder.*`).
+    pub fn new(cfg: SkillConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            encoder: SkillEncoder::new(&cfg, vb.pp("encoder"))?,
+            dynamics: SkillDynamics::new(&cfg, vb.pp("dynamics"))?,
+            decoder: ActionDecoder::new(&cfg, vb.pp("decoder"))?,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SkillConfig {
+        &self.cfg
+    }
+
+    /// Actions `[B, K, A]` of skill z `[B, Z]` at states `[B, K, S]`.
+    pub fn decode_actions(&self, z: &Tensor, states: &Tensor) -> Result<Tensor> {
+        let (b, k, s) = states.dims3()?;
+        let zz = z.unsqueeze(1)?.broadcast_as((b, k, z.dim(1)?))?.reshape((b * k, ()))?;
+        self.decoder.forward(&states.reshape((b * k, s))?, &zz)?.reshape((b, k, ()))
+    }
+
+    /// Posterior means `[B, N, Z]` of every skill of a batch.
+    pub fn embed(&self, batch: &SkillBatch) -> Result<Tensor> {
+        let k = self.cfg.horizon;
+        let n = batch.actions.dim(1)? / k;
+        let mus = (0..n)
+            .map(|i| {
+                Ok(self
+                    .encoder
+                    .encode(&batch.actions.narrow(1, i * k, k)?, &batch.states.narrow(1, i * k, k)?)?
+                    .0)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::stack(&mus, 1)
+    }
+
+    /// The joint loss; `rng` draws the reparameterisation noise (`None`: use the posterior means).
+    pub fn loss(&self, batch: &SkillBatch, mut rng: Option<&mut Pcg32>) -> Result<SkillLoss> {
+        let k = self.cfg.horizon;
+        let (b, nk, _) = batch.actions.dims3()?;
+        let n = nk / k;
+        if n * k != nk || batch.states.dim(1)? != nk + 1 {
+            candle_core::bail!(
+                "SkillModel::loss: {nk} actions and {} states for K = {k}",
+                batch.states.dim(1)?
+            );
+        }
+        let s_dim = batch.states.dim(2)?;
+        let mut act = Vec::new();
+        let mut kl = Vec::new();
+        let mut dynamics = Vec::new();
+        let mut s = batch.states.narrow(1, 0, 1)?.squeeze(1)?;
+        for i in 0..n {
+            let a = batch.actions.narrow(1, i * k, k)?;
+            let st = batch.states.narrow(1, i * k, k)?;
+            let (mu, logvar) = self.encoder.encode(&a, &st)?;
+            let z = match rng.as_deref_mut() {
+                Some(r) => (&mu + (logvar.affine(0.5, 0.0)?.exp()? * normal_like(&mu, r)?)?)?,
+                None => mu.clone(),
+            };
+            act.push((self.decode_actions(&z, &st)? - &a)?.sqr()?.sum_all()?);
+            kl.push(kl_normal(&mu, &logvar)?);
+            s = self.dynamics.forward(&s, &z)?;
+            let target = batch.states.narrow(1, (i + 1) * k, 1)?.squeeze(1)?;
+            dynamics.push((&s - target)?.sqr()?.sum_all()?);
+        }
+        let act = (Tensor::stack(&act, 0)?.sum_all()? / (b * n * k) as f64)?;
+        let kl = (Tensor::stack(&kl, 0)?.sum_all()? / (b * n) as f64)?;
+        let dynamics = (Tensor::stack(&dynamics, 0)?.sum_all()? / (b * n * s_dim) as f64)?;
+        let total = ((&act + (&kl * self.cfg.kl_weight)?)? + &dynamics)?;
+        Ok(SkillLoss { total, act, kl, dynamics })
+    }
+}
+
+#[cfg(test)]
+mod tests;

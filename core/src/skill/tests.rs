@@ -1,0 +1,143 @@
+//! Training-level tests of the skill model and the planner on tiny configurations.
+
+use alloc::vec::Vec;
+
+use candle_core::{DType, Device};
+use candle_nn::VarMap;
+
+use super::*;
+use crate::perception::checkpoint::{self, Adam};
+use crate::perception::data::{synthetic_trajectory, SyntheticConfig, Trajectory};
+use crate::rng::Pcg32;
+
+/// A stand-in scene latent for these tests (the pipeline uses the scene VAE's mean): hand position,
+/// object centroid and the object's top height, 7 numbers centred near 0.
+pub(crate) fn features(t: &Trajectory, f: usize) -> Vec<f32> {
+    let h = &t.hand_points[f];
+    let p = &t.particles[f];
+    let mean = |v: &[[f32; 3]], k: usize| v.iter().map(|x| x[k]).sum::<f32>() / v.len() as f32;
+    let top = p.iter().map(|x| x[1]).fold(0.0f32, f32::max);
+    alloc::vec![
+        4.0 * (mean(h, 0) - 0.5),
+        4.0 * (mean(h, 1) - 0.2),
+        4.0 * (mean(h, 2) - 0.5),
+        4.0 * (mean(p, 0) - 0.5),
+        4.0 * (mean(p, 1) - 0.05),
+        4.0 * (mean(p, 2) - 0.5),
+        4.0 * (top - 0.1)
+    ]
+}
+
+pub(crate) fn tiny(encoder: SkillEncoderKind) -> SkillConfig {
+    SkillConfig {
+        state_dim: 7,
+        act_dim: 3,
+        latent_dim: 8,
+        horizon: 10,
+        skills: 5,
+        encoder,
+        lstm: (2, 16),
+        step_mlp: (32, 8),
+        head: 64,
+        dynamics_hidden: alloc::vec![64, 64],
+        decoder_hidden: alloc::vec![64, 64],
+        kl_weight: 1e-4,
+    }
+}
+
+/// Per trajectory: rows of actions or states.
+type Rows = Vec<Vec<Vec<f32>>>;
+
+pub(crate) fn data(n: usize, seed: u64) -> (Rows, Rows) {
+    let sc = SyntheticConfig { particles: 200, hand_points: 40, frames: 51, ..Default::default() };
+    let mut rng = Pcg32::new(seed, 0);
+    let mut acts = Vec::new();
+    let mut states = Vec::new();
+    for _ in 0..n {
+        let t = synthetic_trajectory(&sc, &mut rng);
+        states.push((0..t.frames()).map(|f| features(&t, f)).collect());
+        acts.push(t.actions.clone());
+    }
+    (acts, states)
+}
+
+fn batch_of(acts: &[Vec<Vec<f32>>], states: &[Vec<Vec<f32>>]) -> SkillBatch {
+    let a: Vec<&[Vec<f32>]> = acts.iter().map(|x| x.as_slice()).collect();
+    let s: Vec<&[Vec<f32>]> = states.iter().map(|x| x.as_slice()).collect();
+    SkillBatch::new(&a, &s, &Device::Cpu).unwrap()
+}
+
+fn train(cfg: SkillConfig, b: &SkillBatch, iters: usize) -> (SkillModel, Vec<f32>) {
+    let vm = VarMap::new();
+    let model =
+        SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu)).unwrap();
+    let mut opt = Adam::new(&vm, 3e-3).unwrap();
+    let mut rng = Pcg32::new(8, 0);
+    let mut curve = Vec::new();
+    for _ in 0..iters {
+        let l = model.loss(b, Some(&mut rng)).unwrap();
+        opt.step(&l.total.backward().unwrap()).unwrap();
+        curve.push(l.total.to_scalar::<f32>().unwrap());
+    }
+    (model, curve)
+}
+
+#[test]
+fn decoding_a_trajectorys_own_skill_embeddings_reproduces_its_actions() {
+    // 8 demonstrations of 5 skills: after training, decoding each skill's posterior mean at the true
+    // states reproduces the actions with RMS error below 0.1 (actions lie in [−1, 1]; predicting the
+    // mean action would give an RMS error above 0.4).
+    let (acts, states) = data(8, 1);
+    let b = batch_of(&acts, &states);
+    let (model, _) = train(tiny(SkillEncoderKind::Mlp), &b, 500);
+    let z = model.embed(&b).unwrap(); // [B, N, Z]
+    let k = 10;
+    let mut se = 0f64;
+    let mut base = 0f64;
+    let all: Vec<f32> = b.actions.flatten_all().unwrap().to_vec1().unwrap();
+    let mean = [0, 1, 2].map(|c| all.iter().skip(c).step_by(3).sum::<f32>() / (all.len() / 3) as f32);
+    let mut count = 0usize;
+    for i in 0..5 {
+        let st = b.states.narrow(1, i * k, k).unwrap();
+        let pred = model.decode_actions(&z.narrow(1, i, 1).unwrap().squeeze(1).unwrap(), &st).unwrap();
+        let want = b.actions.narrow(1, i * k, k).unwrap();
+        let p: Vec<f32> = pred.flatten_all().unwrap().to_vec1().unwrap();
+        let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        for (j, (x, y)) in p.iter().zip(&w).enumerate() {
+            se += f64::from((x - y).powi(2));
+            base += f64::from((mean[j % 3] - y).powi(2));
+            count += 1;
+        }
+    }
+    let rmse = (se / count as f64).sqrt();
+    let rbase = (base / count as f64).sqrt();
+    std::println!("action RMS error {rmse}, mean-action baseline {rbase}");
+    assert!(rmse < 0.1 && rbase > 0.4, "rmse {rmse}, baseline {rbase}");
+}
+
+#[test]
+fn lstm_skill_encoder_trains_and_dynamics_loss_falls() {
+    let (acts, states) = data(4, 2);
+    let b = batch_of(&acts, &states);
+    let (model, curve) = train(tiny(SkillEncoderKind::Lstm), &b, 150);
+    let first = curve[0];
+    let last = *curve.last().unwrap();
+    assert!(last < 0.3 * first, "loss {first} → {last}");
+    let l = model.loss(&b, None).unwrap();
+    let dyn_loss: f32 = l.dynamics.to_scalar().unwrap();
+    let var: f32 = {
+        let s = b.states.narrow(1, 10, 41).unwrap();
+        let m = s.mean_keepdim(1).unwrap();
+        s.broadcast_sub(&m).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar().unwrap()
+    };
+    assert!(dyn_loss < 0.5 * var, "dynamics MSE {dyn_loss} vs state variance {var}");
+}
+
+#[test]
+fn skill_batch_rejects_ragged_samples() {
+    let (acts, states) = data(1, 3);
+    let short = states[0][..40].to_vec();
+    let a: Vec<&[Vec<f32>]> = alloc::vec![acts[0].as_slice()];
+    let s: Vec<&[Vec<f32>]> = alloc::vec![short.as_slice()];
+    assert!(SkillBatch::new(&a, &s, &Device::Cpu).is_err());
+}
