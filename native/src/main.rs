@@ -4,6 +4,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cmd;
+mod learn;
 mod picture;
 mod util;
 
@@ -29,6 +30,9 @@ enum Command {
     /// Benchmarks (`--json` prints one object per case).
     #[command(subcommand)]
     Bench(cmd::bench::Bench),
+    /// Train the scene model, the scene VAE or the skill model into a run folder.
+    #[command(subcommand)]
+    Train(cmd::train::Stage),
     /// Shadow hands: inspect kinematics and colliders (`hand pose`).
     #[command(subcommand)]
     Hand(cmd::hand::Hand),
@@ -46,6 +50,7 @@ fn main() -> Result<()> {
         Command::Render(a) => cmd::render::run(a),
         Command::Emd(a) => cmd::emd::run(a),
         Command::Bench(b) => cmd::bench::run(b),
+        Command::Train(s) => cmd::train::run(s),
         Command::Hand(h) => cmd::hand::run(h),
         Command::Retarget(a) => cmd::retarget::run(a),
     }

@@ -5,3 +5,4 @@ pub mod hand;
 pub mod render;
 pub mod retarget;
 pub mod sample;
+pub mod train;

@@ -1,6 +1,7 @@
 //! `dexdeform bench …`: benchmarks that print one JSON object per measured case (`--json`).
 
 pub mod emd;
+pub mod learn;
 pub mod mpm;
 
 /// Which benchmark to run.
@@ -10,6 +11,8 @@ pub enum Bench {
     Mpm(mpm::Args),
     /// Sinkhorn divergence between point clouds of several sizes.
     Emd(emd::Args),
+    /// One training step of each learning model at its default size, single-threaded.
+    Learn(learn::Args),
 }
 
 /// Run the chosen benchmark.
@@ -17,5 +20,6 @@ pub fn run(b: Bench) -> anyhow::Result<()> {
     match b {
         Bench::Mpm(a) => mpm::run(a),
         Bench::Emd(a) => emd::run(a),
+        Bench::Learn(a) => learn::run(a),
     }
 }

@@ -1,0 +1,442 @@
+//! `dexdeform train perception|vae|skill`: train the scene model, the scene VAE and the skill model
+//! into one run folder (RUN/config.json, RUN/<stage>.safetensors, RUN/<stage>-loss.png,
+//! RUN/<stage>-history.json). Checkpoints are atomic and hold the Adam state, batches depend only on
+//! (seed, step), so `--resume` after a kill continues exactly from the last checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use dexdeform_core::perception::checkpoint::{self, Adam};
+use dexdeform_core::perception::data::{occupancy_sample, OccupancyConfig, OccupancySet, Trajectory};
+use dexdeform_core::perception::{OccupancyBatch, PerceptionConfig, PointBatch, ScenePerception, SceneVae};
+use dexdeform_core::rng::Pcg32;
+use dexdeform_core::skill::{SkillBatch, SkillConfig, SkillEncoderKind, SkillModel};
+
+use crate::learn;
+
+/// Which model to train.
+#[derive(clap::Subcommand)]
+pub enum Stage {
+    /// Triplane encoder + occupancy decoder on labelled queries (cross-entropy).
+    Perception(Args),
+    /// Scene VAE on the planes of a trained perception stage (MSE + β·KL).
+    Vae(Args),
+    /// Skill encoder, dynamics and action decoder on the VAE latents of the trajectories.
+    Skill(Args),
+}
+
+/// Model size presets.
+#[derive(Clone, Copy, Debug, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Trains on a 2-core CPU in minutes.
+    Small,
+    /// The original's sizes.
+    Paper,
+}
+
+/// Arguments shared by the stages.
+#[derive(clap::Args, Clone)]
+pub struct Args {
+    /// Folder of trajectories (`*.safetensors` with particles, objects, hand_points, actions).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run folder (all stages of one model share it).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Model sizes.
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    pub preset: Preset,
+    /// Training iterations (perception 2000, vae 2000, skill 2000).
+    #[arg(long)]
+    pub iters: Option<u64>,
+    /// Batch size (perception 8, vae 8, skill 16).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Adam learning rate (1e-3).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Seed of initialisation, batches and noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from RUN/<stage>.safetensors.
+    #[arg(long)]
+    pub resume: bool,
+    /// Make this many synthetic trajectories in DATA when it holds none.
+    #[arg(long, default_value_t = 0)]
+    pub synthetic: usize,
+    /// Fraction of trajectories held out for validation.
+    #[arg(long, default_value_t = 0.2)]
+    pub val_fraction: f64,
+    /// Iterations between validations.
+    #[arg(long, default_value_t = 100)]
+    pub validate_every: u64,
+    /// Iterations between checkpoints.
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: u64,
+    /// Skill encoder (skill stage).
+    #[arg(long, value_enum, default_value_t = EncoderArg::Mlp)]
+    pub skill_encoder: EncoderArg,
+}
+
+/// Skill encoder variants on the command line.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum EncoderArg {
+    /// The released per-step MLP encoder.
+    Mlp,
+    /// The paper's LSTM.
+    Lstm,
+}
+
+/// Occupancy sampling used by every stage.
+pub fn occupancy_config() -> OccupancyConfig {
+    OccupancyConfig::default()
+}
+
+/// Run a stage.
+pub fn run(s: Stage) -> Result<()> {
+    match s {
+        Stage::Perception(a) => perception(a),
+        Stage::Vae(a) => vae(a),
+        Stage::Skill(a) => skill(a),
+    }
+}
+
+fn perception_config(p: Preset) -> PerceptionConfig {
+    match p {
+        Preset::Small => PerceptionConfig::small(),
+        Preset::Paper => PerceptionConfig::paper(),
+    }
+}
+
+/// Training and validation losses over steps.
+#[derive(Default, serde::Serialize, serde::Deserialize)]
+struct History {
+    train: Vec<(u64, f32)>,
+    val: Vec<(u64, f32)>,
+}
+
+/// The shared loop: resume, step, validate, checkpoint, plot.
+fn train_loop(
+    stage: &str,
+    a: &Args,
+    iters: u64,
+    vm: &VarMap,
+    step_fn: &mut dyn FnMut(&mut Adam, u64) -> Result<f32>,
+    val_fn: &mut dyn FnMut() -> Result<f32>,
+) -> Result<()> {
+    let ckpt = a.output.join(format!("{stage}.safetensors"));
+    let hist_path = a.output.join(format!("{stage}-history.json"));
+    let mut opt = Adam::new(vm, a.lr)?;
+    let mut hist = History::default();
+    if a.resume && ckpt.exists() {
+        let state = checkpoint::load(&ckpt, vm)?;
+        opt.load_state(&state)?;
+        if hist_path.exists() {
+            let text = std::fs::read_to_string(&hist_path)
+                .with_context(|| format!("reading {}", hist_path.display()))?;
+            hist = serde_json::from_str(&text).with_context(|| format!("parsing {}", hist_path.display()))?;
+        }
+        hist.train.retain(|p| p.0 < opt.steps());
+        hist.val.retain(|p| p.0 <= opt.steps());
+        eprintln!("resuming {stage} from step {} ({})", opt.steps(), ckpt.display());
+    } else if ckpt.exists() && !a.resume {
+        bail!("{} exists: pass --resume to continue it, or choose another run folder", ckpt.display());
+    }
+    let save = |opt: &Adam, hist: &History| -> Result<()> {
+        checkpoint::save(&ckpt, vm, &opt.state()?)?;
+        crate::util::write_atomic(&hist_path, serde_json::to_string(hist)?.as_bytes())?;
+        learn::plot::loss_curves(
+            &a.output.join(format!("{stage}-loss.png")),
+            &[(&hist.train, [31, 119, 180]), (&hist.val, [255, 127, 14])],
+        )
+    };
+    let pb = crate::util::progress(iters, stage);
+    pb.set_position(opt.steps());
+    while opt.steps() < iters {
+        let step = opt.steps();
+        let loss = step_fn(&mut opt, step)?;
+        if !loss.is_finite() {
+            bail!("{stage}: loss is {loss} at step {step}");
+        }
+        hist.train.push((step, loss));
+        let done = opt.steps();
+        if done % a.validate_every == 0 || done == iters {
+            let v = val_fn()?;
+            hist.val.push((done, v));
+            pb.println(format!("{stage} step {done}: train {loss:.5} validation {v:.5}"));
+        }
+        if done % a.checkpoint_every == 0 || done == iters {
+            save(&opt, &hist)?;
+        }
+        pb.set_message(format!("{stage} {loss:.4}"));
+        pb.set_position(done);
+    }
+    pb.finish();
+    save(&opt, &hist)?;
+    println!("{stage}: {} steps, checkpoint {}", opt.steps(), ckpt.display());
+    Ok(())
+}
+
+/// Occupancy samples of the train and validation trajectories, cached in DATA/cache.
+fn occupancy_sets(a: &Args, trajs: &[(PathBuf, Trajectory)]) -> Result<(OccupancySet, OccupancySet)> {
+    let oc = occupancy_config();
+    let (tr, va) = learn::split(trajs, a.val_fraction);
+    let mut out = Vec::new();
+    for (name, part) in [("train", tr), ("val", va)] {
+        let files: Vec<PathBuf> = part.iter().map(|p| p.0.clone()).collect();
+        let key = learn::data_key(&files, &format!("{}|{name}|{}", serde_json::to_string(&oc)?, a.seed));
+        let path = a.data.join("cache").join(format!("occupancy-{name}-{key}.safetensors"));
+        let set = if path.exists() {
+            OccupancySet::from_tensors(&learn::load_tensors(&path)?, &path.display().to_string())?
+        } else {
+            let t: Vec<Trajectory> = part.iter().map(|p| p.1.clone()).collect();
+            let set = OccupancySet::from_trajectories(&t, &oc, &mut Pcg32::new(a.seed, 2));
+            learn::save_tensors(&path, &set.to_tensors()?)?;
+            eprintln!("cached {} {name} occupancy samples in {}", set.samples.len(), path.display());
+            set
+        };
+        out.push(set);
+    }
+    let va = out.pop().expect("two sets");
+    Ok((out.pop().expect("two sets"), va))
+}
+
+fn pick(n: usize, b: usize, rng: &mut Pcg32) -> Vec<usize> {
+    (0..b).map(|_| rng.below(n as u32) as usize).collect()
+}
+
+fn record(a: &Args, stage: &str, model: serde_json::Value, iters: u64, batch: usize) -> Result<()> {
+    learn::write_config(
+        &a.output,
+        stage,
+        serde_json::json!({
+            "model": model,
+            "preset": a.preset,
+            "seed": a.seed,
+            "iters": iters,
+            "batch": batch,
+            "lr": a.lr,
+            "data": a.data.display().to_string(),
+            "occupancy": occupancy_config(),
+            "val_fraction": a.val_fraction,
+        }),
+    )
+}
+
+fn perception(a: Args) -> Result<()> {
+    let dev = Device::Cpu;
+    let cfg = if a.resume {
+        learn::stage_config(&a.output, "perception", "model")?
+    } else {
+        perception_config(a.preset)
+    };
+    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
+    let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
+    let (train, val) = occupancy_sets(&a, &trajs)?;
+    record(&a, "perception", serde_json::to_value(&cfg)?, iters, bs)?;
+    let vm = VarMap::new();
+    let model = ScenePerception::new(&cfg, checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
+    let (reso, pad) = (cfg.encoder.plane_reso, cfg.encoder.padding);
+    let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
+        let mut rng = Pcg32::new(a.seed, 100 + step);
+        let idx = pick(train.samples.len(), bs, &mut rng);
+        let s: Vec<_> = idx.iter().map(|&i| &train.samples[i]).collect();
+        let (loss, _) = model.loss(&OccupancyBatch::new(&s, reso, pad, &dev)?, &dev)?;
+        opt.step(&loss.backward()?)?;
+        Ok(loss.to_scalar()?)
+    };
+    let mut val_fn = || -> Result<f32> {
+        let n = val.samples.len().min(32);
+        let (mut tot, mut acc) = (0.0, 0.0);
+        let chunks: Vec<Vec<usize>> = (0..n).collect::<Vec<_>>().chunks(bs).map(|c| c.to_vec()).collect();
+        for c in &chunks {
+            let s: Vec<_> = c.iter().map(|&i| &val.samples[i]).collect();
+            let (l, ac) = model.loss(&OccupancyBatch::new(&s, reso, pad, &dev)?, &dev)?;
+            tot += l.to_scalar::<f32>()? * c.len() as f32;
+            acc += ac * c.len() as f32;
+        }
+        eprintln!("validation accuracy {:.4}", acc / n as f32);
+        Ok(tot / n as f32)
+    };
+    train_loop("perception", &a, iters, &vm, &mut step_fn, &mut val_fn)
+}
+
+/// The trained perception stage of a run.
+fn load_perception(run: &Path, dev: &Device) -> Result<(PerceptionConfig, ScenePerception)> {
+    let cfg: PerceptionConfig = learn::stage_config(run, "perception", "model")?;
+    let vm = VarMap::new();
+    let model = ScenePerception::new(&cfg, checkpoint::seeded_var_builder(&vm, 0, DType::F32, dev))?;
+    checkpoint::load(&run.join("perception.safetensors"), &vm)?;
+    Ok((cfg, model))
+}
+
+fn point_batch(samples: &[&dexdeform_core::perception::data::OccupancySample]) -> PointBatch {
+    PointBatch {
+        points: samples.iter().map(|s| s.points.clone()).collect(),
+        labels: samples.iter().map(|s| s.labels.clone()).collect(),
+    }
+}
+
+fn vae(a: Args) -> Result<()> {
+    let dev = Device::Cpu;
+    let (pcfg, perc) = load_perception(&a.output, &dev)?;
+    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
+    let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
+    let (train, val) = occupancy_sets(&a, &trajs)?;
+    record(&a, "vae", serde_json::to_value(&pcfg.vae)?, iters, bs)?;
+    let vm = VarMap::new();
+    let vae = SceneVae::new(pcfg.vae.clone(), checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
+    let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
+        let mut rng = Pcg32::new(a.seed, 100 + step);
+        let idx = pick(train.samples.len(), bs, &mut rng);
+        let s: Vec<_> = idx.iter().map(|&i| &train.samples[i]).collect();
+        let planes = perc.encoder.forward(&point_batch(&s), &dev)?.detach();
+        let out = vae.forward(&planes, Some(&mut rng))?;
+        let (total, mse, _) = vae.loss(&out, &planes)?;
+        opt.step(&total.backward()?)?;
+        Ok(mse.to_scalar()?)
+    };
+    let mut val_fn = || -> Result<f32> {
+        let n = val.samples.len().min(32);
+        let mut tot = 0.0;
+        for c in (0..n).collect::<Vec<_>>().chunks(bs) {
+            let s: Vec<_> = c.iter().map(|&i| &val.samples[i]).collect();
+            let planes = perc.encoder.forward(&point_batch(&s), &dev)?;
+            let out = vae.forward(&planes, None)?;
+            tot += vae.loss(&out, &planes)?.1.to_scalar::<f32>()? * c.len() as f32;
+        }
+        Ok(tot / n as f32)
+    };
+    train_loop("vae", &a, iters, &vm, &mut step_fn, &mut val_fn)
+}
+
+/// The VAE posterior mean of every frame of every trajectory, `[F][S]`, cached in the run folder.
+fn latents(
+    a: &Args,
+    perc: &ScenePerception,
+    vae: &SceneVae,
+    trajs: &[(PathBuf, Trajectory)],
+    dev: &Device,
+) -> Result<Vec<Vec<Vec<f32>>>> {
+    let files: Vec<PathBuf> = trajs.iter().map(|t| t.0.clone()).collect();
+    let ck = |n: &str| {
+        std::fs::metadata(a.output.join(n)).map(|m| format!("{:?}", m.modified().ok())).unwrap_or_default()
+    };
+    let key = learn::data_key(
+        &files,
+        &format!("latents|{}|{}|{}", a.seed, ck("perception.safetensors"), ck("vae.safetensors")),
+    );
+    let path = a.output.join(format!("latents-{key}.safetensors"));
+    if path.exists() {
+        let m = learn::load_tensors(&path)?;
+        return (0..trajs.len())
+            .map(|i| {
+                let t = m
+                    .get(&format!("traj{i}"))
+                    .with_context(|| format!("{}: missing `traj{i}`", path.display()))?;
+                Ok(t.to_vec2::<f32>()?)
+            })
+            .collect();
+    }
+    let oc = OccupancyConfig { queries: 0, ..occupancy_config() };
+    let mut out = Vec::new();
+    let mut map = std::collections::HashMap::new();
+    let pb = crate::util::progress(trajs.len() as u64, "latents");
+    for (i, (_, t)) in trajs.iter().enumerate() {
+        let mut rng = Pcg32::new(a.seed, 5000 + i as u64);
+        let samples: Vec<_> = t
+            .particles
+            .iter()
+            .zip(&t.hand_points)
+            .map(|(p, h)| occupancy_sample(p, h, &oc, &mut rng))
+            .collect();
+        let mut rows = Vec::new();
+        for c in samples.chunks(8) {
+            let s: Vec<_> = c.iter().collect();
+            let planes = perc.encoder.forward(&point_batch(&s), dev)?;
+            let (mu, _) = vae.encode(&planes)?;
+            rows.extend(mu.to_vec2::<f32>()?);
+        }
+        let (f, s) = (rows.len(), rows.first().map_or(0, Vec::len));
+        map.insert(
+            format!("traj{i}"),
+            Tensor::from_vec(rows.iter().flatten().copied().collect::<Vec<f32>>(), (f, s), dev)?,
+        );
+        out.push(rows);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    learn::save_tensors(&path, &map)?;
+    Ok(out)
+}
+
+fn skill(a: Args) -> Result<()> {
+    let dev = Device::Cpu;
+    let (pcfg, perc) = load_perception(&a.output, &dev)?;
+    let vvm = VarMap::new();
+    let vae =
+        SceneVae::new(pcfg.vae.clone(), checkpoint::seeded_var_builder(&vvm, a.seed, DType::F32, &dev))?;
+    checkpoint::load(&a.output.join("vae.safetensors"), &vvm)?;
+    let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
+    let act_dim = trajs[0].1.actions.first().map_or(0, Vec::len);
+    let cfg = if a.resume {
+        learn::stage_config(&a.output, "skill", "model")?
+    } else {
+        let mut c = match a.preset {
+            Preset::Small => SkillConfig::small(act_dim),
+            Preset::Paper => SkillConfig::paper(act_dim),
+        };
+        c.state_dim = pcfg.vae.z_dim;
+        c.encoder = match a.skill_encoder {
+            EncoderArg::Mlp => SkillEncoderKind::Mlp,
+            EncoderArg::Lstm => SkillEncoderKind::Lstm,
+        };
+        c
+    };
+    let window = cfg.horizon * cfg.skills;
+    for (p, t) in &trajs {
+        if t.actions.len() < window {
+            bail!("{}: {} actions, a skill sample needs {window}", p.display(), t.actions.len());
+        }
+        if t.actions.first().map_or(0, Vec::len) != act_dim {
+            bail!(
+                "{}: actions have {} components, the first trajectory {act_dim}",
+                p.display(),
+                t.actions[0].len()
+            );
+        }
+    }
+    let lat = latents(&a, &perc, &vae, &trajs, &dev)?;
+    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(16));
+    record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs)?;
+    let idx: Vec<usize> = (0..trajs.len()).collect();
+    let (tr, va) = learn::split(&idx, a.val_fraction);
+    let vm = VarMap::new();
+    let model = SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
+    let sample = |ids: &[(usize, usize)]| -> Result<SkillBatch> {
+        let acts: Vec<&[Vec<f32>]> = ids.iter().map(|&(t, s)| &trajs[t].1.actions[s..s + window]).collect();
+        let sts: Vec<&[Vec<f32>]> = ids.iter().map(|&(t, s)| &lat[t][s..s + window + 1]).collect();
+        Ok(SkillBatch::new(&acts, &sts, &dev)?)
+    };
+    let starts = |t: usize| trajs[t].1.actions.len() - window + 1;
+    let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
+        let mut rng = Pcg32::new(a.seed, 100 + step);
+        let ids: Vec<(usize, usize)> = (0..bs)
+            .map(|_| {
+                let t = tr[rng.below(tr.len() as u32) as usize];
+                (t, rng.below(starts(t) as u32) as usize)
+            })
+            .collect();
+        let l = model.loss(&sample(&ids)?, Some(&mut rng))?;
+        opt.step(&l.total.backward()?)?;
+        Ok(l.total.to_scalar()?)
+    };
+    let mut val_fn = || -> Result<f32> {
+        let ids: Vec<(usize, usize)> = va.iter().map(|&t| (t, 0)).collect();
+        Ok(model.loss(&sample(&ids)?, None)?.total.to_scalar()?)
+    };
+    train_loop("skill", &a, iters, &vm, &mut step_fn, &mut val_fn)
+}

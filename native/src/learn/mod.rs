@@ -1,0 +1,135 @@
+//! Shared pieces of the learning commands: the data folder, caches, run folders and loss plots.
+
+pub mod plot;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::Tensor;
+use dexdeform_core::perception::data::{synthetic_trajectory, SyntheticConfig, Trajectory};
+use dexdeform_core::rng::Pcg32;
+
+/// Write named tensors as `.safetensors` atomically (temporary file in the same folder, then rename).
+pub fn save_tensors(path: &Path, map: &HashMap<String, Tensor>) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name = path.file_name().with_context(|| format!("{} has no file name", path.display()))?;
+    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
+    candle_core::safetensors::save(map, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}
+
+/// Read named tensors from a `.safetensors` file.
+pub fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .with_context(|| format!("reading {}", path.display()))
+}
+
+/// The trajectories of a data folder (`*.npz` or `*.safetensors` with the trajectory keys, sorted by
+/// name).
+/// When the folder holds none and `synthetic > 0`, that many synthetic trajectories are made first
+/// (seeded by `seed`) and written there, so the next run reads the same data.
+pub fn trajectories(dir: &Path, synthetic: usize, seed: u64) -> Result<Vec<(PathBuf, Trajectory)>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let list = |dir: &Path| -> Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("listing {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "npz" || e == "safetensors") && p.is_file())
+            .collect();
+        v.sort();
+        Ok(v)
+    };
+    let mut files = list(dir)?;
+    if files.is_empty() && synthetic > 0 {
+        let cfg = SyntheticConfig::default();
+        for i in 0..synthetic {
+            let t = synthetic_trajectory(&cfg, &mut Pcg32::new(seed, 1000 + i as u64));
+            crate::util::write_atomic(&dir.join(format!("synthetic_{i:04}.npz")), &t.to_npz())?;
+        }
+        eprintln!("made {synthetic} synthetic trajectories in {}", dir.display());
+        files = list(dir)?;
+    }
+    if files.is_empty() {
+        bail!(
+            "{} holds no trajectories (*.npz, *.safetensors); pass --synthetic N to make some",
+            dir.display()
+        );
+    }
+    files
+        .into_iter()
+        .map(|p| {
+            let what = p.display().to_string();
+            let t = if p.extension().is_some_and(|e| e == "npz") {
+                let bytes = std::fs::read(&p).with_context(|| format!("reading {what}"))?;
+                Trajectory::from_npz(&bytes, &what)?
+            } else {
+                Trajectory::from_tensors(&load_tensors(&p)?, &what)?
+            };
+            Ok((p, t))
+        })
+        .collect()
+}
+
+/// Split trajectories into (train, validation): the last `fraction` of them (at least one, when
+/// there are two or more) are held out.
+pub fn split<T: Clone>(items: &[T], fraction: f64) -> (Vec<T>, Vec<T>) {
+    if items.len() < 2 {
+        return (items.to_vec(), items.to_vec());
+    }
+    let n_val = ((items.len() as f64 * fraction).round() as usize).clamp(1, items.len() - 1);
+    let cut = items.len() - n_val;
+    (items[..cut].to_vec(), items[cut..].to_vec())
+}
+
+/// 64-bit FNV-1a of a string (cache keys).
+pub fn fnv(s: &str) -> u64 {
+    s.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100000001b3))
+}
+
+/// A key naming the exact data a cache was made from: file names, sizes and a config description.
+pub fn data_key(files: &[PathBuf], what: &str) -> String {
+    let mut s = String::from(what);
+    for f in files {
+        let len = std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
+        s.push_str(&format!("|{}:{len}", f.display()));
+    }
+    format!("{:016x}", fnv(&s))
+}
+
+/// The run folder's `config.json` as a JSON object (empty when absent).
+pub fn read_config(run: &Path) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let p = run.join("config.json");
+    if !p.exists() {
+        return Ok(Default::default());
+    }
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    match v {
+        serde_json::Value::Object(m) => Ok(m),
+        _ => bail!("{}: not a JSON object", p.display()),
+    }
+}
+
+/// Set `config.json`'s entry `stage` to `value`, keeping the other stages.
+pub fn write_config(run: &Path, stage: &str, value: serde_json::Value) -> Result<()> {
+    let mut m = read_config(run)?;
+    m.insert("version".into(), dexdeform_core::VERSION.into());
+    m.insert(stage.into(), value);
+    let text = serde_json::to_string_pretty(&serde_json::Value::Object(m))?;
+    crate::util::write_atomic(&run.join("config.json"), text.as_bytes())
+}
+
+/// The configuration a stage recorded in `config.json`, deserialised.
+pub fn stage_config<T: serde::de::DeserializeOwned>(run: &Path, stage: &str, field: &str) -> Result<T> {
+    let m = read_config(run)?;
+    let v = m.get(stage).and_then(|s| s.get(field)).with_context(|| {
+        format!("{}: no `{stage}.{field}` (train {stage} first)", run.join("config.json").display())
+    })?;
+    serde_json::from_value(v.clone())
+        .with_context(|| format!("{}: field `{stage}.{field}`", run.join("config.json").display()))
+}
