@@ -44,22 +44,20 @@ function updatePanel() {
   }
 }
 
-// Action for the live hand from keyboard and gamepad, through the core's teleoperation mapping.
-function teleopInput() {
-  const k = (c) => (state.keys.has(c) ? 1 : 0);
-  const axes = new Float32Array([
-    k("KeyD") - k("KeyA"), k("KeyR") - k("KeyF"), k("KeyW") - k("KeyS"), 0, k("KeyE") - k("KeyQ"), 0,
-  ]);
-  const syn = new Float32Array([k("Digit1") - k("Digit2"), k("Digit3"), k("Digit4"), k("Digit5")]);
-  for (const pad of navigator.getGamepads ? navigator.getGamepads() : []) {
-    if (!pad) continue;
-    const dz = (v) => (Math.abs(v) > 0.15 ? v : 0);
-    axes[0] += dz(pad.axes[0] ?? 0); axes[2] -= dz(pad.axes[1] ?? 0);
-    axes[1] -= dz(pad.axes[3] ?? 0); axes[4] += dz(pad.axes[2] ?? 0);
-    syn[0] += (pad.buttons[7]?.value ?? 0) - (pad.buttons[6]?.value ?? 0);
-    syn[1] += pad.buttons[0]?.value ?? 0; syn[2] += pad.buttons[1]?.value ?? 0; syn[3] += pad.buttons[2]?.value ?? 0;
+// Device state for the live hand; the core's teleoperation mapping turns it into an action.
+const mouse = { dx: 0, dy: 0, wheel: 0, left: false, right: false };
+function teleopAction(dt) {
+  const pad = [];
+  for (const g of navigator.getGamepads ? navigator.getGamepads() : []) {
+    if (!g) continue;
+    const b = (i) => g.buttons[i]?.value ?? 0;
+    pad.push(g.axes[0] ?? 0, g.axes[1] ?? 0, g.axes[2] ?? 0, g.axes[3] ?? 0, b(6), b(7), b(4), b(5),
+      b(0), b(1), b(2), b(3), b(12));
+    break;
   }
-  return [axes, syn];
+  const m = new Float32Array([mouse.dx, mouse.dy, mouse.wheel, mouse.left ? 1 : 0, mouse.right ? 1 : 0]);
+  mouse.dx = mouse.dy = mouse.wheel = 0;
+  return state.live.teleop_action([...state.keys], m, new Float32Array(pad), dt);
 }
 
 function tick(renderer) {
@@ -68,14 +66,17 @@ function tick(renderer) {
     state.replay.set_frame(state.frame);
     state.stepTimes.push(performance.now());
   } else if (state.mode === "live" && state.live && state.live.step_index() < state.live.horizon()) {
-    const [axes, syn] = teleopInput();
-    const action = state.live.teleop_action(axes, syn);
-    state.live.step(action);
+    const now = performance.now();
+    const dt = Math.min(0.2, (now - (state.lastFrame ?? now)) / 1000) || 1 / 30;
+    state.lastFrame = now;
+    state.live.step(teleopAction(dt));
     if (state.recording) $("download").disabled = false;
     state.stepTimes.push(performance.now());
     if (state.live.step_index() - state.lastScoreStep >= 10) {
+      const t0 = performance.now();
       state.lastScoreStep = state.live.step_index();
-      $("score").textContent = state.live.score().toFixed(4);
+      $("score").textContent = state.replay && state.replay.task() === $("task").value
+        ? `${state.live.score().toFixed(4)} (${(performance.now() - t0).toFixed(0)} ms)` : "no goal (load a trajectory of this task)";
     }
   }
   if (state.stepTimes.length > 30) state.stepTimes.shift();
@@ -103,7 +104,19 @@ function loadReplay(bytes, name) {
 async function main() {
   await init();
   const renderer = new Renderer($("view"));
-  renderer.attachOrbit($("view"));
+  // Plain drag orbits the camera; in live mode Ctrl+drag moves the hand and right-drag turns it.
+  renderer.attachOrbit($("view"), () => !(state.mode === "live" && (mouse.left || mouse.right)));
+  const view0 = $("view");
+  view0.addEventListener("contextmenu", (e) => e.preventDefault());
+  view0.addEventListener("pointerdown", (e) => {
+    if (state.mode !== "live") return;
+    if (e.button === 2) mouse.right = true;
+    else if (e.ctrlKey) mouse.left = true;
+  });
+  window.addEventListener("pointerup", () => { mouse.left = mouse.right = false; });
+  view0.addEventListener("pointermove", (e) => {
+    if (mouse.left || mouse.right) { mouse.dx += e.movementX; mouse.dy += e.movementY; }
+  });
   for (const t of dd.task_names()) {
     const o = document.createElement("option");
     o.value = o.textContent = t;
@@ -135,7 +148,12 @@ async function main() {
   });
   const goLive = () => {
     try {
-      state.live = new dd.LiveScene($("task").value, 0);
+      const reduced = $("size").value === "reduced" ? 2000 : 0;
+      state.live = new dd.LiveScene($("task").value, 0, reduced);
+      // The goal: the final shape of the loaded trajectory when it is of the same task.
+      if (state.replay && state.replay.task() === $("task").value) {
+        state.live.set_goal(new Float32Array(state.replay.final_positions()));
+      }
     } catch (e) {
       status(`could not start ${$("task").value}: ${e.message}`);
       return;
@@ -151,18 +169,23 @@ async function main() {
     if (!state.live) goLive();
     state.recording = !state.recording;
     state.live.set_recording(state.recording);
+    state.stepTimes = [];
     $("record").textContent = state.recording ? "Stop recording" : "Record";
   };
   $("download").onclick = () => {
     const bytes = state.live.recording_npz();
+    if (!bytes.length) return;
     const url = URL.createObjectURL(new Blob([bytes], { type: "application/octet-stream" }));
     const a = document.createElement("a");
     a.href = url;
-    a.download = `teleop-${$("task").value}-${Date.now()}.npz`;
+    a.download = `teleop-${$("task").value}-seed${state.live.seed()}.npz`;
     a.click();
     URL.revokeObjectURL(url);
   };
-  window.addEventListener("keydown", (e) => state.keys.add(e.code));
+  window.addEventListener("keydown", (e) => {
+    if (state.mode === "live" && e.code === "Space") e.preventDefault();
+    state.keys.add(e.code);
+  });
   window.addEventListener("keyup", (e) => state.keys.delete(e.code));
   status(`dexdeform-web ${dd.version()} ready`);
   requestAnimationFrame(() => tick(renderer));

@@ -36,7 +36,9 @@ struct Frame {
 impl Camera {
     fn frame(&self) -> Frame {
         let fwd = (self.target - self.eye).normalize();
-        let right = fwd.cross(Vec3::Y).normalize();
+        // Looking straight down or up: take +z as the reference "up" instead of +y.
+        let reference = if fwd.cross(Vec3::Y).length_squared() < 1e-6 { Vec3::Z } else { Vec3::Y };
+        let right = fwd.cross(reference).normalize();
         let up = right.cross(fwd);
         Frame { fwd, right, up, tan: libm::tanf(0.5 * self.fov_y) }
     }
@@ -110,8 +112,10 @@ fn rasterize(scene: &Scene<'_>, camera: &Camera, width: usize, height: usize) ->
         let sx = 0.5 * width as f32 + focal * d.dot(f.right) / z;
         let sy = half_h - focal * d.dot(f.up) / z;
         let r = (focal * scene.point_radius / z).max(0.7);
-        let (x0, x1) = (libm::floorf(sx - r).max(0.0) as usize, (libm::ceilf(sx + r).max(0.0) as usize).min(width));
-        let (y0, y1) = (libm::floorf(sy - r).max(0.0) as usize, (libm::ceilf(sy + r).max(0.0) as usize).min(height));
+        let (x0, x1) =
+            (libm::floorf(sx - r).max(0.0) as usize, (libm::ceilf(sx + r).max(0.0) as usize).min(width));
+        let (y0, y1) =
+            (libm::floorf(sy - r).max(0.0) as usize, (libm::ceilf(sy + r).max(0.0) as usize).min(height));
         for py in y0..y1 {
             for px in x0..x1 {
                 let u = (px as f32 + 0.5 - sx) / r;

@@ -23,7 +23,13 @@ struct Cli {
 enum Command {
     /// Sample a task's initial object particles and write them as a PLY point cloud.
     Sample(cmd::sample::Args),
-    /// Render a point cloud (PNG) from the fixed camera with the software renderer.
+    /// The main job: a scripted demonstration, the TrajOpt baseline and a refinement, scored.
+    Pipeline(cmd::pipeline::Args),
+    /// Scripted demonstrations of a task's variants (trajectory files, renders, scores).
+    Demos(cmd::demos::Args),
+    /// Optimise actions through the differentiable simulator toward a goal (baseline or refinement).
+    Trajopt(cmd::trajopt::Args),
+    /// Render a point cloud (PNG) or a trajectory (GIF + key frames) with the software renderer.
     Render(cmd::render::Args),
     /// Sinkhorn score (geomloss p=1, blur 1e-4) between two PLY point clouds.
     Emd(cmd::emd::Args),
@@ -47,6 +53,9 @@ fn main() -> Result<()> {
     }
     match cli.command {
         Command::Sample(a) => cmd::sample::run(a),
+        Command::Pipeline(a) => cmd::pipeline::run(a),
+        Command::Demos(a) => cmd::demos::run(a),
+        Command::Trajopt(a) => cmd::trajopt::run(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Emd(a) => cmd::emd::run(a),
         Command::Bench(b) => cmd::bench::run(b),

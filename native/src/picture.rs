@@ -1,9 +1,6 @@
 //! Pictures a person would rather look at: PNG images, animated GIFs and line plots (loss curves),
 //! all written atomically.
 
-// Loss-curve plots and GIFs are used by trajopt/train and trajectory renders as they land.
-#![allow(dead_code)]
-
 use std::path::Path;
 
 use anyhow::{Context, Result};

@@ -3,6 +3,7 @@
 pub mod npy;
 pub mod npz;
 pub mod ply;
+pub mod trajectory;
 
 /// What went wrong reading or writing one of the project's files.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]

@@ -13,8 +13,9 @@
 //! - `S = ⟨a, f_ba − f_aa⟩ + ⟨b, g_ab − g_bb⟩`.
 //!
 //! The softmin `f_i = −ε log Σ_j exp(h_j − C_ij / ε)` runs over f32 structure-of-arrays blocks of
-//! [`BLOCK`] points sorted along a Morton curve, with a block-wise max-shifted log-sum-exp whose
-//! sums are carried in f64. Blocks whose every term lies more than [`SinkhornParams::truncation`]
+//! [`BLOCK`] points sorted along a Morton curve, with a max-shifted log-sum-exp in base-2 exponent
+//! units (f32 terms from a portable `2^x`, the shift taken from each row's first block and raised
+//! only when a later block holds a term more than 2^64 larger), whose sums are carried in f64. Blocks whose every term lies more than [`SinkhornParams::truncation`]
 //! below the row's running maximum (an upper bound from the blocks' bounding boxes) are skipped:
 //! each skipped term is below `e^-truncation` of the largest one, under f32 resolution at the
 //! default. Potentials and all final sums are f64, reduced in a fixed order, so the result is
@@ -253,16 +254,16 @@ fn check_params(p: &SinkhornParams) -> Result<(), SinkhornError> {
     Ok(())
 }
 
-/// `h_j = log w + pot_j / ε` in sorted order (f32; `pot = None` means zero potentials), `-inf` on
-/// the padding so that padded columns never contribute.
+/// `h_j = (log w + pot_j / ε) · log₂e` (base-2 exponent units) in sorted order (f32; `pot = None`
+/// means zero potentials), `-inf` on the padding.
 fn fill_h(h: &mut [f32], n: usize, log_w: f64, pot: Option<&[f64]>, eps: f64) {
     match pot {
         Some(pot) => {
             for (hj, &pj) in h[..n].iter_mut().zip(pot) {
-                *hj = (log_w + pj / eps) as f32;
+                *hj = ((log_w + pj / eps) * core::f64::consts::LOG2_E) as f32;
             }
         }
-        None => h[..n].fill(log_w as f32),
+        None => h[..n].fill((log_w * core::f64::consts::LOG2_E) as f32),
     }
     h[n..].fill(f32::NEG_INFINITY);
 }
@@ -371,36 +372,34 @@ fn sqrt32(x: f32) -> f32 {
     }
 }
 
-/// `e^x` for `x <= 0` in f32: Cephes `expf` (round to nearest `n = x/ln 2`, two-part `ln 2`,
-/// degree-6 polynomial), exactly 0 below -87. Written with plain adds and multiplies only, so it
-/// gives the same bits on every target and vectorises.
+/// `2^x` in f32 for `x <= SAFE`: round `x` to the nearest integer `n` (magic-number trick),
+/// Taylor polynomial of degree 6 for `2^r`, `|r| <= 1/2` (relative error < 2e-7), times `2^n` built
+/// from its bits. Below -126 it returns `2^-126`-ish (negligible next to the row's largest term, 1).
+/// Plain adds and multiplies only (no FMA), so it gives the same bits on every target and
+/// vectorises.
 #[inline(always)]
-fn exp_neg(x: f32) -> f32 {
-    const LO: f32 = -87.0;
+fn pow2(x: f32) -> f32 {
+    const LO: f32 = -126.0;
     const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer in the mantissa
-    const LOG2E: f32 = core::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4; // 355/512, exact in f32
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let xc = if x < LO { LO } else { x };
-    let t = xc * LOG2E + MAGIC;
+    let x = if x < LO { LO } else { x };
+    let t = x + MAGIC;
     let n = t - MAGIC;
     let ni = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
-    let r = xc - n * LN2_HI;
-    let r = r - n * LN2_LO;
-    let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
-    let scale = f32::from_bits(((ni + 127) as u32) << 23);
-    if x < LO {
-        0.0
-    } else {
-        e * scale
-    }
+    let r = x - n;
+    // (ln 2)^k / k!
+    let mut p = 1.540_353_e-4f32;
+    p = p * r + 1.333_355_8e-3;
+    p = p * r + 9.618_129e-3;
+    p = p * r + 5.550_411e-2;
+    p = p * r + 2.402_265e-1;
+    p = p * r + core::f32::consts::LN_2;
+    let e = p * r + 1.0;
+    e * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
 }
+
+/// Largest exponent (base 2) above the running shift that a single-pass block may hold before it
+/// is recomputed with a new shift.
+const SAFE: f32 = 64.0;
 
 /// Everything one row group needs, shared by every SIMD flavour of the kernel.
 struct Kernel<'a> {
@@ -408,7 +407,8 @@ struct Kernel<'a> {
     cols: &'a Cloud,
     h: &'a [f32],
     hmax: &'a [f32],
-    inv_eps: f32,
+    /// `log₂e / ε`: cost to base-2 exponent.
+    k2: f32,
     eps: f64,
     min_sq: f32,
     cut: f32,
@@ -416,6 +416,21 @@ struct Kernel<'a> {
 
 /// `out_i = −ε log Σ_j exp(h_j − C(x_i, y_j)/ε)` for every row `x_i` of `rows` (sorted order).
 fn softmin(eps: f64, rows: &Cloud, cols: &Cloud, h: &[f32], p: &SinkhornParams, out: &mut [f64]) {
+    softmin_with(eps, rows, cols, h, p, out, run_group)
+}
+
+type GroupFn = fn(&Kernel<'_>, usize, &mut [f64], &mut [f32], &mut [u32]);
+
+/// [`softmin`] with a chosen row-group kernel (the SIMD dispatcher, or the portable one in tests).
+fn softmin_with(
+    eps: f64,
+    rows: &Cloud,
+    cols: &Cloud,
+    h: &[f32],
+    p: &SinkhornParams,
+    out: &mut [f64],
+    group: GroupFn,
+) {
     debug_assert_eq!(h.len(), cols.padded());
     let hmax: Vec<f32> = h
         .chunks_exact(BLOCK)
@@ -426,10 +441,10 @@ fn softmin(eps: f64, rows: &Cloud, cols: &Cloud, h: &[f32], p: &SinkhornParams, 
         cols,
         h,
         hmax: &hmax,
-        inv_eps: (1.0 / eps) as f32,
+        k2: (core::f64::consts::LOG2_E / eps) as f32,
         eps,
         min_sq: p.min_sq_distance,
-        cut: p.truncation,
+        cut: p.truncation * core::f32::consts::LOG2_E,
     };
     let nb = cols.blocks();
     #[cfg(feature = "rayon")]
@@ -437,7 +452,7 @@ fn softmin(eps: f64, rows: &Cloud, cols: &Cloud, h: &[f32], p: &SinkhornParams, 
         use rayon::prelude::*;
         out.par_chunks_mut(BLOCK).enumerate().for_each_init(
             || (vec![0.0f32; nb], vec![0u32; nb]),
-            |(ub, order), (g, o)| run_group(&k, g, o, ub, order),
+            |(ub, order), (g, o)| group(&k, g, o, ub, order),
         );
     }
     #[cfg(not(feature = "rayon"))]
@@ -445,7 +460,7 @@ fn softmin(eps: f64, rows: &Cloud, cols: &Cloud, h: &[f32], p: &SinkhornParams, 
         let mut ub = vec![0.0f32; nb];
         let mut order = vec![0u32; nb];
         for (g, o) in out.chunks_mut(BLOCK).enumerate() {
-            run_group(&k, g, o, &mut ub, &mut order);
+            group(&k, g, o, &mut ub, &mut order);
         }
     }
 }
@@ -504,7 +519,7 @@ fn group_generic(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], orde
         let dz = gap(glo[2], ghi[2], lo[2], hi[2]);
         let d2 = dx * dx + dy * dy + dz * dz;
         let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
-        *u = k.hmax[b] - sqrt32(d2) * k.inv_eps;
+        *u = k.hmax[b] - sqrt32(d2) * k.k2;
     }
     for (i, o) in order.iter_mut().enumerate() {
         *o = i as u32;
@@ -529,26 +544,26 @@ fn group_generic(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], orde
             let dz = gap(pz, pz, lo[2], hi[2]);
             let d2 = dx * dx + dy * dy + dz * dz;
             let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
-            if k.hmax[b] - sqrt32(d2) * k.inv_eps < m - k.cut {
+            if k.hmax[b] - sqrt32(d2) * k.k2 < m - k.cut {
                 continue;
             }
             let range = b * BLOCK..(b + 1) * BLOCK;
-            let bm = block_exponents(
-                px,
-                py,
-                pz,
-                &cols.xs[range.clone()],
-                &cols.ys[range.clone()],
-                &cols.zs[range.clone()],
-                &k.h[range],
-                k.inv_eps,
-                k.min_sq,
-                &mut buf,
-            );
+            let (xs, ys, zs, h) =
+                (&cols.xs[range.clone()], &cols.ys[range.clone()], &cols.zs[range.clone()], &k.h[range]);
+            if m > f32::NEG_INFINITY {
+                // Single pass with the current shift; redo the block if it holds a much larger term.
+                let (part, over) = block_single(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, m);
+                if over <= SAFE {
+                    for l in 0..LANES {
+                        acc[l] += f64::from(part[l]);
+                    }
+                    continue;
+                }
+            }
+            let bm = block_exponents(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, &mut buf);
             if bm > m {
                 if m > f32::NEG_INFINITY {
-                    // Inline f32 exp: no call inside the hot loop (a call spills every vector).
-                    let scale = f64::from(exp_neg(m - bm));
+                    let scale = f64::from(pow2(m - bm));
                     for a in &mut acc {
                         *a *= scale;
                     }
@@ -557,7 +572,7 @@ fn group_generic(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], orde
             }
             block_sum(&buf, m, &mut acc);
         }
-        *o = -k.eps * (f64::from(m) + libm::log(reduce_lanes(acc)));
+        *o = -k.eps * (f64::from(m) * core::f64::consts::LN_2 + libm::log(reduce_lanes(acc)));
     }
 }
 
@@ -574,7 +589,8 @@ fn reduce_lanes(mut acc: [f64; LANES]) -> f64 {
     acc[0]
 }
 
-/// Writes `h_j − C(p, y_j)/ε` for one block into `buf`; returns their maximum.
+/// Writes the base-2 exponents `h_j − C(p, y_j)·log₂e/ε` of one block into `buf`; returns their
+/// maximum.
 #[inline(always)]
 fn block_exponents(
     px: f32,
@@ -584,7 +600,7 @@ fn block_exponents(
     ys: &[f32],
     zs: &[f32],
     h: &[f32],
-    inv_eps: f32,
+    k2: f32,
     min_sq: f32,
     buf: &mut [f32; BLOCK],
 ) -> f32 {
@@ -595,7 +611,7 @@ fn block_exponents(
         let dz = zs[j] - pz;
         let d2 = dx * dx + dy * dy + dz * dz;
         let d2 = if d2 < min_sq { min_sq } else { d2 };
-        buf[j] = h[j] - sqrt32(d2) * inv_eps;
+        buf[j] = h[j] - sqrt32(d2) * k2;
     }
     let mut mx = [f32::NEG_INFINITY; LANES];
     for c in buf.chunks_exact(LANES) {
@@ -613,19 +629,61 @@ fn block_exponents(
     mx[0]
 }
 
-/// `acc_l += Σ exp(buf_j − m)` over the block's entries `j ≡ l (mod LANES)`: f32 partial sums
+/// `acc_l += Σ 2^(buf_j − m)` over the block's entries `j ≡ l (mod LANES)`: f32 partial sums
 /// of a few terms, added into the f64 lanes.
 #[inline(always)]
 fn block_sum(buf: &[f32; BLOCK], m: f32, acc: &mut [f64; LANES]) {
     let mut part = [0.0f32; LANES];
     for c in buf.chunks_exact(LANES) {
         for l in 0..LANES {
-            part[l] += exp_neg(c[l] - m);
+            part[l] += pow2(c[l] - m);
         }
     }
     for l in 0..LANES {
         acc[l] += f64::from(part[l]);
     }
+}
+
+/// One pass over a block with shift `m`: the f32 lane partial sums of `2^(w_j − m)` and the largest
+/// `w_j − m` (when it exceeds [`SAFE`] the partial sums are meaningless and the caller redoes the
+/// block).
+#[inline(always)]
+fn block_single(
+    px: f32,
+    py: f32,
+    pz: f32,
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    h: &[f32],
+    k2: f32,
+    min_sq: f32,
+    m: f32,
+) -> ([f32; LANES], f32) {
+    let (xs, ys, zs, h) = (&xs[..BLOCK], &ys[..BLOCK], &zs[..BLOCK], &h[..BLOCK]);
+    let mut part = [0.0f32; LANES];
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    for c in 0..BLOCK / LANES {
+        for l in 0..LANES {
+            let j = c * LANES + l;
+            let dx = xs[j] - px;
+            let dy = ys[j] - py;
+            let dz = zs[j] - pz;
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let d2 = if d2 < min_sq { min_sq } else { d2 };
+            let x = (h[j] - sqrt32(d2) * k2) - m;
+            mx[l] = if x > mx[l] { x } else { mx[l] };
+            part[l] += pow2(x);
+        }
+    }
+    let mut w = LANES / 2;
+    while w > 0 {
+        for l in 0..w {
+            mx[l] = if mx[l + w] > mx[l] { mx[l + w] } else { mx[l] };
+        }
+        w /= 2;
+    }
+    (part, mx[0])
 }
 
 #[cfg(test)]
@@ -664,19 +722,19 @@ mod tests {
     }
 
     #[test]
-    fn exp_neg_is_accurate_and_exactly_zero_far_below() {
+    fn pow2_is_accurate() {
         let mut worst = 0.0f64;
-        let mut x = -87.0f32;
-        while x <= 0.0 {
-            let want = libm::exp(f64::from(x));
-            let got = f64::from(exp_neg(x));
+        let mut x = -125.0f32;
+        while x <= SAFE {
+            let want = libm::exp2(f64::from(x));
+            let got = f64::from(pow2(x));
             worst = worst.max((got - want).abs() / want);
             x += 0.0137;
         }
         assert!(worst < 3e-7, "worst relative error {worst:e}");
-        assert_eq!(exp_neg(0.0), 1.0);
-        assert_eq!(exp_neg(-87.5), 0.0);
-        assert_eq!(exp_neg(f32::NEG_INFINITY), 0.0);
+        assert_eq!(pow2(0.0), 1.0);
+        assert_eq!(pow2(-3.0), 0.125);
+        assert!(pow2(f32::NEG_INFINITY) < 1e-37);
     }
 
     #[test]
@@ -755,6 +813,28 @@ mod tests {
         ids.dedup();
         assert_eq!(ids.len(), 100);
         assert_eq!(subsample(&a, 5000, 3), a);
+    }
+
+    #[test]
+    fn simd_and_portable_kernels_give_the_same_bits() {
+        fn portable(k: &Kernel<'_>, g: usize, o: &mut [f64], ub: &mut [f32], order: &mut [u32]) {
+            group_generic(k, g, o, ub, order)
+        }
+        let a = Cloud::new(&cloud(300, 12, [0.3, 0.0, 0.3], [0.7, 0.2, 0.7]));
+        let b = Cloud::new(&cloud(200, 13, [0.4, 0.1, 0.2], [0.6, 0.3, 0.6]));
+        let p = SinkhornParams::default();
+        let mut r = Pcg32::new(1, 2);
+        let pot: Vec<f64> = (0..b.n).map(|_| 0.05 * r.uniform_f64()).collect();
+        for eps in [0.5, 0.01, 1e-4] {
+            let mut h = vec![0.0f32; b.padded()];
+            fill_h(&mut h, b.n, -5.3, Some(&pot), eps);
+            let mut o1 = vec![0.0; a.n];
+            let mut o2 = vec![0.0; a.n];
+            softmin_with(eps, &a, &b, &h, &p, &mut o1, run_group);
+            softmin_with(eps, &a, &b, &h, &p, &mut o2, portable);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&o1), bits(&o2), "eps {eps}");
+        }
     }
 
     #[cfg(feature = "rayon")]

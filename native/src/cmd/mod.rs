@@ -1,8 +1,12 @@
 //! One module per subcommand.
 pub mod bench;
+pub mod demos;
 pub mod emd;
 pub mod hand;
+pub mod pipeline;
 pub mod render;
 pub mod retarget;
 pub mod sample;
 pub mod train;
+pub mod traj;
+pub mod trajopt;

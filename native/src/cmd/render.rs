@@ -11,9 +11,9 @@ use glam::Vec3;
 /// Arguments of `dexdeform render`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Input: a `.ply` point cloud.
+    /// Input: a `.ply` point cloud or a trajectory `.npz`.
     pub input: PathBuf,
-    /// Output image: `.png`.
+    /// Output: `.png` for a cloud; `.gif` for a trajectory (with `_XX.png` key frames beside it).
     #[arg(short, long)]
     pub output: PathBuf,
     /// Image width in pixels.
@@ -26,6 +26,12 @@ pub struct Args {
 
 /// Render the input to the output picture.
 pub fn run(a: Args) -> Result<()> {
+    if a.input.extension().is_some_and(|e| e == "npz") {
+        let t = super::traj::read(&a.input)?;
+        let gif = super::traj::save_renders(&t, &a.output.with_extension(""), a.width, a.height, 6)?;
+        println!("wrote {} ({} frames) and 6 key frames", gif.display(), t.frames.len());
+        return Ok(());
+    }
     let bytes = std::fs::read(&a.input).with_context(|| format!("reading {}", a.input.display()))?;
     let cloud = ply::read(&bytes).with_context(|| format!("reading {}", a.input.display()))?;
     let points: Vec<Vec3> = cloud.points.iter().map(|p| Vec3::from(*p)).collect();

@@ -1,0 +1,309 @@
+//! Scripted demonstrators: the motions the paper describes, as waypoints of the hand's base pose and
+//! finger postures, followed by a rate-limited controller, with seeded random parameters so that
+//! demonstrations of a variant differ. Plus the shape each one intends (the goal it is scored against).
+
+use alloc::string::{String, ToString};
+use alloc::vec::Vec;
+use glam::{Quat, Vec3};
+
+use super::env::{Env, EnvError};
+use super::spec::TaskKind;
+use crate::geom::{Pose, Shape};
+use crate::hand::teleop::{self, TeleopInput, TeleopParams};
+use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
+use crate::rng::Pcg32;
+
+/// A target for one hand at a point in time of the script.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Waypoint {
+    /// Environment step by which the target should be reached.
+    pub step: usize,
+    /// Base (wrist) position target.
+    pub position: Vec3,
+    /// Base orientation target.
+    pub rotation: Quat,
+    /// Finger joint targets (radians, `JOINT_NAMES` order).
+    pub qpos: [f32; NUM_JOINTS],
+}
+
+/// A scripted demonstration: per hand, waypoints in time order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Script {
+    /// Task.
+    pub task: TaskKind,
+    /// Variant name.
+    pub variant: String,
+    /// Waypoints of each hand (hands in action order).
+    pub hands: Vec<Vec<Waypoint>>,
+    /// The random parameters that made this script, for the trajectory's metadata.
+    pub parameters: serde_json::Value,
+}
+
+/// Direction a Folding variant moves the flap: front +z, back −z, left −x, right +x (world frame,
+/// looking from the hand's start at z = 0.3 toward the dough). The flap is the half of the wrapper on
+/// the opposite side of the centre line; it ends on top of the other half.
+pub fn folding_direction(variant: &str) -> Option<Vec3> {
+    Some(match variant {
+        "front" => Vec3::Z,
+        "back" => -Vec3::Z,
+        "left" => -Vec3::X,
+        "right" => Vec3::X,
+        _ => return None,
+    })
+}
+
+impl Script {
+    /// The scripted demonstration `index` (seeds its random parameters) of `task`/`variant`.
+    pub fn new(task: TaskKind, variant: &str, initial: &[HandState], index: u64) -> Option<Script> {
+        let mut rng = Pcg32::new(index, 0x5eed);
+        match task {
+            TaskKind::Folding => Some(folding(variant, initial, &mut rng)?),
+            _ => None,
+        }
+    }
+
+    /// The action that moves the hands from `hands` toward the script's targets at `step`.
+    pub fn action<const N: usize>(&self, env: &Env<N>) -> Vec<f32> {
+        let step = env.step_index();
+        let rig = env.rig();
+        let mut out = Vec::with_capacity(env.action_dim());
+        for (h, wps) in self.hands.iter().enumerate() {
+            let state = &env.hands()[h];
+            let wp = wps.iter().find(|w| w.step > step).or(wps.last()).copied();
+            let hand = &rig.hands[h];
+            let Some(wp) = wp else {
+                out.extend(core::iter::repeat_n(0.0, hand.action_dim()));
+                continue;
+            };
+            let left = (wp.step.saturating_sub(step)).max(1) as f32;
+            let p = &rig.params;
+            // Base: cover the remaining distance evenly over the remaining steps, rate-limited.
+            let dp = (wp.position - state.base.position) / (left * p.base_translation);
+            let dq = wp.rotation * state.base.rotation.conjugate();
+            let (axis, angle) = dq.to_axis_angle();
+            let angle = if angle > core::f32::consts::PI { angle - core::f32::consts::TAU } else { angle };
+            let dr = axis * angle / (left * p.base_rotation);
+            let input = TeleopInput {
+                translate: dp.clamp(Vec3::splat(-1.0), Vec3::ONE),
+                rotate: dr.clamp(Vec3::splat(-1.0), Vec3::ONE),
+                ..TeleopInput::default()
+            };
+            let tp = TeleopParams::default();
+            let mut target = wp.qpos;
+            hand.model.clip(&mut target);
+            let a = teleop::action(&target, &state.qpos, &input, &tp, p);
+            out.extend_from_slice(&a[..hand.action_dim()]);
+        }
+        out
+    }
+
+    /// Environment steps the script runs for (its last waypoint).
+    pub fn steps(&self) -> usize {
+        self.hands.iter().flat_map(|w| w.last().map(|w| w.step)).max().unwrap_or(0)
+    }
+}
+
+/// Lowest point of a collider shape at a pose along the unit direction `up` (its coordinate `·up`).
+fn lowest_along(shape: &Shape, pose: &Pose, up: Vec3) -> f32 {
+    let c = pose.position.dot(up);
+    let reach = match *shape {
+        Shape::Sphere { radius } => radius,
+        Shape::Capsule { radius, half_length } => {
+            (pose.rotation * Vec3::Z * half_length).dot(up).abs() + radius
+        }
+        Shape::Box { half_extents } => {
+            (0..3).map(|i| (pose.rotation * Vec3::AXES[i]).dot(up).abs() * half_extents[i]).sum::<f32>()
+        }
+    };
+    c - reach
+}
+
+/// Lowest point (world y) of a collider shape at a pose.
+fn lowest_y(shape: &Shape, pose: &Pose) -> f32 {
+    lowest_along(shape, pose, Vec3::Y)
+}
+
+/// A target of the fingertips: where the centre of the four fingertips should be, the base pitch
+/// (fingers up positive) and the finger posture.
+struct TipTarget {
+    step: f32,
+    tip: Vec3,
+    pitch: f32,
+    qpos: [f32; NUM_JOINTS],
+}
+
+/// Folding: the fingers, straight and held together, point along the fold direction (the base yaws,
+/// helped by the wrist's deviation joint), slide in flat under the flap from its edge until the
+/// fingertips are near the centre line (the fingertips' lowest point dips 1.3–1.9 cm below the table
+/// plane: the fingers are thicker than the wrapper and a rounded edge at table height only pushes it),
+/// turn rigidly about the centre line (base pitch plus wrist flexion) until the flap stands past
+/// vertical, push it over toward the direction and lift away. Random per index: lateral offset, finger
+/// pitch while sliding, dip depth, insertion depth, turn angle, push distance.
+fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
+    let dir = folding_direction(variant)?;
+    let spec = TaskKind::Folding.spec();
+    let model = HandModel::new(Side::Right, spec.hand_scale, CapsuleConvention::Original);
+    let shapes = model.shapes();
+    // Yaw the fingers from +z to `dir`: the wrist deviation joint WRJ1 takes what it can.
+    // Back: the fingers cannot turn to −z in time (π of yaw at 0.015 rad a step), so they point −x,
+    // along the centre line, and the hand's little-finger side leads under the flap.
+    let sideways = variant == "back";
+    let fingers = if sideways { -Vec3::X } else { dir };
+    let yaw = libm::atan2f(fingers.x, fingers.z);
+    let deviation = yaw.clamp(-0.45, 0.12);
+    let yaw_q = Quat::from_rotation_y(yaw - deviation);
+    let axis = Vec3::Y.cross(dir).normalize();
+    let rot = |pitch: f32| Quat::from_axis_angle(axis, -pitch) * yaw_q;
+    let centre = Vec3::new(0.5, 0.0, 0.6);
+    let half = 0.16;
+    // Random parameters of this demonstration.
+    let lateral = rng.range_f32(-0.03, 0.03);
+    let phi = rng.range_f32(0.08, 0.16); // fingers pitched down while sliding in
+    let low = rng.range_f32(0.028, 0.034); // fingertips' lowest point while sliding in
+    let rho = rng.range_f32(0.13, 0.15); // insertion past the flap's edge
+    let alpha = if sideways { rng.range_f32(1.4, 1.5) } else { rng.range_f32(1.5, 1.7) }; // turn
+    let push = rng.range_f32(0.07, 0.09); // push of the standing flap toward `dir`
+    let flexion = if sideways { 0.0 } else { 0.45 }; // wrist flexion WRJ0 during the turn
+    let side = dir.cross(Vec3::Y).normalize() * lateral;
+    let mut flat = [0.0f32; NUM_JOINTS];
+    flat[0] = deviation;
+    // Reference point of the hand in a base frame at the origin, and the lowest point of the part that
+    // slides in: the fingertips' centre and the distal capsules, or (sideways) the middle of the hand
+    // moved to its leading side along `dir`, and every collider but the thumb's.
+    let tip_of = |q: &[f32; NUM_JOINTS], r: Quat| -> (Vec3, f32) {
+        let fk = kinematics::forward(&model, &Pose::new(Vec3::ZERO, r), q);
+        let k = kinematics::keypoints(&model, &fk);
+        let tips = (k[8] + k[12] + k[16] + k[20]) / 4.0;
+        if sideways {
+            let lead = (1..16)
+                .map(|c| -lowest_along(&shapes[c], &fk.colliders[c], -dir))
+                .fold(f32::NEG_INFINITY, f32::max);
+            let lo = (1..16).map(|c| lowest_y(&shapes[c], &fk.colliders[c])).fold(f32::INFINITY, f32::min);
+            let mid = (k[0] + tips) / 2.0;
+            (mid + dir * (lead - mid.dot(dir)), lo)
+        } else {
+            let lo = [5usize, 8, 11, 15]
+                .iter()
+                .map(|&c| lowest_y(&shapes[c], &fk.colliders[c]))
+                .fold(f32::INFINITY, f32::min);
+            (tips, lo)
+        }
+    };
+    // Tip target whose fingertips' lowest point is at height `y`.
+    let at_height = |p: Vec3, y: f32, q: &[f32; NUM_JOINTS], pitch: f32| {
+        let (t, lo) = tip_of(q, rot(pitch));
+        Vec3::new(p.x, y + (t.y - lo), p.z)
+    };
+    let edge = centre - dir * half + side;
+    let start = initial.first()?.base.position;
+    let approach = edge - dir * 0.04;
+    let above = approach + Vec3::Y * 0.09;
+    let (t0, _) = tip_of(&flat, rot(-phi));
+    let travel = (above - (start + t0)).abs().max_element() / 0.01;
+    let turn = (yaw - deviation).abs() / 0.015;
+    let s1 = travel.max(turn) + 4.0;
+    let s2 = s1 + 10.0;
+    let s3 = s2 + (rho + 0.04) / 0.01 * if sideways { 1.2 } else { 1.4 };
+    let under = at_height(edge + dir * rho, low, &flat, -phi);
+    let mut targets = alloc::vec![
+        TipTarget { step: s1, tip: above, pitch: -phi, qpos: flat },
+        TipTarget { step: s2, tip: at_height(approach, low, &flat, -phi), pitch: -phi, qpos: flat },
+        TipTarget { step: s3, tip: under, pitch: -phi, qpos: flat },
+    ];
+    // Turn rigidly about the centre line (the flap's mid-plane), as fast as base and wrist allow.
+    let hinge = centre + side + Vec3::Y * 0.062;
+    let rate = 0.95;
+    let turn_steps = ((alpha - flexion) / 0.015 / rate).max(flexion / 0.0264 / rate);
+    let n = 8;
+    for k in 1..=n {
+        let u = k as f32 / n as f32;
+        let a = alpha * u;
+        let mut q = flat;
+        q[1] = flexion * u;
+        targets.push(TipTarget {
+            step: s3 + turn_steps * u,
+            tip: hinge + Quat::from_axis_angle(axis, a) * (under - hinge),
+            pitch: -phi - a + flexion * u,
+            qpos: q,
+        });
+    }
+    // Push the standing flap over toward `dir`, then lift straight away.
+    let last = targets.last()?;
+    let (tip, pitch, q, s4) = (last.tip, last.pitch, last.qpos, last.step);
+    let pushed = tip + dir * push;
+    let k = if sideways { 0.8 } else { 1.0 };
+    targets.push(TipTarget { step: s4 + 12.0 * k, tip: pushed, pitch, qpos: q });
+    targets.push(TipTarget { step: s4 + 18.0 * k, tip: pushed + Vec3::Y * 0.06, pitch, qpos: q });
+    targets.push(TipTarget { step: s4 + 34.0 * k, tip: pushed + Vec3::Y * 0.2, pitch, qpos: q });
+    let horizon = spec.horizon as f32;
+    let wps = targets
+        .iter()
+        .map(|t| {
+            let r = rot(t.pitch);
+            let (offset, _) = tip_of(&t.qpos, r);
+            Waypoint {
+                step: t.step.min(horizon) as usize,
+                position: t.tip - offset,
+                rotation: r,
+                qpos: t.qpos,
+            }
+        })
+        .collect();
+    let parameters = serde_json::json!({
+        "lateral": lateral, "pitch": phi, "dip": low, "insertion": rho, "turn": alpha,
+        "push": push, "direction": [dir.x, dir.y, dir.z],
+    });
+    Some(Script {
+        task: TaskKind::Folding,
+        variant: variant.to_string(),
+        hands: alloc::vec![wps],
+        parameters,
+    })
+}
+
+/// The shape a Folding variant intends: the flap (the half of the wrapper on the −`dir` side of the
+/// centre line) mirrored across that line onto the other half, stacked on top of it.
+pub fn folding_goal(initial: &[[f32; 3]], dir: Vec3, centre: Vec3) -> Vec<[f32; 3]> {
+    let top = initial.iter().map(|p| p[1]).fold(f32::NEG_INFINITY, f32::max);
+    initial
+        .iter()
+        .map(|&p| {
+            let v = Vec3::from(p);
+            let s = (v - centre).dot(dir);
+            if s < 0.0 {
+                // Reflect across the line, flip it over onto the top.
+                let m = v - dir * (2.0 * s);
+                [m.x, top + (top - v.y), m.z]
+            } else {
+                p
+            }
+        })
+        .collect()
+}
+
+/// Run `script` in `env` from its current state to the script's end (or the horizon), calling
+/// `each` after every step.
+pub fn run<const N: usize>(
+    env: &mut Env<N>,
+    script: &Script,
+    mut each: impl FnMut(&Env<N>, &[f32]),
+) -> Result<(), EnvError> {
+    let end = script.steps().min(env.horizon());
+    while env.step_index() < end {
+        let a = script.action(env);
+        env.step(&a)?;
+        each(env, &a);
+    }
+    Ok(())
+}
+
+/// The shape a demonstration of `task`/`variant` intends, from the initial particles; `None` where
+/// no intended shape is defined yet.
+pub fn goal(task: TaskKind, variant: &str, initial: &[[f32; 3]]) -> Option<Vec<[f32; 3]>> {
+    match task {
+        TaskKind::Folding => {
+            Some(folding_goal(initial, folding_direction(variant)?, Vec3::new(0.5, 0.0, 0.6)))
+        }
+        _ => None,
+    }
+}

@@ -1,0 +1,149 @@
+//! Trajectory optimisation through the differentiable simulator: Adam over the action sequence,
+//! actions bounded to [−1, 1], loss = the shape loss to the goal on the final particles
+//! ([`super::loss::ShapeLoss`]). From zero actions it is the TrajOpt baseline; from a given
+//! trajectory it is DexDeform's refinement step.
+
+use alloc::vec;
+use alloc::vec::Vec;
+
+use super::env::{Env, EnvError};
+use super::loss::{ShapeLoss, ShapeLossParams};
+use crate::hand::coupling::{self, CoupledError};
+use crate::mpm::State;
+
+/// Settings of the optimiser. Defaults are PlasticineLab's TrajOpt (Adam, lr 0.1).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrajOptParams {
+    /// Adam learning rate. Default 0.1 (PlasticineLab).
+    pub lr: f32,
+    /// Iterations. Default 50.
+    pub iterations: usize,
+    /// Adam β₁. Default 0.9.
+    pub beta1: f32,
+    /// Adam β₂. Default 0.999.
+    pub beta2: f32,
+    /// Shape loss weights.
+    pub loss: ShapeLossParams,
+}
+
+impl Default for TrajOptParams {
+    fn default() -> Self {
+        Self { lr: 0.1, iterations: 50, beta1: 0.9, beta2: 0.999, loss: ShapeLossParams::default() }
+    }
+}
+
+/// One iteration's record.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Iteration {
+    /// Iteration index.
+    pub iteration: usize,
+    /// Shape loss of the actions before this iteration's update.
+    pub loss: f64,
+    /// Norm of the action gradient.
+    pub grad_norm: f64,
+}
+
+/// Result of an optimisation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrajOptResult {
+    /// The best actions found (lowest loss), `steps × action_dim`.
+    pub actions: Vec<f32>,
+    /// Their loss.
+    pub loss: f64,
+    /// Loss curve.
+    pub history: Vec<Iteration>,
+}
+
+fn coupled(step: usize) -> impl Fn(CoupledError) -> EnvError {
+    move |e| match e {
+        CoupledError::Hand(source) => EnvError::Hand { step, source },
+        CoupledError::Mpm(source) => EnvError::Simulation { step, source },
+    }
+}
+
+/// Optimise `init` (`steps × action_dim`) from `env`'s current state toward `goal`; `progress` is
+/// called after every iteration (for progress bars and checkpoints).
+pub fn optimise<const N: usize>(
+    env: &mut Env<N>,
+    goal: &[[f32; 3]],
+    init: &[f32],
+    params: &TrajOptParams,
+    mut progress: impl FnMut(&Iteration),
+) -> Result<TrajOptResult, EnvError> {
+    let dim = env.action_dim();
+    let steps = init.len() / dim.max(1);
+    let loss = ShapeLoss::<N>::new(goal, params.loss);
+    let rig = env.rig().clone();
+    let hands = env.hands().to_vec();
+    let start: State = env.particle_state().clone();
+    let mut x: Vec<f32> = init.iter().map(|a| a.clamp(-1.0, 1.0)).collect();
+    let (mut m, mut v) = (vec![0.0f32; x.len()], vec![0.0f32; x.len()]);
+    let mut best = (f64::INFINITY, x.clone());
+    let mut history = Vec::with_capacity(params.iterations);
+    for it in 0..params.iterations {
+        let sim = env.simulator_mut();
+        let ep = coupling::run(&rig, sim, &hands, start.clone(), &x).map_err(coupled(0))?;
+        let last = ep.episode.last();
+        let (l, g) = loss.eval(&last.x);
+        if l < best.0 {
+            best = (l, x.clone());
+        }
+        let mut seed = State::zeros(last.len());
+        for (s, gp) in seed.x.iter_mut().zip(&g) {
+            *s = [gp[0] as f32, gp[1] as f32, gp[2] as f32];
+        }
+        let grad = ep.backward(&rig, sim, &[(steps, seed)]).map_err(coupled(steps))?;
+        let gn = grad.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>().sqrt();
+        let rec = Iteration { iteration: it, loss: l, grad_norm: gn };
+        history.push(rec);
+        progress(&rec);
+        // Adam, then project onto the action box.
+        let t = (it + 1) as i32;
+        let (c1, c2) = (1.0 - libm::powf(params.beta1, t as f32), 1.0 - libm::powf(params.beta2, t as f32));
+        for i in 0..x.len() {
+            let gi = grad.actions[i];
+            m[i] = params.beta1 * m[i] + (1.0 - params.beta1) * gi;
+            v[i] = params.beta2 * v[i] + (1.0 - params.beta2) * gi * gi;
+            let step = params.lr * (m[i] / c1) / (libm::sqrtf(v[i] / c2) + 1e-8);
+            x[i] = (x[i] - step).clamp(-1.0, 1.0);
+        }
+    }
+    // Evaluate the final update too.
+    let ep = coupling::run(&rig, env.simulator_mut(), &hands, start, &x).map_err(coupled(0))?;
+    let (l, _) = loss.eval(&ep.episode.last().x);
+    if l < best.0 {
+        best = (l, x);
+    }
+    Ok(TrajOptResult { actions: best.1, loss: best.0, history })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::task::{EnvParams, TaskKind};
+
+    #[test]
+    fn optimisation_lowers_the_loss_toward_a_pressed_goal() {
+        // Goal: the dough after a downward press of the hand; refinement from a weaker press (one
+        // that touches the dough: from zero actions the hand never reaches it and the gradient is
+        // zero, the TrajOpt baseline's failure the paper reports) must get closer.
+        let params = EnvParams { particles_per_object: Some(300), ..EnvParams::default() };
+        let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+        let steps = 14;
+        let mut press = vec![0.0f32; steps * env.action_dim()];
+        for s in 0..steps {
+            press[s * env.action_dim() + 21] = -1.0; // base −y
+        }
+        let mut g = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        for a in press.chunks(g.action_dim()) {
+            g.step(a).unwrap();
+        }
+        let goal = g.particles().to_vec();
+        let init: Vec<f32> = press.iter().map(|a| 0.75 * a).collect();
+        let p = TrajOptParams { iterations: 8, lr: 0.02, ..TrajOptParams::default() };
+        let r = optimise(&mut env, &goal, &init, &p, |_| {}).unwrap();
+        let first = r.history[0].loss;
+        assert!(r.history[0].grad_norm > 0.0, "a touching press gets a gradient");
+        assert!(r.loss < 0.9 * first, "loss {first} → {}", r.loss);
+    }
+}

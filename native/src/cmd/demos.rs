@@ -1,0 +1,140 @@
+//! `dexdeform demos`: scripted demonstrations of a task's variants, as trajectory files with
+//! renders and the score against the shape each demonstration intends.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use dexdeform_core::io::trajectory::{Recorder, Source};
+use dexdeform_core::metric::sinkhorn::{self, SinkhornParams};
+use dexdeform_core::metric::NormalizedImprovement;
+use dexdeform_core::task::demo::{self, Script};
+use dexdeform_core::task::{Env, EnvParams, TaskKind};
+
+use super::traj;
+
+/// Arguments of `dexdeform demos`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Task: folding, wrap, flip, bun, rope or dumpling.
+    #[arg(long)]
+    pub task: String,
+    /// Variant (Folding: front, back, left, right); all variants when omitted.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// Demonstrations per variant.
+    #[arg(long, default_value_t = 10)]
+    pub count: u64,
+    /// First demonstration index (seeds the demonstrator's random parameters and the particles).
+    #[arg(long, default_value_t = 0)]
+    pub first: u64,
+    /// Particles per object (default: the task's counts).
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// Environment steps between stored particle frames.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Render a GIF and key frames of each demonstration.
+    #[arg(long)]
+    pub render: bool,
+    /// Points per cloud for the score (seeded subsample; 0 = all particles).
+    #[arg(long, default_value_t = 3000)]
+    pub score_points: usize,
+    /// Output folder.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// One demonstration's summary, as written to `summary.json`.
+#[derive(serde::Serialize)]
+pub struct DemoSummary {
+    /// Trajectory file.
+    pub file: PathBuf,
+    /// Variant.
+    pub variant: String,
+    /// Index.
+    pub index: u64,
+    /// Sinkhorn distance of the initial shape to the intended one.
+    pub d0: f64,
+    /// Sinkhorn distance of the final shape to the intended one.
+    pub d_final: f64,
+    /// Normalized improvement (d0 − dT)/d0, clamped at 0.
+    pub normalized_improvement: f64,
+    /// Render, if made.
+    pub gif: Option<PathBuf>,
+}
+
+/// Make the demonstrations; returns their summaries.
+pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
+    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let variants: Vec<String> = match &a.variant {
+        Some(v) if kind.variants().contains(&v.as_str()) => vec![v.clone()],
+        Some(v) => bail!("task {} has no variant {v:?} (variants: {:?})", a.task, kind.variants()),
+        None => kind.variants().iter().map(|s| s.to_string()).collect(),
+    };
+    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    let params = EnvParams { particles_per_object: a.particles, ..EnvParams::default() };
+    let mut env = Env::<64>::new(kind, params)?;
+    let total = variants.len() as u64 * a.count;
+    let pb = crate::util::progress(total * kind.spec().horizon as u64, "demos");
+    let mut out = Vec::new();
+    for variant in &variants {
+        for index in a.first..a.first + a.count {
+            env.reset(index)?;
+            let script = Script::new(kind, variant, env.hands(), index)
+                .with_context(|| format!("no scripted demonstrator for {} / {variant} yet", a.task))?;
+            let goal = demo::goal(kind, variant, env.particles())
+                .with_context(|| format!("no intended shape for {} / {variant}", a.task))?;
+            let mut rec =
+                Recorder::new(&env, variant, index, Source::Scripted, script.parameters.clone(), a.stride);
+            demo::run(&mut env, &script, |e, act| {
+                rec.record(e, act);
+                pb.inc(1);
+            })
+            .with_context(|| format!("{} / {variant} demonstration {index}", a.task))?;
+            let t = rec.finish(&env);
+            let file = a.output.join(format!("{}_{variant}_{index:02}.npz", a.task));
+            traj::write(&file, &t)?;
+            let sp = SinkhornParams::default();
+            let sub = |x: &[[f32; 3]], s| {
+                if a.score_points == 0 {
+                    x.to_vec()
+                } else {
+                    sinkhorn::subsample(x, a.score_points, s)
+                }
+            };
+            let g = sub(&goal, 2);
+            let d0 = sinkhorn::sinkhorn_divergence(&sub(&t.frames[0], 1), &g, &sp)?;
+            let d_final = sinkhorn::sinkhorn_divergence(&sub(&t.final_state.x, 1), &g, &sp)?;
+            let ni = NormalizedImprovement::new(d0, d_final).value();
+            let gif = if a.render {
+                Some(traj::save_renders(&t, &file.with_extension(""), 320, 240, 6)?)
+            } else {
+                None
+            };
+            pb.println(format!(
+                "{}: d0 {d0:.4}  dT {d_final:.4}  normalized improvement {ni:.3}",
+                file.display()
+            ));
+            out.push(DemoSummary {
+                file,
+                variant: variant.clone(),
+                index,
+                d0,
+                d_final,
+                normalized_improvement: ni,
+                gif,
+            });
+        }
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+/// Run `dexdeform demos`.
+pub fn run(a: Args) -> Result<()> {
+    let s = make(&a)?;
+    let path = a.output.join("summary.json");
+    crate::util::write_atomic(&path, &serde_json::to_vec_pretty(&s)?)?;
+    println!("wrote {} demonstrations and {}", s.len(), path.display());
+    Ok(())
+}

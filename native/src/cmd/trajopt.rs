@@ -1,0 +1,155 @@
+//! `dexdeform trajopt`: Adam over a task's action sequence through the differentiable simulator,
+//! toward a goal shape; from zero actions (the TrajOpt baseline) or from a trajectory (refinement).
+//! Writes the optimised trajectory, its loss curve (PNG + JSON) and the scores.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use dexdeform_core::io::{
+    ply,
+    trajectory::{Recorder, Source},
+};
+use dexdeform_core::metric::sinkhorn::{self, SinkhornParams};
+use dexdeform_core::metric::NormalizedImprovement;
+use dexdeform_core::task::trajopt::{self, TrajOptParams};
+use dexdeform_core::task::{Env, EnvParams, TaskKind};
+
+use super::traj;
+
+/// Arguments of `dexdeform trajopt`.
+#[derive(clap::Args, Clone)]
+pub struct Args {
+    /// Task.
+    #[arg(long)]
+    pub task: String,
+    /// Goal shape: a `.ply` cloud or a trajectory `.npz` (its final particles).
+    #[arg(long)]
+    pub goal: PathBuf,
+    /// Start from this trajectory's actions (refinement); zero actions when omitted (baseline).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Environment steps to optimise (default: the init's length, or the task's horizon).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Adam iterations.
+    #[arg(long, default_value_t = 50)]
+    pub iterations: usize,
+    /// Adam learning rate (PlasticineLab's default 0.1).
+    #[arg(long, default_value_t = 0.1)]
+    pub lr: f32,
+    /// Particles per object (default: the task's counts).
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// Seed of the initial particles (default: the init's, else 0).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Output trajectory `.npz` (a `_loss.png`, `_loss.json` and `.json` go beside it).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// Read goal particles from a `.ply` or a trajectory `.npz`.
+pub fn read_goal(path: &Path) -> Result<Vec<[f32; 3]>> {
+    if path.extension().is_some_and(|e| e == "npz") {
+        Ok(traj::read(path)?.final_state.x)
+    } else {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        Ok(ply::read(&bytes).with_context(|| format!("reading goal {}", path.display()))?.points)
+    }
+}
+
+/// What an optimisation produced.
+#[derive(serde::Serialize)]
+pub struct Outcome {
+    /// Shape loss before and after.
+    pub loss: [f64; 2],
+    /// Sinkhorn distance to the goal before optimising (initial shape) and after (final shape).
+    pub sinkhorn: [f64; 2],
+    /// Sinkhorn distance of the initial (undeformed) shape to the goal.
+    pub d0: f64,
+    /// Normalized improvement of the optimised trajectory.
+    pub normalized_improvement: f64,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+/// Optimise and write the outputs.
+pub fn optimise(a: &Args) -> Result<Outcome> {
+    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let goal = read_goal(&a.goal)?;
+    let init = a.init.as_deref().map(traj::read).transpose()?;
+    let seed = a.seed.or(init.as_ref().map(|t| t.meta.seed)).unwrap_or(0);
+    let params = EnvParams { particles_per_object: a.particles, ..EnvParams::default() };
+    let mut env = Env::<64>::new(kind, params)?;
+    env.reset(seed)?;
+    let dim = env.action_dim();
+    let mut actions = match &init {
+        Some(t) => {
+            anyhow::ensure!(
+                t.meta.task == a.task,
+                "init trajectory is of task {}, not {}",
+                t.meta.task,
+                a.task
+            );
+            t.actions.clone()
+        }
+        None => vec![0.0; env.horizon() * dim],
+    };
+    if let Some(s) = a.steps {
+        actions.resize(s * dim, 0.0);
+    }
+    let p = TrajOptParams { lr: a.lr, iterations: a.iterations, ..TrajOptParams::default() };
+    let pb = crate::util::progress(a.iterations as u64, "trajopt");
+    let r = trajopt::optimise(&mut env, &goal, &actions, &p, |it| {
+        pb.set_message(format!("loss {:.4}", it.loss));
+        pb.inc(1);
+    })?;
+    pb.finish_and_clear();
+    // Replay the best actions to record the trajectory and score it.
+    env.reset(seed)?;
+    let source = if init.is_some() { Source::Refined } else { Source::Trajopt };
+    let meta = serde_json::json!({ "lr": a.lr, "iterations": a.iterations, "init": a.init, "goal": a.goal });
+    let variant = init.as_ref().map_or("default".to_string(), |t| t.meta.variant.clone());
+    let mut rec = Recorder::new(&env, &variant, seed, source, meta, 5);
+    let sp = SinkhornParams::default();
+    let sub = |x: &[[f32; 3]], s| sinkhorn::subsample(x, 3000, s);
+    let g = sub(&goal, 2);
+    let d0 = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    for act in r.actions.chunks(dim) {
+        env.step(act)?;
+        rec.record(&env, act);
+    }
+    let t = rec.finish(&env);
+    let d_final = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    traj::write(&a.output, &t)?;
+    let losses: Vec<f64> = r.history.iter().map(|h| h.loss).collect();
+    let png = a.output.with_file_name(format!("{}_loss.png", stem(&a.output)));
+    let img = crate::picture::line_plot(
+        &[crate::picture::Series { values: &losses, color: [200, 40, 40] }],
+        false,
+        480,
+        300,
+    );
+    crate::picture::save_png(&img, &png)?;
+    let json = a.output.with_file_name(format!("{}_loss.json", stem(&a.output)));
+    crate::util::write_atomic(&json, &serde_json::to_vec_pretty(&r.history)?)?;
+    let first = losses.first().copied().unwrap_or(r.loss);
+    Ok(Outcome {
+        loss: [first, r.loss],
+        sinkhorn: [d0, d_final],
+        d0,
+        normalized_improvement: NormalizedImprovement::new(d0, d_final).value(),
+        files: vec![a.output.clone(), png, json],
+    })
+}
+
+fn stem(p: &Path) -> String {
+    p.file_stem().unwrap_or_default().to_string_lossy().into_owned()
+}
+
+/// Run `dexdeform trajopt`.
+pub fn run(a: Args) -> Result<()> {
+    let o = optimise(&a)?;
+    println!("{}", serde_json::to_string_pretty(&o)?);
+    Ok(())
+}
