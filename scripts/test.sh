@@ -27,9 +27,11 @@ export CHROMEDRIVER=/usr/bin/chromedriver
 cargo test -p dexdeform-tests --target wasm32-unknown-unknown
 cargo test -p dexdeform-web --target wasm32-unknown-unknown
 
-if [ -f www/tests/page.test.mjs ]; then
-  step "real-page test (playwright-core + Debian Chromium)"
-  bash scripts/build-web.sh
-  node --test www/tests/
-fi
+step "real-page test (playwright-core + Debian Chromium)"
+# The page's bundled example: a scripted Folding demonstration made by the CLI (2,000 particles).
+cargo build -p dexdeform
+./target/debug/dexdeform demos --task folding --variant front --count 1 --particles 2000 -o target/page-example
+cp target/page-example/folding_front_00.npz www/examples/example.npz
+bash scripts/build-web.sh
+node --test www/tests/
 step "all tests passed"
