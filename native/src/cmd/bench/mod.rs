@@ -1,6 +1,7 @@
 //! `dexdeform bench …`: benchmarks that print one JSON object per measured case (`--json`).
 
 pub mod emd;
+pub mod env;
 pub mod learn;
 pub mod mpm;
 
@@ -11,6 +12,8 @@ pub enum Bench {
     Mpm(mpm::Args),
     /// Sinkhorn divergence between point clouds of several sizes.
     Emd(emd::Args),
+    /// Environment steps per second of a task scene (full and reduced), natively.
+    Env(env::Args),
     /// One training step of each learning model at its default size, single-threaded.
     Learn(learn::Args),
 }
@@ -21,5 +24,6 @@ pub fn run(b: Bench) -> anyhow::Result<()> {
         Bench::Mpm(a) => mpm::run(a),
         Bench::Emd(a) => emd::run(a),
         Bench::Learn(a) => learn::run(a),
+        Bench::Env(a) => env::run(a),
     }
 }
