@@ -21,12 +21,12 @@ pub mod digest;
 pub mod geom;
 pub mod hand;
 pub mod io;
+pub mod metric;
+pub mod mpm;
 #[cfg(feature = "learn")]
 pub mod perception;
 #[cfg(feature = "learn")]
 pub mod plan;
-pub mod metric;
-pub mod mpm;
 pub mod render;
 pub mod rng;
 pub mod sampling;
