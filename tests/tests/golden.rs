@@ -23,3 +23,33 @@ portable_test! {
 }
 
 const GOLDEN_SAMPLING: u64 = 0x3daab2f2bd2c7f79;
+
+portable_test! {
+    /// A fixed MPM scene (plastic dough pressed by a rotated box, 32³, 1500 particles, 3 env steps
+    /// of 10 substeps) and its adjoint hash to the same bits natively and in the browser: libm
+    /// transcendentals, no FMA, fixed-order reductions.
+    fn mpm_press_digest_is_golden() {
+        use dexdeform_core::mpm::{scenes, Episode, Simulator, State};
+        let scene = scenes::small_press(1500, 11);
+        let mut sim =
+            Simulator::<32>::new(scene.params, scene.materials.clone(), scene.colliders.clone(), scene.objects.clone())
+                .unwrap();
+        let mut ep = Episode::new_with_poses(State::at_rest(scene.x.clone()), scene.poses(0));
+        for k in 1..=3 {
+            ep.advance(&mut sim, &scene.poses(k)).unwrap();
+        }
+        let mut seed = State::zeros(scene.x.len());
+        seed.x.iter_mut().for_each(|g| g[1] = 1.0);
+        let g = ep.backward(&mut sim, &[(3, seed)]).unwrap();
+        let mut h = Fnv64::default();
+        for st in [ep.last(), &g.initial] {
+            h.f32s(st.x.as_flattened()).f32s(st.v.as_flattened()).f32s(st.f.as_flattened()).f32s(st.c.as_flattened());
+        }
+        for p in g.poses.iter().flatten() {
+            h.f32s(&p.position).f32s(&p.rotation);
+        }
+        assert_eq!(h.finish(), GOLDEN_MPM_PRESS, "digest {:#018x}", h.finish());
+    }
+}
+
+const GOLDEN_MPM_PRESS: u64 = 0x51ac02e5249fc400;

@@ -75,13 +75,22 @@ fn stress_diag(m: &Lame, sn: V3<f64>) -> (V3<f64>, f64) {
     (k, j)
 }
 
+/// The trial deformation gradient `F* = (I + dt·C)F`, in f64.
+#[inline(always)]
+pub fn trial<T: Real>(f: M3<T>, c: M3<T>, dt: f64) -> M3<f64> {
+    (M3::identity() + c.cast::<f64>().scale(dt)).mul(f.cast::<f64>())
+}
+
 /// Forward: trial `F* = (I + dt·C)F`, return mapping and stress.
 #[inline]
 pub fn material_point<T: Real>(f: M3<T>, c: M3<T>, dt: f64, m: &Lame) -> MaterialPoint {
-    let f = f.cast::<f64>();
-    let c = c.cast::<f64>();
-    let f_trial = (M3::identity() + c.scale(dt)).mul(f);
-    let svd = svd3(f_trial);
+    let f_trial = trial(f, c, dt);
+    material_point_from_svd(f_trial, svd3(f_trial), m)
+}
+
+/// Return mapping and stress given the trial `F*` and its SVD (so SVDs can be batched).
+#[inline]
+pub fn material_point_from_svd(f_trial: M3<f64>, svd: Svd, m: &Lame) -> MaterialPoint {
     let (eps, hat, n) = log_strain(svd.sigma);
     let delta_gamma = n - m.yield_stress / (2.0 * m.mu);
     let (yielded, sigma_new, f_new) = if delta_gamma > 0.0 {

@@ -218,6 +218,18 @@ pub struct ContactConsts<T> {
     pub threshold: T,
     /// Substep length.
     pub dt: T,
+    /// A distance beyond which no node is in contact (the cut-off `ln(1/threshold)/softness` plus a
+    /// margin); only lets kernels skip work, never changes a result.
+    pub far: T,
+}
+
+impl<T: Real> ContactConsts<T> {
+    /// Constants for `softness`, `threshold` and `dt`.
+    pub fn new(softness: T, threshold: T, dt: T) -> Self {
+        let (k, th) = (softness.to_f64(), threshold.to_f64());
+        let far = if k > 0.0 && th > 0.0 && th < 1.0 { 1.01 * libm::log(1.0 / th) / k + 1e-6 } else { 1e-6 };
+        Self { softness, threshold, dt, far: T::from_f64(far) }
+    }
 }
 
 /// Whether the node at local point `xl` with signed distance `d` is in contact.
@@ -239,6 +251,10 @@ pub fn contact_forward<T: Real>(
 ) -> V3<T> {
     let xl = cur.q.rotate_inv(xg - cur.p);
     let sdf = shape.eval(xl);
+    // Clearly beyond the influence cut-off (with a margin for rounding): skip the exponential.
+    if sdf.d > k.far {
+        return v;
+    }
     let infl = (-(sdf.d * k.softness)).exp().min(T::ONE);
     if !in_contact(sdf.d, infl, k) {
         return v;
@@ -299,6 +315,9 @@ pub fn contact_backward<T: Real>(
     let w = xg - cur.p;
     let xl = cur.q.rotate_inv(w);
     let sdf = shape.eval(xl);
+    if sdf.d > k.far {
+        return None;
+    }
     let e = (-(sdf.d * k.softness)).exp();
     let infl = e.min(T::ONE);
     if !in_contact(sdf.d, infl, k) {
@@ -399,7 +418,7 @@ mod tests {
     fn contact_adjoint_matches_central_differences() {
         let mut rng = Pcg32::new(21, 4);
         let shapes = [ShapeT::Sphere(0.05), ShapeT::Capsule(0.03, 0.04), ShapeT::Box(V3([0.05, 0.03, 0.04]))];
-        let k = ContactConsts { softness: 666.0, threshold: 0.1, dt: 5e-5 };
+        let k = ContactConsts::new(666.0, 0.1, 5e-5);
         let mut checked = 0;
         for shape in &shapes {
             for _ in 0..60 {

@@ -24,21 +24,27 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let p = ci * PARTICLE_CHUNK + i;
                 let x = V3(xs[i]);
                 let st = Stencil::new(x, k.inv_dx);
+                let idx = blocks.stencil_indices(st.base);
+                // C = (4/dx) [Σ w vᵢ (i, j, k)ᵀ − v fxᵀ].
                 let mut v = V3::zero();
-                let mut c = M3::zero();
+                let mut cols = [V3::zero(); 3];
                 for ii in 0..3 {
                     for jj in 0..3 {
+                        let wij = st.w[0][ii] * st.w[1][jj];
                         for kk in 0..3 {
-                            let w = st.weight(ii, jj, kk);
-                            let vi = nodes[blocks.node_index([
-                                st.base[0] + ii as i32,
-                                st.base[1] + jj as i32,
-                                st.base[2] + kk as i32,
-                            ])]
-                            .v;
-                            v += vi.scale(w);
-                            c += vi.outer(st.offset(ii, jj, kk)).scale(w * four_inv_dx);
+                            let w = wij * st.w[2][kk];
+                            let wv = nodes[idx[(ii * 3 + jj) * 3 + kk] as usize].v.scale(w);
+                            v += wv;
+                            cols[0] += wv.scale(T::from_i32(ii as i32));
+                            cols[1] += wv.scale(T::from_i32(jj as i32));
+                            cols[2] += wv.scale(T::from_i32(kk as i32));
                         }
+                    }
+                }
+                let mut c = M3::zero();
+                for r in 0..3 {
+                    for col in 0..3 {
+                        c.0[r][col] = (cols[col].0[r] - v.0[r] * st.fx.0[col]) * four_inv_dx;
                     }
                 }
                 let moved = x + v.scale(k.dt);
@@ -85,17 +91,13 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let p = ci * PARTICLE_CHUNK + i;
                 let x = V3(state.x[p]);
                 let st = Stencil::new(x, k.inv_dx);
+                let idx = blocks.stencil_indices(st.base);
                 let mut vis = [V3::zero(); 27];
                 let mut v = V3::zero();
                 for ii in 0..3 {
                     for jj in 0..3 {
                         for kk in 0..3 {
-                            let vi = nodes[blocks.node_index([
-                                st.base[0] + ii as i32,
-                                st.base[1] + jj as i32,
-                                st.base[2] + kk as i32,
-                            ])]
-                            .v;
+                            let vi = nodes[idx[(ii * 3 + jj) * 3 + kk] as usize].v;
                             vis[(ii * 3 + jj) * 3 + kk] = vi;
                             v += vi.scale(st.weight(ii, jj, kk));
                         }

@@ -98,6 +98,34 @@ impl Blocks {
         self.nslot[self.id(b)] as usize * BLOCK_NODES + node_in_block(l)
     }
 
+    /// Compact indices of the 27 stencil nodes of a particle with base node `base`, in `(i, j, k)`
+    /// order (`k` fastest).
+    #[inline(always)]
+    pub fn stencil_indices(&self, base: [i32; 3]) -> [u32; 27] {
+        let nb = self.nb;
+        let mut blk = [[0usize; 3]; 3];
+        let mut loc = [[0usize; 3]; 3];
+        for a in 0..3 {
+            for i in 0..3 {
+                let g = base[a] as usize + i;
+                blk[a][i] = g / BLOCK;
+                loc[a][i] = g % BLOCK;
+            }
+        }
+        let mut out = [0u32; 27];
+        for i in 0..3 {
+            for j in 0..3 {
+                let row = (blk[0][i] * nb + blk[1][j]) * nb;
+                let lrow = (loc[0][i] * BLOCK + loc[1][j]) * BLOCK;
+                for k in 0..3 {
+                    let slot = self.nslot[row + blk[2][k]] as usize;
+                    out[(i * 3 + j) * 3 + k] = (slot * BLOCK_NODES + lrow + loc[2][k]) as u32;
+                }
+            }
+        }
+        out
+    }
+
     /// Bin the particles whose base nodes are `bases` (all inside `[0, N − 3]`).
     pub fn rebuild(&mut self, bases: impl Iterator<Item = [i32; 3]>) {
         for &b in &self.pblocks {

@@ -21,11 +21,16 @@ pub struct Stencil<T> {
 #[inline(always)]
 pub fn base_node<T: Real>(x: V3<T>, inv_dx: T) -> [i32; 3] {
     let h = T::from_f64(0.5);
-    [
-        (x.0[0] * inv_dx - h).floor().to_i32(),
-        (x.0[1] * inv_dx - h).floor().to_i32(),
-        (x.0[2] * inv_dx - h).floor().to_i32(),
-    ]
+    // floor without a libm call: truncate, then step down for negative non-integers.
+    let fl = |v: T| {
+        let t = v.to_i32();
+        if T::from_i32(t) > v {
+            t - 1
+        } else {
+            t
+        }
+    };
+    [fl(x.0[0] * inv_dx - h), fl(x.0[1] * inv_dx - h), fl(x.0[2] * inv_dx - h)]
 }
 
 impl<T: Real> Stencil<T> {

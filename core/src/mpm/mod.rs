@@ -52,6 +52,7 @@ pub mod grid_update;
 pub mod kernel;
 pub mod p2g;
 pub mod real;
+pub mod scenes;
 pub mod sim;
 pub mod svd;
 
@@ -63,7 +64,7 @@ use alloc::vec::Vec;
 pub use contact::{Collider, ColliderPose};
 pub use episode::{Episode, EpisodeGrad};
 pub use real::Real;
-pub use sim::Simulator;
+pub use sim::{Simulator, StageTimes};
 
 /// Simulation parameters. Every default is the original's (REFERENCE.md "Simulator").
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]

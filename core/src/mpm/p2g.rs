@@ -4,29 +4,49 @@
 //! Forward, per particle: `A = −dt·V·(4/dx²)·τ + m·C`; per stencil node `i`:
 //! `mᵢ += wᵢ m`, `(mv)ᵢ += wᵢ (m v + A (xᵢ − x))`.
 
-use super::constitutive::{material_point, material_point_backward};
+use super::constitutive::{
+    material_point, material_point_backward, material_point_from_svd, trial, MaterialPoint,
+};
 use super::grid::{for_chunks, for_chunks2, for_chunks4, node_in_local, LOCAL_NODES};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, MaterialOut, Simulator, PARTICLE_CHUNK};
+use super::svd::{svd3_lanes, LANES};
 use super::State;
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
+    /// SVDs run eight particles at a time in SIMD lanes ([`svd3_lanes`]).
     pub(crate) fn material_pass(&mut self, state: &State<T>, cache: bool) {
         let n = state.len();
         let dt = self.k.dt.to_f64();
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
         let (lame, objects) = (&self.lame, &self.objects);
-        let run = |p: usize| {
-            let f = M3::from_array(state.f[p]);
-            let c = M3::from_array(state.c[p]);
-            let mp = material_point(f, c, dt, &lame[objects[p] as usize]);
-            let out = MaterialOut {
-                f_new: mp.f_new.cast::<T>(),
-                affine: mp.stress.cast::<T>().scale(ss) + c.scale(mass),
-            };
-            (out, mp)
+        // Material points of particles `first..first + out.len()`, in groups of LANES.
+        let run = |first: usize, out: &mut [MaterialOut<T>], mut keep: Option<&mut [MaterialPoint]>| {
+            let mut g = 0;
+            while g < out.len() {
+                let w = (out.len() - g).min(LANES);
+                let mut trials = [M3::<f64>::identity(); LANES];
+                for l in 0..w {
+                    let p = first + g + l;
+                    trials[l] = trial(M3::from_array(state.f[p]), M3::from_array(state.c[p]), dt);
+                }
+                let svds = svd3_lanes(&trials);
+                for l in 0..w {
+                    let p = first + g + l;
+                    let mp = material_point_from_svd(trials[l], svds[l], &lame[objects[p] as usize]);
+                    let c = M3::from_array(state.c[p]);
+                    out[g + l] = MaterialOut {
+                        f_new: mp.f_new.cast::<T>(),
+                        affine: mp.stress.cast::<T>().scale(ss) + c.scale(mass),
+                    };
+                    if let Some(k) = keep.as_deref_mut() {
+                        k[g + l] = mp;
+                    }
+                }
+                g += w;
+            }
         };
         self.mat.resize(n, MaterialOut::default());
         if cache {
@@ -35,16 +55,12 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 self.mp.resize(n, filler);
             }
             for_chunks2(&mut self.mat, PARTICLE_CHUNK, &mut self.mp, PARTICLE_CHUNK, |ci, mo, mps| {
-                for (i, (o, m)) in mo.iter_mut().zip(mps.iter_mut()).enumerate() {
-                    (*o, *m) = run(ci * PARTICLE_CHUNK + i);
-                }
+                run(ci * PARTICLE_CHUNK, mo, Some(mps));
                 None::<Issue>
             });
         } else {
             for_chunks(&mut self.mat, PARTICLE_CHUNK, |ci, mo| {
-                for (i, o) in mo.iter_mut().enumerate() {
-                    *o = run(ci * PARTICLE_CHUNK + i).0;
-                }
+                run(ci * PARTICLE_CHUNK, mo, None);
                 None::<Issue>
             });
         }
@@ -65,13 +81,20 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let st = Stencil::new(V3(state.x[p]), inv_dx);
                 let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
                 let mv = V3(state.v[p]).scale(mass);
+                // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
                 let adx = mat[p].affine.scale(dx);
+                let cols = [adx.col(0), adx.col(1), adx.col(2)];
+                let b0 = mv - adx.mulv(st.fx);
                 for i in 0..3 {
+                    let bi = b0 + cols[0].scale(T::from_i32(i as i32));
                     for j in 0..3 {
+                        let bij = bi + cols[1].scale(T::from_i32(j as i32));
+                        let wij = st.w[0][i] * st.w[1][j];
+                        let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
                         for k in 0..3 {
-                            let w = st.weight(i, j, k);
-                            let val = (mv + adx.mulv(st.offset(i, j, k))).scale(w);
-                            let d = &mut buf[node_in_local([off[0] + i, off[1] + j, off[2] + k])];
+                            let w = wij * st.w[2][k];
+                            let val = (bij + cols[2].scale(T::from_i32(k as i32))).scale(w);
+                            let d = &mut buf[row + k];
                             d[0] += mass * w;
                             d[1] += val.0[0];
                             d[2] += val.0[1];
@@ -102,14 +125,11 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let mut g_x = gp[p].g_x;
                 let mut g_v = V3::zero();
                 let mut g_a = M3::zero();
+                let idx = blocks.stencil_indices(st.base);
                 for ii in 0..3 {
                     for jj in 0..3 {
                         for kk in 0..3 {
-                            let node = &gn[blocks.node_index([
-                                st.base[0] + ii as i32,
-                                st.base[1] + jj as i32,
-                                st.base[2] + kk as i32,
-                            ])];
+                            let node = &gn[idx[(ii * 3 + jj) * 3 + kk] as usize];
                             let w = st.weight(ii, jj, kk);
                             let wg = st.weight_grad(ii, jj, kk, inv_dx);
                             let dpos = st.offset(ii, jj, kk).scale(dx);

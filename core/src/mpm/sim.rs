@@ -101,6 +101,58 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    pub(crate) times: StageTimes,
+}
+
+/// Wall time spent in each stage since the simulator was made (or [`Simulator::reset_stage_times`]),
+/// in seconds. Measured only with the `std` feature off wasm (zeros otherwise). For profiling.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StageTimes {
+    /// Binning particles into blocks.
+    pub bin: f64,
+    /// Trial F, SVD, plasticity, stress.
+    pub material: f64,
+    /// P2G block scatter.
+    pub p2g: f64,
+    /// Gather, grid update, contact, boundaries.
+    pub grid: f64,
+    /// G2P gather and advection.
+    pub g2p: f64,
+    /// Adjoint of G2P (incl. its scatter).
+    pub g2p_backward: f64,
+    /// Adjoint of the grid update and contact.
+    pub grid_backward: f64,
+    /// Adjoint of P2G and of the material point (incl. the SVD's).
+    pub p2g_backward: f64,
+}
+
+/// A stopwatch that compiles to nothing without `std`.
+#[derive(Clone, Copy)]
+pub(crate) struct Watch(#[cfg(all(feature = "std", not(target_family = "wasm")))] std::time::Instant);
+
+impl Watch {
+    #[inline(always)]
+    pub(crate) fn start() -> Self {
+        Watch(
+            #[cfg(all(feature = "std", not(target_family = "wasm")))]
+            std::time::Instant::now(),
+        )
+    }
+    /// Seconds since the last lap (and restart).
+    #[inline(always)]
+    pub(crate) fn lap(&mut self) -> f64 {
+        #[cfg(all(feature = "std", not(target_family = "wasm")))]
+        {
+            let now = std::time::Instant::now();
+            let d = now.duration_since(self.0).as_secs_f64();
+            self.0 = now;
+            d
+        }
+        #[cfg(not(all(feature = "std", not(target_family = "wasm"))))]
+        {
+            0.0
+        }
+    }
 }
 
 /// A problem found in a particle loop; ordered by particle so the reported one is deterministic.
@@ -167,11 +219,11 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             mass_eps: c(params.grid_mass_epsilon),
             lo: T::from_f64(f64::from(params.clamp_cells) * dx),
             hi: T::from_f64((N as f64 - f64::from(params.clamp_cells)) * dx),
-            contact: ContactConsts {
-                softness: c(params.contact_softness),
-                threshold: c(params.contact_threshold),
-                dt: c(params.dt),
-            },
+            contact: ContactConsts::new(
+                c(params.contact_softness),
+                c(params.contact_threshold),
+                c(params.dt),
+            ),
         };
         let n = objects.len();
         let shapes = colliders.iter().map(|c| ShapeT::from_shape(&c.shape)).collect();
@@ -211,6 +263,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_nodes: Vec::new(),
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
+            times: StageTimes::default(),
         })
     }
 
@@ -237,6 +290,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// Grid nodes that the last substep touched (live node blocks × 64).
     pub fn active_nodes(&self) -> usize {
         self.blocks.n_nodes()
+    }
+
+    /// Time spent per stage so far.
+    pub fn stage_times(&self) -> StageTimes {
+        self.times
+    }
+
+    /// Zero the stage times.
+    pub fn reset_stage_times(&mut self) {
+        self.times = StageTimes::default();
     }
 
     /// Check that `state` fits this simulator and lies inside the grid.
@@ -317,11 +380,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         cache: bool,
     ) {
         let inv_dx = self.k.inv_dx;
+        let mut w = Watch::start();
         self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
+        self.times.bin += w.lap();
         self.material_pass(state, cache);
+        self.times.material += w.lap();
         self.p2g(state);
+        self.times.p2g += w.lap();
         self.set_poses(start, end, s);
         self.grid_update();
+        self.times.grid += w.lap();
     }
 
     /// One substep in place.
@@ -334,7 +402,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         global: usize,
     ) -> Result<(), MpmError> {
         self.prepare(state, start, end, s, false);
-        self.g2p(state, global)
+        let mut w = Watch::start();
+        let r = self.g2p(state, global);
+        self.times.g2p += w.lap();
+        r
     }
 
     /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
@@ -350,7 +421,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         g_end: &mut [ColliderPose<T>],
     ) {
         self.prepare(state_in, start, end, s, true);
+        let mut w = Watch::start();
         self.g2p_backward(state_in, g);
+        self.times.g2p_backward += w.lap();
         let per_collider = self.grid_update_backward();
         let ns = T::from_f64(self.params.substeps as f64);
         let a0 = T::from_f64(s as f64) / ns;
@@ -367,7 +440,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 &mut g_end[c],
             );
         }
+        self.times.grid_backward += w.lap();
         self.p2g_backward(state_in, g);
+        self.times.p2g_backward += w.lap();
     }
 }
 

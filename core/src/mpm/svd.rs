@@ -1,12 +1,14 @@
-//! 3×3 singular value decomposition in `f64`, as the original runs it: McAdams et al. (2011),
+//! 3×3 singular value decomposition in `f64`, in the structure of the original's (McAdams et al. 2011,
 //! "Computing the singular value decomposition of 3×3 matrices with minimal branching and elementary
-//! floating point operations" — Jacobi eigenanalysis of `FᵀF` with approximate Givens quaternions,
-//! sorting, then a Givens QR of `F V`. `U` and `V` are rotations (det +1); an inverted `F` shows up as a
-//! negative last singular value ("signed SVD", what MPM wants).
+//! floating point operations"): Jacobi eigenanalysis of `FᵀF`, sorting, then a Givens QR of `F V`.
+//! `U` and `V` are rotations (det +1); an inverted `F` shows up as a negative last singular value
+//! ("signed SVD", what MPM wants).
 //!
-//! The original runs 8 fixed sweeps; we stop early once the off-diagonal part of the rotated `FᵀF`
-//! is below `1e-30` of its diagonal (f64 round-off; the remaining sweeps would change nothing a
-//! 32-bit state can see), which keeps results deterministic (the test depends only on the input).
+//! Deviation, for speed on a CPU: the original's approximate Givens quaternions (designed for SIMD
+//! lanes without branches) converge slowly when singular values are nearly equal — the common case
+//! for dough near rest — so it runs 8 fixed sweeps. We use exact Jacobi rotations (quadratic
+//! convergence whatever the spectrum) for a fixed 5 sweeps, branch-free and eight matrices at a time
+//! in SIMD lanes. The decomposition is the same to f64 precision.
 //!
 //! The adjoint is the standard one (Townsend 2016, as in the original's `compute_svd_grad`), with the
 //! `1/(σⱼ² − σᵢ²)` factors clamped away from zero at `1e-6` so that repeated singular values stay
@@ -14,12 +16,6 @@
 
 use super::real::{M3, V3};
 
-/// `4γ² = (√8 + 3)`: the threshold of the approximate Givens angle.
-const GAMMA: f64 = 5.828_427_124_746_19;
-/// cos(π/8).
-const CSTAR: f64 = 0.923_879_532_511_286_7;
-/// sin(π/8).
-const SSTAR: f64 = 0.382_683_432_365_089_8;
 /// Pivot threshold of the QR Givens rotations (McAdams' ε).
 const QR_EPS: f64 = 1e-6;
 /// Clamp of the `σⱼ² − σᵢ²` differences in the adjoint (the original's value).
@@ -36,161 +32,178 @@ pub struct Svd {
     pub v: M3<f64>,
 }
 
+/// Square root, correctly rounded (the hardware instruction; std's form vectorises across lanes,
+/// libm's is opaque inline assembly; both give the same bits).
 #[inline(always)]
-fn approx_givens(a11: f64, a12: f64, a22: f64) -> (f64, f64) {
-    let ch = 2.0 * (a11 - a22);
-    let sh = a12;
-    if GAMMA * sh * sh < ch * ch {
-        let w = 1.0 / libm::sqrt(ch * ch + sh * sh);
-        (w * ch, w * sh)
-    } else {
-        (CSTAR, SSTAR)
+fn sqrt(x: f64) -> f64 {
+    #[cfg(feature = "std")]
+    {
+        x.sqrt()
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        libm::sqrt(x)
     }
 }
 
-/// One Jacobi conjugation on the (p, q) pair currently stored as (s11, s21, s22); then the matrix is
-/// cyclically re-arranged for the next pair, exactly as in McAdams' listing.
-#[inline(always)]
-fn jacobi_conjugation(x: usize, y: usize, z: usize, s: &mut [f64; 6], qv: &mut [f64; 4]) {
-    let [s11, s21, s22, s31, s32, s33] = *s;
-    let (ch, sh) = approx_givens(s11, s21, s22);
-    let scale = ch * ch + sh * sh;
-    let a = (ch * ch - sh * sh) / scale;
-    let b = (2.0 * sh * ch) / scale;
-    let n11 = a * (a * s11 + b * s21) + b * (a * s21 + b * s22);
-    let n21 = a * (-b * s11 + a * s21) + b * (-b * s21 + a * s22);
-    let n22 = -b * (-b * s11 + a * s21) + a * (-b * s21 + a * s22);
-    let n31 = a * s31 + b * s32;
-    let n32 = -b * s31 + a * s32;
-    let n33 = s33;
-    let tmp = [qv[0] * sh, qv[1] * sh, qv[2] * sh];
-    let shw = sh * qv[3];
-    for e in qv.iter_mut() {
-        *e *= ch;
+/// Jacobi sweeps (each three exact rotations). Exact rotations converge quadratically, so this is
+/// f64 round-off for any 3×3 input met in practice (the tests check reconstruction to 1e-9).
+pub const SWEEPS: usize = 5;
+
+/// Number of matrices decomposed together by [`svd3_lanes`] (one AVX-512 register of f64).
+pub const LANES: usize = 8;
+
+/// `W` decompositions side by side, in structure-of-arrays form so that every operation is a
+/// W-wide loop the compiler turns into SIMD instructions. Branch-free (selects), a fixed number of
+/// sweeps: each lane gets exactly the bits the scalar [`svd3`] gives it.
+pub fn svd3_lanes<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+    type L<const W: usize> = [f64; W];
+    #[inline(always)]
+    fn map<const W: usize>(f: impl Fn(usize) -> f64) -> L<W> {
+        core::array::from_fn(f)
     }
-    qv[z] += shw;
-    qv[3] -= tmp[z];
-    qv[x] += tmp[y];
-    qv[y] -= tmp[x];
-    // Re-arrange for the next pair.
-    *s = [n22, n32, n33, n21, n31, n11];
-}
-
-#[inline(always)]
-fn quat_to_mat(q: [f64; 4]) -> M3<f64> {
-    let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
-    let (qxx, qyy, qzz) = (x * x, y * y, z * z);
-    let (qxz, qxy, qyz) = (x * z, x * y, y * z);
-    let (qwx, qwy, qwz) = (w * x, w * y, w * z);
-    M3([
-        [1.0 - 2.0 * (qyy + qzz), 2.0 * (qxy - qwz), 2.0 * (qxz + qwy)],
-        [2.0 * (qxy + qwz), 1.0 - 2.0 * (qxx + qzz), 2.0 * (qyz - qwx)],
-        [2.0 * (qxz - qwy), 2.0 * (qyz + qwx), 1.0 - 2.0 * (qxx + qyy)],
-    ])
-}
-
-#[inline(always)]
-fn qr_givens(a1: f64, a2: f64) -> (f64, f64) {
-    let rho2 = a1 * a1 + a2 * a2;
-    let rho = if rho2 > 0.0 { rho2 / libm::sqrt(rho2) } else { 0.0 };
-    let mut sh = if rho > QR_EPS { a2 } else { 0.0 };
-    let mut ch = libm::fabs(a1) + if rho > QR_EPS { rho } else { QR_EPS };
-    if a1 < 0.0 {
-        core::mem::swap(&mut sh, &mut ch);
-    }
-    let w = 1.0 / libm::sqrt(ch * ch + sh * sh);
-    (ch * w, sh * w)
-}
-
-/// Swap columns `i` and `j` of `m`, negating the one moved into `j` (keeps det).
-#[inline(always)]
-fn cond_neg_swap_cols(c: bool, m: &mut M3<f64>, i: usize, j: usize) {
-    if c {
-        for r in 0..3 {
-            let z = -m.0[r][i];
-            m.0[r][i] = m.0[r][j];
-            m.0[r][j] = z;
+    // s[i][j] = (AᵀA)ᵢⱼ, v = I.
+    let mut s: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            s[i][j] = map(|l| {
+                a[l].0[0][i] * a[l].0[0][j] + a[l].0[1][i] * a[l].0[1][j] + a[l].0[2][i] * a[l].0[2][j]
+            });
         }
     }
-}
-
-/// Maximum number of Jacobi sweeps (the original's fixed count).
-pub const MAX_SWEEPS: usize = 8;
-
-/// Decompose `a` (in `f64`).
-pub fn svd3(a: M3<f64>) -> Svd {
-    let ata = a.t().mul(a);
-    let m = ata.0;
-    let mut s = [m[0][0], m[1][0], m[1][1], m[2][0], m[2][1], m[2][2]];
-    let mut qv = [0.0, 0.0, 0.0, 1.0];
-    for _ in 0..MAX_SWEEPS {
-        jacobi_conjugation(0, 1, 2, &mut s, &mut qv);
-        jacobi_conjugation(1, 2, 0, &mut s, &mut qv);
-        jacobi_conjugation(2, 0, 1, &mut s, &mut qv);
-        let off = s[1] * s[1] + s[3] * s[3] + s[4] * s[4];
-        let diag = s[0] * s[0] + s[2] * s[2] + s[5] * s[5];
-        if off <= 1e-30 * diag {
-            break;
+    let mut v: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    for i in 0..3 {
+        v[i][i] = [1.0; W];
+    }
+    for _ in 0..SWEEPS {
+        for (p, q) in [(0usize, 1usize), (1, 2), (0, 2)] {
+            let r = 3 - p - q;
+            let apq = s[p][q];
+            let t: L<W> = map(|l| {
+                let zero = apq[l] == 0.0;
+                let denom = if zero { 1.0 } else { 2.0 * apq[l] };
+                let theta = (s[q][q][l] - s[p][p][l]) / denom;
+                let sgn = if theta >= 0.0 { 1.0 } else { -1.0 };
+                let t = sgn / (theta.abs() + sqrt(theta * theta + 1.0));
+                if zero {
+                    0.0
+                } else {
+                    t
+                }
+            });
+            let c: L<W> = map(|l| 1.0 / sqrt(t[l] * t[l] + 1.0));
+            let sn: L<W> = map(|l| t[l] * c[l]);
+            let (arp, arq) = (s[r][p], s[r][q]);
+            s[p][p] = map(|l| s[p][p][l] - t[l] * apq[l]);
+            s[q][q] = map(|l| s[q][q][l] + t[l] * apq[l]);
+            s[p][q] = [0.0; W];
+            s[q][p] = [0.0; W];
+            s[r][p] = map(|l| c[l] * arp[l] - sn[l] * arq[l]);
+            s[p][r] = s[r][p];
+            s[r][q] = map(|l| sn[l] * arp[l] + c[l] * arq[l]);
+            s[q][r] = s[r][q];
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = map(|l| c[l] * vp[l] - sn[l] * vq[l]);
+                row[q] = map(|l| sn[l] * vp[l] + c[l] * vq[l]);
+            }
         }
     }
-    let mut v = quat_to_mat(qv);
-    let mut b = a.mul(v);
-    // Sort by decreasing column norm.
-    let mut rho = [b.col(0).norm2(), b.col(1).norm2(), b.col(2).norm2()];
-    let c = rho[0] < rho[1];
-    cond_neg_swap_cols(c, &mut b, 0, 1);
-    cond_neg_swap_cols(c, &mut v, 0, 1);
-    if c {
-        rho.swap(0, 1);
+    // B = A V.
+    let mut b: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            b[i][j] =
+                map(|l| a[l].0[i][0] * v[0][j][l] + a[l].0[i][1] * v[1][j][l] + a[l].0[i][2] * v[2][j][l]);
+        }
     }
-    let c = rho[0] < rho[2];
-    cond_neg_swap_cols(c, &mut b, 0, 2);
-    cond_neg_swap_cols(c, &mut v, 0, 2);
-    if c {
-        rho.swap(0, 2);
+    // Sort columns by decreasing norm, negating the moved column to keep det V = +1.
+    let norm2 = |b: &[[L<W>; 3]; 3], j: usize| -> L<W> {
+        map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
+    };
+    let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
+    for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
+        let c: [bool; W] = core::array::from_fn(|l| rho[i][l] < rho[j][l]);
+        for m in [&mut b, &mut v] {
+            for row in m.iter_mut() {
+                let (x, y) = (row[i], row[j]);
+                row[i] = map(|l| if c[l] { y[l] } else { x[l] });
+                row[j] = map(|l| if c[l] { -x[l] } else { y[l] });
+            }
+        }
+        let (x, y) = (rho[i], rho[j]);
+        rho[i] = map(|l| if c[l] { y[l] } else { x[l] });
+        rho[j] = map(|l| if c[l] { x[l] } else { y[l] });
     }
-    let c = rho[1] < rho[2];
-    cond_neg_swap_cols(c, &mut b, 1, 2);
-    cond_neg_swap_cols(c, &mut v, 1, 2);
-
-    // QR by three Givens rotations.
-    let bm = b.0;
-    let (ch1, sh1) = qr_givens(bm[0][0], bm[1][0]);
-    let (a1, b1) = (1.0 - 2.0 * sh1 * sh1, 2.0 * ch1 * sh1);
-    let mut r = [[0.0f64; 3]; 3];
+    // QR of B by three Givens rotations (McAdams' listing).
+    let qr_givens = |a1: L<W>, a2: L<W>| -> (L<W>, L<W>) {
+        let mut ch = [0.0; W];
+        let mut sh = [0.0; W];
+        for l in 0..W {
+            let rho2 = a1[l] * a1[l] + a2[l] * a2[l];
+            let rho = sqrt(rho2);
+            let big = rho > QR_EPS;
+            let s0 = if big { a2[l] } else { 0.0 };
+            let c0 = a1[l].abs() + if big { rho } else { QR_EPS };
+            let neg = a1[l] < 0.0;
+            let (c1, s1) = if neg { (s0, c0) } else { (c0, s0) };
+            let w = 1.0 / sqrt(c1 * c1 + s1 * s1);
+            ch[l] = c1 * w;
+            sh[l] = s1 * w;
+        }
+        (ch, sh)
+    };
+    let (ch1, sh1) = qr_givens(b[0][0], b[1][0]);
+    let a1: L<W> = map(|l| 1.0 - 2.0 * sh1[l] * sh1[l]);
+    let b1: L<W> = map(|l| 2.0 * ch1[l] * sh1[l]);
+    let mut r: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
     for j in 0..3 {
-        r[0][j] = a1 * bm[0][j] + b1 * bm[1][j];
-        r[1][j] = -b1 * bm[0][j] + a1 * bm[1][j];
-        r[2][j] = bm[2][j];
+        r[0][j] = map(|l| a1[l] * b[0][j][l] + b1[l] * b[1][j][l]);
+        r[1][j] = map(|l| -b1[l] * b[0][j][l] + a1[l] * b[1][j][l]);
+        r[2][j] = b[2][j];
     }
     let (ch2, sh2) = qr_givens(r[0][0], r[2][0]);
-    let (a2, b2) = (1.0 - 2.0 * sh2 * sh2, 2.0 * ch2 * sh2);
-    let mut r2 = [[0.0f64; 3]; 3];
+    let a2: L<W> = map(|l| 1.0 - 2.0 * sh2[l] * sh2[l]);
+    let b2: L<W> = map(|l| 2.0 * ch2[l] * sh2[l]);
+    let mut r2: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
     for j in 0..3 {
-        r2[0][j] = a2 * r[0][j] + b2 * r[2][j];
+        r2[0][j] = map(|l| a2[l] * r[0][j][l] + b2[l] * r[2][j][l]);
         r2[1][j] = r[1][j];
-        r2[2][j] = -b2 * r[0][j] + a2 * r[2][j];
+        r2[2][j] = map(|l| -b2[l] * r[0][j][l] + a2[l] * r[2][j][l]);
     }
     let (ch3, sh3) = qr_givens(r2[1][1], r2[2][1]);
-    let (a3, b3) = (1.0 - 2.0 * sh3 * sh3, 2.0 * ch3 * sh3);
-    let s11 = r2[0][0];
-    let s22 = a3 * r2[1][1] + b3 * r2[2][1];
-    let s33 = -b3 * r2[1][2] + a3 * r2[2][2];
-    let (sh12, sh22, sh32) = (sh1 * sh1, sh2 * sh2, sh3 * sh3);
-    let u = M3([
-        [
-            (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh22),
-            4.0 * ch2 * ch3 * (-1.0 + 2.0 * sh12) * sh2 * sh3 + 2.0 * ch1 * sh1 * (-1.0 + 2.0 * sh32),
-            4.0 * ch1 * ch3 * sh1 * sh3 - 2.0 * ch2 * (-1.0 + 2.0 * sh12) * sh2 * (-1.0 + 2.0 * sh32),
-        ],
-        [
-            2.0 * ch1 * sh1 * (1.0 - 2.0 * sh22),
-            -8.0 * ch1 * ch2 * ch3 * sh1 * sh2 * sh3 + (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh32),
-            -2.0 * ch3 * sh3 + 4.0 * sh1 * (ch3 * sh1 * sh3 + ch1 * ch2 * sh2 * (-1.0 + 2.0 * sh32)),
-        ],
-        [2.0 * ch2 * sh2, 2.0 * ch3 * (1.0 - 2.0 * sh22) * sh3, (-1.0 + 2.0 * sh22) * (-1.0 + 2.0 * sh32)],
-    ]);
-    Svd { u, sigma: V3([s11, s22, s33]), v }
+    core::array::from_fn(|l| {
+        let (ch1, sh1, ch2, sh2, ch3, sh3) = (ch1[l], sh1[l], ch2[l], sh2[l], ch3[l], sh3[l]);
+        let (a3, b3) = (1.0 - 2.0 * sh3 * sh3, 2.0 * ch3 * sh3);
+        let s11 = r2[0][0][l];
+        let s22 = a3 * r2[1][1][l] + b3 * r2[2][1][l];
+        let s33 = -b3 * r2[1][2][l] + a3 * r2[2][2][l];
+        let (sh12, sh22, sh32) = (sh1 * sh1, sh2 * sh2, sh3 * sh3);
+        let u = M3([
+            [
+                (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh22),
+                4.0 * ch2 * ch3 * (-1.0 + 2.0 * sh12) * sh2 * sh3 + 2.0 * ch1 * sh1 * (-1.0 + 2.0 * sh32),
+                4.0 * ch1 * ch3 * sh1 * sh3 - 2.0 * ch2 * (-1.0 + 2.0 * sh12) * sh2 * (-1.0 + 2.0 * sh32),
+            ],
+            [
+                2.0 * ch1 * sh1 * (1.0 - 2.0 * sh22),
+                -8.0 * ch1 * ch2 * ch3 * sh1 * sh2 * sh3 + (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh32),
+                -2.0 * ch3 * sh3 + 4.0 * sh1 * (ch3 * sh1 * sh3 + ch1 * ch2 * sh2 * (-1.0 + 2.0 * sh32)),
+            ],
+            [
+                2.0 * ch2 * sh2,
+                2.0 * ch3 * (1.0 - 2.0 * sh22) * sh3,
+                (-1.0 + 2.0 * sh22) * (-1.0 + 2.0 * sh32),
+            ],
+        ]);
+        let vm = M3(core::array::from_fn(|i| core::array::from_fn(|j| v[i][j][l])));
+        Svd { u, sigma: V3([s11, s22, s33]), v: vm }
+    })
+}
+
+/// Decompose `a` (in `f64`): one lane of [`svd3_lanes`], so scalar and batched paths agree bitwise.
+pub fn svd3(a: M3<f64>) -> Svd {
+    svd3_lanes::<1>(&[a])[0]
 }
 
 #[inline(always)]
