@@ -3,9 +3,10 @@
 //! and 2, uniform in two overlapping boxes), so the values compare with geomloss's in
 //! `tests/fixtures/geomloss_ref.json`.
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use dexdeform_core::metric::{sinkhorn_divergence, SinkhornParams};
 use dexdeform_core::rng::Pcg32;
 
@@ -28,6 +29,36 @@ pub struct Args {
     /// Timed repetitions per size; the fastest is reported.
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// geomloss reference values (written by `bench/anchors/geomloss_ref.py`): adds geomloss's value,
+    /// time and our relative difference to each case it covers.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
+}
+
+/// geomloss's (value, seconds) per cloud size, from the reference fixture.
+fn load_reference(path: &Path) -> Result<Vec<(usize, f64, f64)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let bench = doc["bench"]
+        .as_array()
+        .with_context(|| format!("{}: field `bench` is not a list", path.display()))?;
+    bench
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let field = |k: &str| {
+                e[k].as_f64().with_context(|| format!("{}: bench[{i}].{k} is not a number", path.display()))
+            };
+            let seed = e["seed"].as_u64();
+            anyhow::ensure!(
+                seed == Some(SEED),
+                "{}: bench[{i}].seed is {seed:?}, expected {SEED}",
+                path.display()
+            );
+            Ok((field("points")? as usize, field("value")?, field("seconds")?))
+        })
+        .collect()
 }
 
 /// `n` points uniform in `bx`, drawn x, y, z per point from PCG32 (`seed`, `stream`).
@@ -48,6 +79,7 @@ pub fn box_cloud(n: usize, seed: u64, stream: u64, bx: &[[f32; 2]; 3]) -> Vec<[f
 pub fn run(a: Args) -> Result<()> {
     let params = SinkhornParams::default();
     let threads = rayon::current_num_threads();
+    let reference = a.reference.as_deref().map(load_reference).transpose()?.unwrap_or_default();
     for &n in &a.points {
         let x = box_cloud(n, SEED, 1, &BOX_A);
         let y = box_cloud(n, SEED, 2, &BOX_B);
@@ -58,17 +90,21 @@ pub fn run(a: Args) -> Result<()> {
             value = sinkhorn_divergence(&x, &y, &params)?;
             best = best.min(t0.elapsed().as_secs_f64() * 1e3);
         }
+        let anchor = reference.iter().find(|r| r.0 == n);
         if a.json {
-            println!(
-                "{}",
-                serde_json::json!({
-                    "bench": "emd",
-                    "points": n,
-                    "threads": threads,
-                    "ms": (best * 1000.0).round() / 1000.0,
-                    "value": value,
-                })
-            );
+            let mut o = serde_json::json!({
+                "bench": "emd",
+                "points": n,
+                "threads": threads,
+                "ms": (best * 1000.0).round() / 1000.0,
+                "value": value,
+            });
+            if let Some(&(_, v, secs)) = anchor {
+                o["geomloss_value"] = v.into();
+                o["geomloss_ms"] = (secs * 1e3).round().into();
+                o["rel_diff"] = ((value - v).abs() / v.abs()).into();
+            }
+            println!("{o}");
         } else {
             println!("emd {n} x {n} points, {threads} threads: {best:.1} ms, S = {value:.9}");
         }
