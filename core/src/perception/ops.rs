@@ -187,7 +187,12 @@ impl PlaneSamples {
 /// `x` is `[B, C, H, W]` with even H and W.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+    // Bring each 2×2 window to the last axis (a reduction over it is a fast contiguous scan).
+    x.reshape((b, c, h / 2, 2, w / 2, 2))?
+        .permute((0, 1, 2, 4, 3, 5))?
+        .contiguous()?
+        .reshape((b, c, h / 2, w / 2, 4))?
+        .max(4)
 }
 
 /// 2×2 transposed convolution with stride 2 (U-Net up-convolution) as one matrix product:
@@ -252,38 +257,67 @@ impl ConvGemm {
     }
 }
 
-impl Module for ConvGemm {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        let (o, k) = (self.weight.dim(0)?, self.k);
-        let p = k / 2;
-        let (ho, wo) = (h / self.stride, w / self.stride);
-        let cols = if k == 1 {
-            x.clone()
-        } else {
-            let xp = x.pad_with_zeros(2, p, p)?.pad_with_zeros(3, p, p)?;
-            let mut taps = Vec::with_capacity(k * k);
-            for dy in 0..k {
-                for dx in 0..k {
-                    taps.push(xp.narrow(2, dy, h)?.narrow(3, dx, w)?);
+/// im2col as one gather: for output pixel (y, x) of a k×k convolution with stride `stride` and
+/// "same" padding, the flat source pixel of tap (dy, dx) in an `h × w` image — or `h·w`, the index of
+/// a zero row appended to the image, for taps in the padding. `dilate` = 2 reads the image as if zeros
+/// had been inserted after every row and column (the transposed convolution's input). Ordered
+/// (output pixel, tap), length ho·wo·k².
+fn im2col_index(h: usize, w: usize, k: usize, stride: usize, dilate: usize) -> Vec<u32> {
+    let (hh, ww) = (h * dilate, w * dilate);
+    let (ho, wo) = (hh / stride, ww / stride);
+    let p = (k / 2) as i64;
+    let d = dilate as i64;
+    let zero = (h * w) as u32;
+    let mut idx = Vec::with_capacity(k * k * ho * wo);
+    for y in 0..ho as i64 {
+        for x in 0..wo as i64 {
+            for dy in 0..k as i64 {
+                for dx in 0..k as i64 {
+                    let sy = y * stride as i64 + dy - p;
+                    let sx = x * stride as i64 + dx - p;
+                    let inside = sy >= 0 && sx >= 0 && sy < hh as i64 && sx < ww as i64;
+                    idx.push(if inside && sy % d == 0 && sx % d == 0 {
+                        ((sy / d) * w as i64 + sx / d) as u32
+                    } else {
+                        zero
+                    });
                 }
             }
-            // [B, C, k², H, W] → [B, C·k², H, W]: row c·k² + dy·k + dx, the layout of `weight`.
-            Tensor::stack(&taps, 2)?.reshape((b, c * k * k, h, w))?
-        };
-        let cols = if self.stride == 2 {
-            cols.reshape((b, c * k * k, ho, 2, wo, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((
-                b,
-                c * k * k,
-                ho * wo,
-            ))?
+        }
+    }
+    idx
+}
+
+impl ConvGemm {
+    /// The convolution of `x` read through `dilate` (1: plain; 2: zeros inserted after every row and
+    /// column, making this the stride-2 transposed convolution of [`UpConv3x3`]).
+    ///
+    /// Pixels-major layout: the image as rows of channels `[B, H·W (+ zero row), C]`, gathered into
+    /// `[B, Ho·Wo, k²·C]` and multiplied by the kernel as `[k²·C, O]` — one large GEMM with a shared
+    /// right-hand side, and contiguous C-long rows for the gather and its backward.
+    fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let (o, k) = (self.weight.dim(0)?, self.k);
+        let (ho, wo) = (h * dilate / self.stride, w * dilate / self.stride);
+        let rows = x.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
+        let cols = if k == 1 && self.stride == 1 && dilate == 1 {
+            rows
         } else {
-            cols.reshape((b, c * k * k, ho * wo))?
+            let padded = Tensor::cat(&[&rows, &Tensor::zeros((b, 1, c), x.dtype(), x.device())?], 1)?;
+            let idx = im2col_index(h, w, k, self.stride, dilate);
+            let idx = Tensor::from_vec(idx, ho * wo * k * k, x.device())?;
+            padded.index_select(&idx, 1)?.reshape((b, ho * wo, k * k * c))?
         };
-        let wm = self.weight.reshape((1, o, c * k * k))?.broadcast_as((b, o, c * k * k))?;
-        wm.matmul(&cols.contiguous()?)?
-            .reshape((b, o, ho, wo))?
-            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
+        // weight [O, C, k, k] → [k·k·C, O] with row (dy·k + dx)·C + c, matching the gathered columns.
+        let wt = self.weight.permute((2, 3, 1, 0))?.reshape((k * k * c, o))?;
+        let out = cols.broadcast_matmul(&wt)?.broadcast_add(&self.bias)?;
+        out.permute((0, 2, 1))?.reshape((b, o, ho, wo))
+    }
+}
+
+impl Module for ConvGemm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv(x, 1)
     }
 }
 
@@ -305,13 +339,8 @@ impl UpConv3x3 {
 
 impl Module for UpConv3x3 {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        // x at even positions, zeros at odd ones: input (i, j) lands on (2i, 2j).
-        let z = x.zeros_like()?;
-        let up = Tensor::stack(&[x, &z], 4)?.reshape((b, c, h, 2 * w))?;
-        let z = up.zeros_like()?;
-        let up = Tensor::stack(&[&up, &z], 3)?.reshape((b, c, 2 * h, 2 * w))?;
-        self.conv.forward(&up)
+        // Input (i, j) lands on (2i, 2j) of a 2H × 2W image of zeros, read without materialising it.
+        self.conv.conv(x, 2)
     }
 }
 

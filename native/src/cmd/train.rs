@@ -166,7 +166,7 @@ fn train_loop(
         if done % a.validate_every == 0 || done == iters {
             let v = val_fn()?;
             hist.val.push((done, v));
-            pb.println(format!("{stage} step {done}: train {loss:.5} validation {v:.5}"));
+            pb.suspend(|| eprintln!("{stage} step {done}: train {loss:.5} validation {v:.5}"));
         }
         if done % a.checkpoint_every == 0 || done == iters {
             save(&opt, &hist)?;
