@@ -29,6 +29,10 @@ enum Command {
     Demos(cmd::demos::Args),
     /// Optimise actions through the differentiable simulator toward a goal (baseline or refinement).
     Trajopt(cmd::trajopt::Args),
+    /// Evaluation goals: final shapes of held-out demonstrations, optionally augmented.
+    Goals(cmd::goals::Args),
+    /// Evaluate a method on a task's goals: normalized improvement, mean ± std (JSON + markdown).
+    Eval(cmd::eval::Args),
     /// Render a point cloud (PNG) or a trajectory (GIF + key frames) with the software renderer.
     Render(cmd::render::Args),
     /// Sinkhorn score (geomloss p=1, blur 1e-4) between two PLY point clouds.
@@ -56,6 +60,8 @@ fn main() -> Result<()> {
         Command::Pipeline(a) => cmd::pipeline::run(a),
         Command::Demos(a) => cmd::demos::run(a),
         Command::Trajopt(a) => cmd::trajopt::run(a),
+        Command::Goals(a) => cmd::goals::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Emd(a) => cmd::emd::run(a),
         Command::Bench(b) => cmd::bench::run(b),

@@ -93,7 +93,7 @@ pub fn optimise<const N: usize>(
             *s = [gp[0] as f32, gp[1] as f32, gp[2] as f32];
         }
         let grad = ep.backward(&rig, sim, &[(steps, seed)]).map_err(coupled(steps))?;
-        let gn = grad.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>().sqrt();
+        let gn = libm::sqrt(grad.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>());
         let rec = Iteration { iteration: it, loss: l, grad_norm: gn };
         history.push(rec);
         progress(&rec);

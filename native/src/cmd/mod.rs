@@ -2,6 +2,8 @@
 pub mod bench;
 pub mod demos;
 pub mod emd;
+pub mod eval;
+pub mod goals;
 pub mod hand;
 pub mod pipeline;
 pub mod render;

@@ -1,0 +1,94 @@
+//! `dexdeform eval`: a method on a task's evaluation goals, scored as the paper does — normalized
+//! improvement of the Sinkhorn distance, mean ± std over the goals — written as JSON and as a
+//! markdown table.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+
+use super::{goals, trajopt};
+
+/// Arguments of `dexdeform eval`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Method: `trajopt` (the baseline from zero actions).
+    #[arg(long, default_value = "trajopt")]
+    pub method: String,
+    /// Task.
+    #[arg(long)]
+    pub task: String,
+    /// Folder of goals made by `dexdeform goals` (made there with defaults when it has none).
+    #[arg(long)]
+    pub goals: PathBuf,
+    /// Adam iterations per goal.
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    /// Particles per object (default: the task's).
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// Output folder.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// Run `dexdeform eval`.
+pub fn run(a: Args) -> Result<()> {
+    if a.method != "trajopt" {
+        bail!("method {:?} is not available (available: trajopt)", a.method);
+    }
+    let index = a.goals.join("goals.json");
+    let list: Vec<goals::Goal> = if index.exists() {
+        let bytes = std::fs::read(&index).with_context(|| format!("reading {}", index.display()))?;
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", index.display()))?
+    } else {
+        goals::make(&goals::Args {
+            task: a.task.clone(),
+            variant: None,
+            count: 5,
+            first: 1000,
+            translate: 0.0,
+            rotate: 0.0,
+            particles: a.particles,
+            output: a.goals.clone(),
+        })?
+    };
+    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    let mut rows = Vec::new();
+    for (k, g) in list.iter().enumerate() {
+        let o = trajopt::optimise(&trajopt::Args {
+            task: a.task.clone(),
+            goal: g.file.clone(),
+            init: None,
+            steps: None,
+            iterations: a.iterations,
+            lr: 0.1,
+            particles: a.particles,
+            seed: Some(0),
+            output: a.output.join(format!("{}_{}_{k:02}.npz", a.method, a.task)),
+        })?;
+        println!("goal {k}: normalized improvement {:.3}", o.normalized_improvement);
+        rows.push((g.file.clone(), o));
+    }
+    let v: Vec<f64> = rows.iter().map(|r| r.1.normalized_improvement).collect();
+    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let std = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let json = serde_json::json!({
+        "method": a.method, "task": a.task, "iterations": a.iterations,
+        "normalized_improvement": { "mean": mean, "std": std, "per_goal": v },
+        "goals": rows.iter().map(|r| &r.0).collect::<Vec<_>>(),
+        "runs": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),
+    });
+    let jp = a.output.join(format!("eval_{}_{}.json", a.method, a.task));
+    crate::util::write_atomic(&jp, &serde_json::to_vec_pretty(&json)?)?;
+    let md = format!(
+        "| method | {task} |\n|---|---|\n| {m} | {mean:.3} ± {std:.3} |\n\n{n} goals, {it} Adam iterations each.\n",
+        task = a.task,
+        m = a.method,
+        n = v.len(),
+        it = a.iterations
+    );
+    let mp = a.output.join(format!("eval_{}_{}.md", a.method, a.task));
+    crate::util::write_atomic(&mp, md.as_bytes())?;
+    println!("{md}wrote {} and {}", jp.display(), mp.display());
+    Ok(())
+}
