@@ -43,6 +43,8 @@ enum Command {
     /// Train the scene model, the scene VAE or the skill model into a run folder.
     #[command(subcommand)]
     Train(cmd::train::Stage),
+    /// Plan in skill space with a trained run and write the decoded actions (`.npz`).
+    Plan(cmd::plan::Args),
     /// Shadow hands: inspect kinematics and colliders (`hand pose`).
     #[command(subcommand)]
     Hand(cmd::hand::Hand),
@@ -66,6 +68,7 @@ fn main() -> Result<()> {
         Command::Emd(a) => cmd::emd::run(a),
         Command::Bench(b) => cmd::bench::run(b),
         Command::Train(s) => cmd::train::run(s),
+        Command::Plan(a) => cmd::plan::run(a),
         Command::Hand(h) => cmd::hand::run(h),
         Command::Retarget(a) => cmd::retarget::run(a),
     }

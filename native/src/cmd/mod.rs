@@ -8,6 +8,7 @@ pub mod hand;
 pub mod pipeline;
 pub mod render;
 pub mod retarget;
+pub mod plan;
 pub mod sample;
 pub mod train;
 pub mod traj;
