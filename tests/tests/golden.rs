@@ -52,4 +52,4 @@ portable_test! {
     }
 }
 
-const GOLDEN_MPM_PRESS: u64 = 0x51ac02e5249fc400;
+const GOLDEN_MPM_PRESS: u64 = 0xcfce7493a151afe2;

@@ -47,6 +47,10 @@ pub struct MaterialPoint {
     pub f_new: M3<f64>,
     /// Kirchhoff stress `2μ(F − R)Fᵀ + λJ(J − 1)I`.
     pub stress: M3<f64>,
+    /// Deviatoric Hencky strain of the trial state.
+    pub eps_hat: V3<f64>,
+    /// Its regularised norm `sqrt(‖ε̂‖² + 1e-8)`.
+    pub eps_hat_norm: f64,
 }
 
 #[inline(always)]
@@ -102,7 +106,7 @@ pub fn material_point_from_svd(f_trial: M3<f64>, svd: Svd, m: &Lame) -> Material
     };
     let (k, _) = stress_diag(m, sigma_new);
     let stress = svd.u.mul(M3::diag(k)).mul(svd.u.t());
-    MaterialPoint { svd, yielded, sigma_new, k, f_new, stress }
+    MaterialPoint { svd, yielded, sigma_new, k, f_new, stress, eps_hat: hat, eps_hat_norm: n }
 }
 
 /// Adjoint of [`material_point`]: from `dL/dF_new` and `dL/dstress` to `(dL/dF, dL/dC)`.
@@ -140,7 +144,7 @@ pub fn material_point_backward<T: Real>(
         g_sn += u.t().mul(g_f_new).mul(v).diagonal();
         // σn = exp(ε − (1 − c/n) ε̂), c = τ_Y / 2μ.
         let sigma = mp.svd.sigma;
-        let (_, hat, n) = log_strain(sigma);
+        let (hat, n) = (mp.eps_hat, mp.eps_hat_norm);
         let cy = m.yield_stress / (2.0 * m.mu);
         let g_en = g_sn.cmul(sn);
         let mut g_eps = g_en;

@@ -1,13 +1,14 @@
 //! The tape: an episode of environment steps with one checkpoint per step, and the reverse pass that
 //! recomputes each step's substeps from its checkpoint and runs the adjoint kernels backwards
 //! through them. Memory grows with environment steps × particles (96 B per particle per step in
-//! f32), plus one step's substeps of scratch.
+//! f32), plus one environment step's worth of substep scratch (states and material points, see
+//! [`Simulator::tape_bytes`]).
 
 use alloc::vec::Vec;
 
 use super::contact::ColliderPose;
 use super::real::Real;
-use super::sim::Simulator;
+use super::sim::{Simulator, Tape};
 use super::{MpmError, State};
 
 /// An episode: initial state, collider poses at every environment-step boundary, and the checkpoints.
@@ -127,14 +128,15 @@ impl<T: Real> Episode<T> {
             if k == 0 {
                 break;
             }
-            // Recompute step k − 1: the state at the start of every substep.
+            // Recompute step k − 1: the state at the start of every substep, and the material points
+            // of every substep on the simulator's tape (the last substep's output is not needed).
             let (start, end) = (&self.poses[k - 1], &self.poses[k]);
-            scratch.resize(ns, State::default());
+            scratch.resize(ns + 1, State::default());
             scratch[0].clone_from(&self.checkpoints[k - 1]);
-            for s in 1..ns {
-                let (done, rest) = scratch.split_at_mut(s);
-                rest[0].clone_from(&done[s - 1]);
-                sim.substep(&mut rest[0], start, end, s - 1, (k - 1) * ns + s - 1)?;
+            for s in 0..ns {
+                let (done, rest) = scratch.split_at_mut(s + 1);
+                rest[0].clone_from(&done[s]);
+                sim.substep_taped(&mut rest[0], start, end, s, (k - 1) * ns + s, Tape::Record(s))?;
             }
             let (lo, hi) = g_poses.split_at_mut(k);
             let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);

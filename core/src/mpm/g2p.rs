@@ -113,16 +113,19 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 }
                 let g_v = V3(g.v[p]) + gxm.scale(k.dt);
                 let g_c = M3::from_array(g.c[p]);
-                let mut g_x = gxm;
+                // qᵢ = dL/dv + (4/dx) dL/dC (i − fx), built by adds; Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
+                let gc4 = g_c.scale(four_inv_dx);
+                let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
+                let q0 = g_v - gc4.mulv(st.fx);
+                let mut g_x = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
                 for ii in 0..3 {
+                    let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
                     for jj in 0..3 {
+                        let qij = qi + gcols[1].scale(T::from_i32(jj as i32));
                         for kk in 0..3 {
+                            let q = qij + gcols[2].scale(T::from_i32(kk as i32));
                             let vi = vis[(ii * 3 + jj) * 3 + kk];
-                            let w = st.weight(ii, jj, kk);
-                            let wg = st.weight_grad(ii, jj, kk, k.inv_dx);
-                            let o = st.offset(ii, jj, kk);
-                            g_x += wg.scale(g_v.dot(vi) + four_inv_dx * vi.dot(g_c.mulv(o)));
-                            g_x -= g_c.tmulv(vi).scale(w * four_inv_dx * k.inv_dx);
+                            g_x += st.weight_grad(ii, jj, kk, k.inv_dx).scale(vi.dot(q));
                         }
                     }
                 }

@@ -12,6 +12,15 @@
 //!
 //! Results are the same bits on 1 or N threads (feature `rayon`) and natively or in wasm32.
 //!
+//! Where we differ from the original, and why: the grid is fixed over the unit cube (the original
+//! shifts a dynamic grid origin; the physics inside is the same); the SVD uses exact Jacobi
+//! rotations in SIMD lanes instead of McAdams' approximate ones (faster convergence on a CPU, same
+//! decomposition to f64 precision, see [`svd`]); collider poses come per environment step and are
+//! interpolated across substeps (lerp of positions, nlerp of quaternions), where the original is fed
+//! one pose per substep. The wall bands follow the original's code exactly: indices `< band` at the
+//! low walls, `> N − band` at the high ones. Gradient checks run in `f64` (the kernels are generic
+//! over [`Real`]); `f32` is the simulation type.
+//!
 //! # Example
 //!
 //! ```

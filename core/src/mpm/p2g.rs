@@ -123,22 +123,39 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let mv = V3(state.v[p]).scale(mass);
                 let a = mat[p].affine;
                 let mut g_x = gp[p].g_x;
-                let mut g_v = V3::zero();
-                let mut g_a = M3::zero();
                 let idx = blocks.stencil_indices(st.base);
+                // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);
+                // Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ.
+                let adx = a.scale(dx);
+                let cols = [adx.col(0), adx.col(1), adx.col(2)];
+                let b0 = mv - adx.mulv(st.fx);
+                let mut sum_wg = V3::zero();
+                let mut s_cols = [V3::zero(); 3];
                 for ii in 0..3 {
+                    let bi = b0 + cols[0].scale(T::from_i32(ii as i32));
                     for jj in 0..3 {
+                        let bij = bi + cols[1].scale(T::from_i32(jj as i32));
                         for kk in 0..3 {
                             let node = &gn[idx[(ii * 3 + jj) * 3 + kk] as usize];
                             let w = st.weight(ii, jj, kk);
-                            let wg = st.weight_grad(ii, jj, kk, inv_dx);
-                            let dpos = st.offset(ii, jj, kk).scale(dx);
+                            let wgrad = st.weight_grad(ii, jj, kk, inv_dx);
                             let gmv = node.g_mv;
-                            g_v += gmv.scale(w * mass);
-                            g_a += gmv.scale(w).outer(dpos);
-                            g_x += wg.scale(mass * node.g_m + gmv.dot(mv + a.mulv(dpos)));
-                            g_x -= a.tmulv(gmv).scale(w);
+                            let val = bij + cols[2].scale(T::from_i32(kk as i32));
+                            let wgm = gmv.scale(w);
+                            sum_wg += wgm;
+                            s_cols[0] += wgm.scale(T::from_i32(ii as i32));
+                            s_cols[1] += wgm.scale(T::from_i32(jj as i32));
+                            s_cols[2] += wgm.scale(T::from_i32(kk as i32));
+                            g_x += wgrad.scale(mass * node.g_m + gmv.dot(val));
                         }
+                    }
+                }
+                g_x -= a.tmulv(sum_wg);
+                let g_v = sum_wg.scale(mass);
+                let mut g_a = M3::zero();
+                for r in 0..3 {
+                    for col in 0..3 {
+                        g_a.0[r][col] = (s_cols[col].0[r] - sum_wg.0[r] * st.fx.0[col]) * dx;
                     }
                 }
                 let f = M3::from_array(state.f[p]);
@@ -148,7 +165,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let (g_f, g_c) =
                     material_point_backward(f, c, dt, &lame[objects[p] as usize], &mps[p], g_fnew, g_stress);
                 gx[i] = g_x.0;
-                gv[i] = g_v.scale(T::ONE).0;
+                gv[i] = g_v.0;
                 gf[i] = g_f.cast::<T>().to_array();
                 gc[i] = (g_a.scale(mass) + g_c.cast::<T>()).to_array();
             }

@@ -102,6 +102,21 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
     pub(crate) times: StageTimes,
+    /// Material-pass results of every substep of the environment step being reversed (recorded
+    /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice).
+    pub(crate) tape_mat: Vec<Vec<MaterialOut<T>>>,
+    pub(crate) tape_mp: Vec<Vec<MaterialPoint>>,
+}
+
+/// How a substep treats the material tape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Tape {
+    /// Plain forward.
+    Off,
+    /// Forward, keeping the material points of substep `s`.
+    Record(usize),
+    /// Adjoint: reuse the material points recorded for substep `s`.
+    Replay(usize),
 }
 
 /// Wall time spent in each stage since the simulator was made (or [`Simulator::reset_stage_times`]),
@@ -264,6 +279,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
             times: StageTimes::default(),
+            tape_mat: Vec::new(),
+            tape_mp: Vec::new(),
         })
     }
 
@@ -377,13 +394,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
         s: usize,
-        cache: bool,
+        tape: Tape,
     ) {
         let inv_dx = self.k.inv_dx;
         let mut w = Watch::start();
         self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
         self.times.bin += w.lap();
-        self.material_pass(state, cache);
+        match tape {
+            Tape::Replay(t) => self.swap_tape(t),
+            Tape::Off => self.material_pass(state, false),
+            Tape::Record(_) => self.material_pass(state, true),
+        }
         self.times.material += w.lap();
         self.p2g(state);
         self.times.p2g += w.lap();
@@ -401,15 +422,48 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         s: usize,
         global: usize,
     ) -> Result<(), MpmError> {
-        self.prepare(state, start, end, s, false);
+        self.substep_taped(state, start, end, s, global, Tape::Off)
+    }
+
+    /// One substep in place, optionally recording its material points on the tape.
+    pub(crate) fn substep_taped(
+        &mut self,
+        state: &mut State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        s: usize,
+        global: usize,
+        tape: Tape,
+    ) -> Result<(), MpmError> {
+        self.prepare(state, start, end, s, tape);
         let mut w = Watch::start();
         let r = self.g2p(state, global);
         self.times.g2p += w.lap();
+        if let Tape::Record(t) = tape {
+            self.swap_tape(t);
+        }
         r
     }
 
+    /// Exchange the live material buffers with tape slot `t` (growing the tape as needed).
+    fn swap_tape(&mut self, t: usize) {
+        if self.tape_mat.len() <= t {
+            self.tape_mat.resize_with(t + 1, Vec::new);
+            self.tape_mp.resize_with(t + 1, Vec::new);
+        }
+        core::mem::swap(&mut self.mat, &mut self.tape_mat[t]);
+        core::mem::swap(&mut self.mp, &mut self.tape_mp[t]);
+    }
+
+    /// Bytes held by the material tape (the adjoint's per-substep scratch).
+    pub fn tape_bytes(&self) -> usize {
+        self.tape_mat.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialOut<T>>()).sum::<usize>()
+            + self.tape_mp.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialPoint>()).sum::<usize>()
+    }
+
     /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
-    /// before) on return; pose gradients are added to `g_start` / `g_end`.
+    /// before) on return; pose gradients are added to `g_start` / `g_end`. The substep's material
+    /// points must have been recorded ([`Tape::Record`]) since the last adjoint of substep `s`.
     pub(crate) fn substep_backward(
         &mut self,
         state_in: &State<T>,
@@ -420,7 +474,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         g_start: &mut [ColliderPose<T>],
         g_end: &mut [ColliderPose<T>],
     ) {
-        self.prepare(state_in, start, end, s, true);
+        self.prepare(state_in, start, end, s, Tape::Replay(s));
         let mut w = Watch::start();
         self.g2p_backward(state_in, g);
         self.times.g2p_backward += w.lap();

@@ -50,13 +50,44 @@ fn sqrt(x: f64) -> f64 {
 /// f64 round-off for any 3×3 input met in practice (the tests check reconstruction to 1e-9).
 pub const SWEEPS: usize = 5;
 
-/// Number of matrices decomposed together by [`svd3_lanes`] (one AVX-512 register of f64).
-pub const LANES: usize = 8;
+/// Number of matrices decomposed together by [`svd3_lanes`] (two AVX-512 registers of f64, so two
+/// independent dependency chains keep the divider and square-root units busy).
+pub const LANES: usize = 16;
 
 /// `W` decompositions side by side, in structure-of-arrays form so that every operation is a
 /// W-wide loop the compiler turns into SIMD instructions. Branch-free (selects), a fixed number of
 /// sweeps: each lane gets exactly the bits the scalar [`svd3`] gives it.
 pub fn svd3_lanes<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+    // Same code compiled for wider registers when the CPU has them: IEEE add, mul, div and sqrt
+    // give the same bits at any width, and nothing is fused, so results do not depend on the path.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { svd3_lanes_avx512(a) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { svd3_lanes_avx2(a) };
+        }
+    }
+    svd3_lanes_impl(a)
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+unsafe fn svd3_lanes_avx512<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+    svd3_lanes_impl(a)
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+unsafe fn svd3_lanes_avx2<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+    svd3_lanes_impl(a)
+}
+
+#[inline(always)]
+fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
     type L<const W: usize> = [f64; W];
     #[inline(always)]
     fn map<const W: usize>(f: impl Fn(usize) -> f64) -> L<W> {
@@ -79,16 +110,17 @@ pub fn svd3_lanes<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
         for (p, q) in [(0usize, 1usize), (1, 2), (0, 2)] {
             let r = 3 - p - q;
             let apq = s[p][q];
+            // t = tan of the rotation angle, the smaller root of t² + 2θt − 1 = 0 with
+            // θ = (a_qq − a_pp)/(2a_pq), written without θ (one division fewer, a_pq = 0 safe).
             let t: L<W> = map(|l| {
-                let zero = apq[l] == 0.0;
-                let denom = if zero { 1.0 } else { 2.0 * apq[l] };
-                let theta = (s[q][q][l] - s[p][p][l]) / denom;
-                let sgn = if theta >= 0.0 { 1.0 } else { -1.0 };
-                let t = sgn / (theta.abs() + sqrt(theta * theta + 1.0));
-                if zero {
+                let d = s[q][q][l] - s[p][p][l];
+                let a2 = 2.0 * apq[l];
+                let den = d.abs() + sqrt(d * d + a2 * a2);
+                let sgn = if (d >= 0.0) == (apq[l] >= 0.0) { 1.0 } else { -1.0 };
+                if den == 0.0 {
                     0.0
                 } else {
-                    t
+                    sgn * a2.abs() / den
                 }
             });
             let c: L<W> = map(|l| 1.0 / sqrt(t[l] * t[l] + 1.0));

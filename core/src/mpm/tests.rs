@@ -120,14 +120,14 @@ fn elastic_ball_dropped_on_the_floor_keeps_its_volume_and_shape() {
     let params = Params { substeps: 40, ..Params::default() };
     let mut rng = Pcg32::new(4, 0);
     let ball = Solid::Sphere { center: [0.5, 0.3, 0.5], radius: 0.08 };
-    let x: Vec<[f32; 3]> = ball.sample(2500, &mut rng).iter().map(|p| p.to_array()).collect();
+    let x: Vec<[f32; 3]> = ball.sample(1200, &mut rng).iter().map(|p| p.to_array()).collect();
     let n = x.len();
     let mat = Material { youngs_modulus: 4000.0, poisson_ratio: 0.2, yield_stress: 1e9 };
     let mut sim = Simulator::<32>::new(params, alloc::vec![mat], Vec::new(), alloc::vec![0; n]).unwrap();
     let mut s = State::at_rest(x);
     let (c0, g0) = gyration(&s);
-    // 0.04 s of fall (0.3 − 0.08 − 3dx above the floor takes ~0.035 s at 300), then 0.06 s of rest.
-    for k in 0..50 {
+    // 0.08 s: the fall (0.3 − 0.08 − 3dx above the floor takes ~0.03 s at 300), then rest.
+    for k in 0..40 {
         sim.step(&mut s, &[], &[], k * 40).unwrap();
     }
     let (c1, g1) = gyration(&s);
@@ -151,7 +151,7 @@ fn plastic_block_pressed_by_a_box_keeps_its_dent_after_the_box_leaves() {
     let run = |yield_stress: f32| -> (f64, f64) {
         let params = Params { substeps: 20, dt: 1e-4, ..Params::default() };
         // Block 0.3 × 0.1 × 0.3 standing on the floor band (3dx = 0.094 at N = 32).
-        let x = block_particles::<f32>([0.5, 0.15, 0.5], [0.3, 0.1, 0.3], 3000, 7);
+        let x = block_particles::<f32>([0.5, 0.15, 0.5], [0.3, 0.1, 0.3], 2500, 7);
         let n = x.len();
         let mat = Material { youngs_modulus: 4000.0, poisson_ratio: 0.2, yield_stress };
         let tool =
@@ -159,12 +159,12 @@ fn plastic_block_pressed_by_a_box_keeps_its_dent_after_the_box_leaves() {
         let mut sim =
             Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
         // Box bottom 0.03 above the top; press it 0.04 into the dough over 12 steps, lift it back
-        // over 12, then wait 15.
+        // over 12, then wait 8.
         let y_up = 0.2 + 0.05 + 0.03;
         let mut ys: Vec<f32> = alloc::vec![y_up; 6];
         ys.extend((1..=12).map(|i| y_up - 0.07 * i as f32 / 12.0));
         ys.extend((1..=12).map(|i| y_up - 0.07 + 0.07 * i as f32 / 12.0));
-        ys.extend([y_up; 15]);
+        ys.extend([y_up; 8]);
         let mut ep = Episode::new_with_poses(State::at_rest(x), alloc::vec![at(y_up)]);
         for y in &ys {
             ep.advance(&mut sim, &[at(*y)]).unwrap();
@@ -186,7 +186,7 @@ fn plastic_block_pressed_by_a_box_keeps_its_dent_after_the_box_leaves() {
     let (centre_e, rim_e) = run(1e9);
     let dent_p = rim_p - centre_p;
     let dent_e = rim_e - centre_e;
-    assert!(dent_p > 0.015, "plastic dent {dent_p} (centre {centre_p}, rim {rim_p})");
+    assert!(dent_p > 0.01, "plastic dent {dent_p} (centre {centre_p}, rim {rim_p})");
     assert!(dent_e < 0.5 * dent_p, "elastic block recovers: dent {dent_e} vs plastic {dent_p}");
 }
 

@@ -95,7 +95,7 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         "checkpoint_bytes": ep.checkpoint_bytes(),
         "checkpoint_bytes_per_env_step": state_bytes,
         "checkpoint_bytes_250_steps": (HORIZON + 1) * state_bytes,
-        "backward_scratch_bytes": params.substeps * state_bytes,
+        "backward_scratch_bytes": (params.substeps + 1) * state_bytes + sim.tape_bytes(),
         "pose_grad_norm": pose_grad_norm.sqrt(),
         "stage_seconds": sim.stage_times(),
     }))
