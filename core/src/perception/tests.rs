@@ -76,6 +76,7 @@ fn scene_model_overfits_a_tiny_dataset() {
     let (_, model, _) = train_perception(&cfg, &set, 300, 2, 3e-3);
     let (loss, acc) = model.loss(&batch(&set, &[0, 1], &cfg), &Device::Cpu).unwrap();
     let loss: f32 = loss.to_scalar().unwrap();
+    std::println!("overfit cross-entropy {loss}, accuracy {acc}");
     assert!(loss < 0.15, "training loss {loss} (accuracy {acc})");
 }
 
@@ -188,6 +189,7 @@ fn scene_vae_reconstructs_triplanes_of_a_tiny_set() {
         opt.step(&total.backward().unwrap()).unwrap();
         mse = m.to_scalar().unwrap();
     }
+    std::println!("vae mse {mse}, plane energy {energy}");
     assert!(mse < 0.1 * energy, "mse {mse}, energy {energy}");
 }
 
