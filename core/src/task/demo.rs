@@ -132,13 +132,18 @@ struct TipTarget {
     qpos: [f32; NUM_JOINTS],
 }
 
-/// Folding: the fingers, straight and held together, point along the fold direction (the base yaws,
-/// helped by the wrist's deviation joint), slide in flat under the flap from its edge until the
-/// fingertips are near the centre line (the fingertips' lowest point dips 1.3–1.9 cm below the table
-/// plane: the fingers are thicker than the wrapper and a rounded edge at table height only pushes it),
-/// turn rigidly about the centre line (base pitch plus wrist flexion) until the flap stands past
-/// vertical, push it over toward the direction and lift away. Random per index: lateral offset, finger
-/// pitch while sliding, dip depth, insertion depth, turn angle, push distance.
+/// Folding (front, left, right): the fingers, straight and held together, point along the fold
+/// direction (the base yaws, helped by the wrist's deviation joint), slide in flat under the flap from
+/// its edge until the fingertips are near the centre line, turn rigidly about the centre line (base
+/// pitch plus wrist flexion) until the flap stands about vertical (86–97°), move on toward the direction
+/// so the flap falls over onto the other half, and lift away. Back: π of yaw does not fit the horizon
+/// (0.015 rad a step), so the fingers point −x, along the centre line, the little-finger side of the
+/// tilted hand slides in from the far edge, the hand rolls 80–86° about the centre line and moves on a
+/// little less. Deviation from the real task: the part sliding in dips below the table plane (y = 3/64)
+/// — its lowest point at y 0.028–0.034 (fingertips) or 0.005–0.011 (side of the hand) — because the hand
+/// is thicker than the wrapper and a rounded edge at table height only pushes it (the hand is kinematic:
+/// nothing stops it at the floor). Random per index: lateral offset, tilt while sliding in, dip,
+/// insertion depth, turn angle, final move.
 fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let dir = folding_direction(variant)?;
     let spec = TaskKind::Folding.spec();
@@ -154,12 +159,14 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     let yaw_q = Quat::from_rotation_y(yaw - deviation);
     let axis = Vec3::Y.cross(dir).normalize();
     let rot = |pitch: f32| Quat::from_axis_angle(axis, -pitch) * yaw_q;
-    let centre = Vec3::new(0.5, 0.0, 0.6);
+    let centre = FOLDING_CENTRE;
     let half = 0.16;
     // Random parameters of this demonstration.
     let lateral = rng.range_f32(-0.03, 0.03);
-    let phi = rng.range_f32(0.08, 0.16); // fingers pitched down while sliding in
-    let low = rng.range_f32(0.028, 0.034); // fingertips' lowest point while sliding in
+    // Tilt while sliding in (fingers down, or the leading side down), and the lowest point of the part
+    // sliding in.
+    let phi = rng.range_f32(0.08, 0.16);
+    let low = if sideways { rng.range_f32(0.005, 0.011) } else { rng.range_f32(0.028, 0.034) };
     let rho = rng.range_f32(0.13, 0.15); // insertion past the flap's edge
     let alpha = if sideways { rng.range_f32(1.4, 1.5) } else { rng.range_f32(1.5, 1.7) }; // turn
     let push = rng.range_f32(0.07, 0.09); // push of the standing flap toward `dir`
@@ -230,7 +237,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     // Push the standing flap over toward `dir`, then lift straight away.
     let last = targets.last()?;
     let (tip, pitch, q, s4) = (last.tip, last.pitch, last.qpos, last.step);
-    let pushed = tip + dir * push;
+    let pushed = tip + dir * if sideways { 0.4 * push } else { push };
     let k = if sideways { 0.8 } else { 1.0 };
     targets.push(TipTarget { step: s4 + 12.0 * k, tip: pushed, pitch, qpos: q });
     targets.push(TipTarget { step: s4 + 18.0 * k, tip: pushed + Vec3::Y * 0.06, pitch, qpos: q });
@@ -281,6 +288,18 @@ pub fn folding_goal(initial: &[[f32; 3]], dir: Vec3, centre: Vec3) -> Vec<[f32; 
         .collect()
 }
 
+/// Centre of the Folding wrapper in the xz plane (its centre line passes through it).
+pub const FOLDING_CENTRE: Vec3 = Vec3::new(0.5, 0.0, 0.6);
+
+/// The intended final shape of `task`/`variant` from the initial particles, for the tasks whose
+/// scripted demonstrator achieves it (Folding); `None` for the others and for unknown variants.
+pub fn goal(task: TaskKind, variant: &str, initial: &[[f32; 3]]) -> Option<Vec<[f32; 3]>> {
+    match task {
+        TaskKind::Folding => Some(folding_goal(initial, folding_direction(variant)?, FOLDING_CENTRE)),
+        _ => None,
+    }
+}
+
 /// Run `script` in `env` from its current state to the script's end (or the horizon), calling
 /// `each` after every step.
 pub fn run<const N: usize>(
@@ -297,13 +316,29 @@ pub fn run<const N: usize>(
     Ok(())
 }
 
-/// The shape a demonstration of `task`/`variant` intends, from the initial particles; `None` where
-/// no intended shape is defined yet.
-pub fn goal(task: TaskKind, variant: &str, initial: &[[f32; 3]]) -> Option<Vec<[f32; 3]>> {
-    match task {
-        TaskKind::Folding => {
-            Some(folding_goal(initial, folding_direction(variant)?, Vec3::new(0.5, 0.0, 0.6)))
-        }
-        _ => None,
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
+    use crate::task::EnvParams;
+
+    #[test]
+    fn a_folding_demo_folds_toward_its_goal_and_indices_differ() {
+        let params = EnvParams { particles_per_object: Some(600), ..EnvParams::default() };
+        let mut env: Env<64> = Env::new(TaskKind::Folding, params).unwrap();
+        let a = Script::new(TaskKind::Folding, "front", env.hands(), 0).unwrap();
+        let b = Script::new(TaskKind::Folding, "front", env.hands(), 1).unwrap();
+        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
+        assert_ne!(a.parameters, b.parameters);
+        assert!(a.steps() <= env.horizon());
+        let target = goal(TaskKind::Folding, "front", env.particles()).unwrap();
+        let sp = SinkhornParams::default();
+        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
+        run(&mut env, &a, |_, _| {}).unwrap();
+        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
+        let ni = (d0 - d1) / d0;
+        assert!(ni > 0.4, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
+        assert!(goal(TaskKind::Folding, "sideways", env.particles()).is_none());
+        assert!(goal(TaskKind::Bun, "default", env.particles()).is_none());
     }
 }
