@@ -77,7 +77,8 @@ pub fn run(a: Args) -> Result<()> {
     };
     let baseline = trajopt::optimise(&base)?;
     println!("[3/3] refinement of the demonstration ({} iterations)", a.iterations);
-    // The demonstration's actions at the optimisation's particle count.
+    // The demonstration's actions at the optimisation's particle count. A small step: Adam moves every
+    // action by about lr in its first iterations, and 250 steps of drift undo a delicate fold.
     let refine =
         trajopt::Args { init: Some(demo.file.clone()), output: dir.join("refined.npz"), lr: 0.02, ..base };
     let refined = trajopt::optimise(&refine)?;

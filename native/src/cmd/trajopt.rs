@@ -69,6 +69,9 @@ pub struct Outcome {
     pub d0: f64,
     /// Normalized improvement of the optimised trajectory.
     pub normalized_improvement: f64,
+    /// Normalized improvement of the initial actions (zero actions, or the init trajectory's) in
+    /// the same scene, for comparison.
+    pub initial_normalized_improvement: f64,
     /// Files written.
     pub files: Vec<PathBuf>,
 }
@@ -98,6 +101,16 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     if let Some(s) = a.steps {
         actions.resize(s * dim, 0.0);
     }
+    // Score of the initial actions in this scene (the baseline every optimisation is compared to).
+    let sp = SinkhornParams::default();
+    let sub = |x: &[[f32; 3]], s| sinkhorn::subsample(x, 3000, s);
+    let g = sub(&goal, 2);
+    let d0 = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    for act in actions.chunks(dim) {
+        env.step(act)?;
+    }
+    let d_init = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    env.reset(seed)?;
     let p = TrajOptParams { lr: a.lr, iterations: a.iterations, ..TrajOptParams::default() };
     let pb = crate::util::progress(a.iterations as u64, "trajopt");
     let r = trajopt::optimise(&mut env, &goal, &actions, &p, |it| {
@@ -111,10 +124,6 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     let meta = serde_json::json!({ "lr": a.lr, "iterations": a.iterations, "init": a.init, "goal": a.goal });
     let variant = init.as_ref().map_or("default".to_string(), |t| t.meta.variant.clone());
     let mut rec = Recorder::new(&env, &variant, seed, source, meta, 5);
-    let sp = SinkhornParams::default();
-    let sub = |x: &[[f32; 3]], s| sinkhorn::subsample(x, 3000, s);
-    let g = sub(&goal, 2);
-    let d0 = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
     for act in r.actions.chunks(dim) {
         env.step(act)?;
         rec.record(&env, act);
@@ -139,6 +148,7 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
         sinkhorn: [d0, d_final],
         d0,
         normalized_improvement: NormalizedImprovement::new(d0, d_final).value(),
+        initial_normalized_improvement: NormalizedImprovement::new(d0, d_init).value(),
         files: vec![a.output.clone(), png, json],
     })
 }
