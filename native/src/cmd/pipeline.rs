@@ -101,9 +101,11 @@ pub fn run(a: Args) -> Result<()> {
         dir.join("trajopt.npz").display()
     );
     println!(
-        "  refined demonstration   {:.3}  ({})",
+        "  refined demonstration   {:.3}  ({}; unrefined, in the same {}-particle scene: {:.3})",
         refined.normalized_improvement,
-        dir.join("refined.npz").display()
+        dir.join("refined.npz").display(),
+        a.opt_particles,
+        refined.initial_normalized_improvement
     );
     if let Some(g) = &demo.gif {
         println!("render: {}", g.display());
