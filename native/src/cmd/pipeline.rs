@@ -80,7 +80,7 @@ pub fn run(a: Args) -> Result<()> {
     // The demonstration's actions at the optimisation's particle count. A small step: Adam moves every
     // action by about lr in its first iterations, and 250 steps of drift undo a delicate fold.
     let refine =
-        trajopt::Args { init: Some(demo.file.clone()), output: dir.join("refined.npz"), lr: 0.02, ..base };
+        trajopt::Args { init: Some(demo.file.clone()), output: dir.join("refined.npz"), lr: 0.002, ..base };
     let refined = trajopt::optimise(&refine)?;
     let summary = serde_json::json!({
         "task": a.task,
