@@ -137,6 +137,21 @@ pub fn subsample(points: &[[f32; 3]], n: usize, seed: u64) -> Vec<[f32; 3]> {
     idx[..n].iter().map(|&i| points[i as usize]).collect()
 }
 
+/// The score of `points` against `goal` as the project reports it: the Sinkhorn divergence between
+/// seeded subsamples of `n` points each (seed 1 for `points`, 2 for `goal`, so a goal is subsampled
+/// the same way every time), or between the full clouds when `n` is 0.
+pub fn score_against(
+    points: &[[f32; 3]],
+    goal: &[[f32; 3]],
+    n: usize,
+    params: &SinkhornParams,
+) -> Result<f64, SinkhornError> {
+    if n == 0 {
+        return sinkhorn_divergence(points, goal, params);
+    }
+    sinkhorn_divergence(&subsample(points, n, 1), &subsample(goal, n, 2), params)
+}
+
 /// The debiased Sinkhorn divergence `S(a, b)` between two uniformly weighted clouds (metres),
 /// as geomloss `SamplesLoss("sinkhorn", p=1, blur, scaling, debias=True)` (tensorized backend).
 pub fn sinkhorn_divergence(

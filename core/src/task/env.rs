@@ -254,13 +254,8 @@ impl<const N: usize> Env<N> {
     /// `params.score_points` points (the full clouds when that is 0). 0 without a goal.
     pub fn score(&self) -> Result<f64, EnvError> {
         let Some(goal) = &self.goal else { return Ok(0.0) };
-        let n = self.params.score_points;
-        let (a, b) = if n == 0 {
-            (self.state.x.clone(), goal.clone())
-        } else {
-            (sinkhorn::subsample(&self.state.x, n, 1), sinkhorn::subsample(goal, n, 2))
-        };
-        sinkhorn::sinkhorn_divergence(&a, &b, &self.params.sinkhorn).map_err(EnvError::Score)
+        sinkhorn::score_against(&self.state.x, goal, self.params.score_points, &self.params.sinkhorn)
+            .map_err(EnvError::Score)
     }
 
     /// Save the episode's state.

@@ -95,16 +95,8 @@ pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
             let file = a.output.join(format!("{}_{variant}_{index:02}.npz", a.task));
             traj::write(&file, &t)?;
             let sp = SinkhornParams::default();
-            let sub = |x: &[[f32; 3]], s| {
-                if a.score_points == 0 {
-                    x.to_vec()
-                } else {
-                    sinkhorn::subsample(x, a.score_points, s)
-                }
-            };
-            let g = sub(&goal, 2);
-            let d0 = sinkhorn::sinkhorn_divergence(&sub(&t.frames[0], 1), &g, &sp)?;
-            let d_final = sinkhorn::sinkhorn_divergence(&sub(&t.final_state.x, 1), &g, &sp)?;
+            let d0 = sinkhorn::score_against(&t.frames[0], &goal, a.score_points, &sp)?;
+            let d_final = sinkhorn::score_against(&t.final_state.x, &goal, a.score_points, &sp)?;
             let ni = NormalizedImprovement::new(d0, d_final).value();
             let gif = if a.render {
                 Some(traj::save_renders(&t, &file.with_extension(""), 320, 240, 6)?)

@@ -48,6 +48,9 @@ pub struct Args {
     pub output: PathBuf,
 }
 
+/// Points per cloud of the reported Sinkhorn scores (seeded subsamples, as `dexdeform demos`).
+const SCORE_POINTS: usize = 3000;
+
 /// Read goal particles from a `.ply` or a trajectory `.npz`.
 pub fn read_goal(path: &Path) -> Result<Vec<[f32; 3]>> {
     if path.extension().is_some_and(|e| e == "npz") {
@@ -103,13 +106,12 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     }
     // Score of the initial actions in this scene (the baseline every optimisation is compared to).
     let sp = SinkhornParams::default();
-    let sub = |x: &[[f32; 3]], s| sinkhorn::subsample(x, 3000, s);
-    let g = sub(&goal, 2);
-    let d0 = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    let score = |x: &[[f32; 3]]| sinkhorn::score_against(x, &goal, SCORE_POINTS, &sp);
+    let d0 = score(env.particles())?;
     for act in actions.chunks(dim) {
         env.step(act)?;
     }
-    let d_init = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    let d_init = score(env.particles())?;
     env.reset(seed)?;
     let p = TrajOptParams { lr: a.lr, iterations: a.iterations, ..TrajOptParams::default() };
     let pb = crate::util::progress(a.iterations as u64, "trajopt");
@@ -129,7 +131,7 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
         rec.record(&env, act);
     }
     let t = rec.finish(&env);
-    let d_final = sinkhorn::sinkhorn_divergence(&sub(env.particles(), 1), &g, &sp)?;
+    let d_final = score(env.particles())?;
     traj::write(&a.output, &t)?;
     let losses: Vec<f64> = r.history.iter().map(|h| h.loss).collect();
     let png = a.output.with_file_name(format!("{}_loss.png", stem(&a.output)));
