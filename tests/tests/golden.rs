@@ -53,3 +53,22 @@ portable_test! {
 }
 
 const GOLDEN_MPM_PRESS: u64 = 0xcfce7493a151afe2;
+
+portable_test! {
+    /// The Sinkhorn score of two seeded 700-point clouds is the same f64 bits natively (AVX-512 or
+    /// AVX2 kernel, one or more threads) and in the browser (the portable wasm32 kernel): the score a
+    /// goal reports does not depend on where it was computed.
+    fn sinkhorn_score_is_golden() {
+        use dexdeform_core::metric::{sinkhorn_divergence, SinkhornParams};
+        let cloud = |stream: u64, lo: [f32; 3], hi: [f32; 3]| -> Vec<[f32; 3]> {
+            let mut rng = Pcg32::new(31, stream);
+            (0..700).map(|_| [0, 1, 2].map(|k| rng.range_f32(lo[k], hi[k]))).collect()
+        };
+        let a = cloud(1, [0.35, 0.05, 0.45], [0.65, 0.15, 0.75]);
+        let b = cloud(2, [0.40, 0.05, 0.40], [0.70, 0.25, 0.60]);
+        let s = sinkhorn_divergence(&a, &b, &SinkhornParams::default()).unwrap();
+        assert_eq!(s.to_bits(), GOLDEN_SINKHORN, "value {s} bits {:#018x}", s.to_bits());
+    }
+}
+
+const GOLDEN_SINKHORN: u64 = 0x3fbcda0d0a834f8f;

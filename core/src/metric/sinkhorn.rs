@@ -388,7 +388,7 @@ fn sqrt32(x: f32) -> f32 {
 }
 
 /// `2^x` in f32 for `x <= SAFE`: round `x` to the nearest integer `n` (magic-number trick),
-/// Taylor polynomial of degree 6 for `2^r`, `|r| <= 1/2` (relative error < 2e-7), times `2^n` built
+/// a degree-5 polynomial for `2^r`, `|r| <= 1/2` (relative error < 2e-7), times `2^n` built
 /// from its bits. Below -126 it returns `2^-126`-ish (negligible next to the row's largest term, 1).
 /// Plain adds and multiplies only (no FMA), so it gives the same bits on every target and
 /// vectorises.
@@ -401,13 +401,13 @@ fn pow2(x: f32) -> f32 {
     let n = t - MAGIC;
     let ni = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
     let r = x - n;
-    // (ln 2)^k / k!
-    let mut p = 1.540_353_e-4f32;
-    p = p * r + 1.333_355_8e-3;
-    p = p * r + 9.618_129e-3;
-    p = p * r + 5.550_411e-2;
-    p = p * r + 2.402_265e-1;
-    p = p * r + core::f32::consts::LN_2;
+    // Degree-5 fit of 2^r on [−1/2, 1/2] with the constant fixed at 1 (Lawson's weighted least
+    // squares on the relative error): 1.8e-7 in f32, as good as degree-6 Taylor, one step cheaper.
+    let mut p = 1.326_472_7e-3f32;
+    p = p * r + 9.671_513e-3;
+    p = p * r + 5.550_733_6e-2;
+    p = p * r + 2.402_224_2e-1;
+    p = p * r + 6.931_470_e-1;
     let e = p * r + 1.0;
     e * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
 }
@@ -541,54 +541,85 @@ fn group_generic(k: &Kernel<'_>, g: usize, out: &mut [f64], ub: &mut [f32], orde
     }
     order.sort_unstable_by(|&p, &q| ub[q as usize].total_cmp(&ub[p as usize]).then(p.cmp(&q)));
 
+    // Every point of the row group lies within `diam` of the group's box corner-to-corner, so its
+    // own bound on a column block is at least the group's bound minus `diam·k2`: where that still
+    // clears the cut (with a margin of one exponent unit for rounding) the per-row test is skipped
+    // — it could not skip the block.
+    let diam = {
+        let d = [ghi[0] - glo[0], ghi[1] - glo[1], ghi[2] - glo[2]];
+        sqrt32(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * k.k2 + 1.0
+    };
     let mut buf = [0.0f32; BLOCK];
     for (r, o) in out.iter_mut().enumerate() {
         let s = g * BLOCK + r;
-        let (px, py, pz) = (rows.xs[s], rows.ys[s], rows.zs[s]);
-        let mut m = f32::NEG_INFINITY;
-        let mut acc = [0.0f64; LANES];
-        for &b in order.iter() {
-            let b = b as usize;
-            if ub[b] < m - k.cut {
-                break;
-            }
-            // Per-row bound: distance from this point to the block's box.
-            let (lo, hi) = (cols.lo[b], cols.hi[b]);
-            let dx = gap(px, px, lo[0], hi[0]);
-            let dy = gap(py, py, lo[1], hi[1]);
-            let dz = gap(pz, pz, lo[2], hi[2]);
-            let d2 = dx * dx + dy * dy + dz * dz;
-            let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
-            if k.hmax[b] - sqrt32(d2) * k.k2 < m - k.cut {
-                continue;
-            }
-            let range = b * BLOCK..(b + 1) * BLOCK;
-            let (xs, ys, zs, h) =
-                (&cols.xs[range.clone()], &cols.ys[range.clone()], &cols.zs[range.clone()], &k.h[range]);
-            if m > f32::NEG_INFINITY {
-                // Single pass with the current shift; redo the block if it holds a much larger term.
-                let (part, over) = block_single(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, m);
-                if over <= SAFE {
-                    for l in 0..LANES {
-                        acc[l] += f64::from(part[l]);
-                    }
-                    continue;
-                }
-            }
-            let bm = block_exponents(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, &mut buf);
-            if bm > m {
-                if m > f32::NEG_INFINITY {
-                    let scale = f64::from(pow2(m - bm));
-                    for a in &mut acc {
-                        *a *= scale;
-                    }
-                }
-                m = bm;
-            }
-            block_sum(&buf, m, &mut acc);
-        }
+        let p = [rows.xs[s], rows.ys[s], rows.zs[s]];
+        let (m, acc) = row(k, order, ub, p, diam, &mut buf);
         *o = -k.eps * (f64::from(m) * core::f64::consts::LN_2 + libm::log(reduce_lanes(acc)));
     }
+}
+
+/// Whether column block `b` can be skipped for the row point `p`: its exponents' upper bound from
+/// the distance of `p` to the block's box lies more than the cut below the running maximum `m`.
+#[inline(always)]
+fn row_skips(k: &Kernel<'_>, b: usize, p: [f32; 3], m: f32) -> bool {
+    let (lo, hi) = (k.cols.lo[b], k.cols.hi[b]);
+    let dx = gap(p[0], p[0], lo[0], hi[0]);
+    let dy = gap(p[1], p[1], lo[1], hi[1]);
+    let dz = gap(p[2], p[2], lo[2], hi[2]);
+    let d2 = dx * dx + dy * dy + dz * dz;
+    let d2 = if d2 < k.min_sq { k.min_sq } else { d2 };
+    k.hmax[b] - sqrt32(d2) * k.k2 < m - k.cut
+}
+
+/// One row's shift (base-2 exponent) and f64 lane sums: the first block evaluated sets the shift;
+/// later blocks take one pass with it, and one holding a term more than [`SAFE`] above it is redone
+/// in two passes with a raised shift.
+#[inline(always)]
+fn row(
+    k: &Kernel<'_>,
+    order: &[u32],
+    ub: &[f32],
+    p: [f32; 3],
+    diam: f32,
+    buf: &mut [f32; BLOCK],
+) -> (f32, [f64; LANES]) {
+    let cols = k.cols;
+    let (px, py, pz) = (p[0], p[1], p[2]);
+    let mut m = f32::NEG_INFINITY;
+    let mut acc = [0.0f64; LANES];
+    for &b in order.iter() {
+        let b = b as usize;
+        if ub[b] < m - k.cut {
+            break;
+        }
+        if ub[b] - diam < m - k.cut && row_skips(k, b, p, m) {
+            continue;
+        }
+        let range = b * BLOCK..(b + 1) * BLOCK;
+        let (xs, ys, zs, h) =
+            (&cols.xs[range.clone()], &cols.ys[range.clone()], &cols.zs[range.clone()], &k.h[range]);
+        if m > f32::NEG_INFINITY {
+            let (part, over) = block_single(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, m);
+            if !over {
+                for l in 0..LANES {
+                    acc[l] += f64::from(part[l]);
+                }
+                continue;
+            }
+        }
+        let bm = block_exponents(px, py, pz, xs, ys, zs, h, k.k2, k.min_sq, buf);
+        if bm > m {
+            if m > f32::NEG_INFINITY {
+                let scale = f64::from(pow2(m - bm));
+                for a in &mut acc {
+                    *a *= scale;
+                }
+            }
+            m = bm;
+        }
+        block_sum(buf, m, &mut acc);
+    }
+    (m, acc)
 }
 
 /// Sum of the lanes in a fixed pairwise order.
@@ -674,7 +705,7 @@ fn block_single(
     k2: f32,
     min_sq: f32,
     m: f32,
-) -> ([f32; LANES], f32) {
+) -> ([f32; LANES], bool) {
     let (xs, ys, zs, h) = (&xs[..BLOCK], &ys[..BLOCK], &zs[..BLOCK], &h[..BLOCK]);
     let mut part = [0.0f32; LANES];
     let mut mx = [f32::NEG_INFINITY; LANES];
@@ -691,14 +722,11 @@ fn block_single(
             part[l] += pow2(x);
         }
     }
-    let mut w = LANES / 2;
-    while w > 0 {
-        for l in 0..w {
-            mx[l] = if mx[l + w] > mx[l] { mx[l + w] } else { mx[l] };
-        }
-        w /= 2;
+    let mut over = 0u32;
+    for x in mx {
+        over |= u32::from(x > SAFE);
     }
-    (part, mx[0])
+    (part, over != 0)
 }
 
 #[cfg(test)]
