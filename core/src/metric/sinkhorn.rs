@@ -407,7 +407,7 @@ fn pow2(x: f32) -> f32 {
     p = p * r + 9.671_513e-3;
     p = p * r + 5.550_733_6e-2;
     p = p * r + 2.402_224_2e-1;
-    p = p * r + 6.931_470_e-1;
+    p = p * r + f32::from_bits(0x3f31_7215); // 0.693_147_0, three ulps below ln 2: the fit's value
     let e = p * r + 1.0;
     e * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
 }
