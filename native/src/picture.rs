@@ -63,7 +63,7 @@ pub struct Series<'a> {
 /// colours in order; the caller names them in the file name or a JSON beside it.
 pub fn line_plot(series: &[Series<'_>], log_y: bool, width: usize, height: usize) -> Image {
     let mut img = Image { width, height, rgb: vec![255; width * height * 3] };
-    let (l, r, t, b) = (50usize, 15usize, 15usize, 35usize);
+    let (l, r, t, b) = (62usize, 15usize, 15usize, 35usize);
     let tf = |v: f64| if log_y { v.max(1e-300).log10() } else { v };
     let finite: Vec<f64> =
         series.iter().flat_map(|s| s.values.iter().copied().filter(|v| v.is_finite())).collect();
@@ -91,6 +91,18 @@ pub fn line_plot(series: &[Series<'_>], log_y: bool, width: usize, height: usize
         let x = l as f64 + pw * k as f64 / 4.0;
         draw_line(&mut img, (x, (height - b) as f64), (x, (height - b) as f64 + 5.0), grey);
     }
+    // Tick labels: y values (log scale: the value itself) and x indices.
+    for k in 0..=4 {
+        let y = t as f64 + ph * k as f64 / 4.0;
+        let v = hi - (hi - lo) * k as f64 / 4.0;
+        let label = tick_label(if log_y { 10f64.powf(v) } else { v });
+        let w = label.len() * 8;
+        draw_text(&mut img, &label, (l as isize - 7 - w as isize).max(0), y as isize - 5, grey);
+        let i = ((n - 1) as f64 * k as f64 / 4.0).round() as usize;
+        let x = l as f64 + pw * k as f64 / 4.0;
+        let label = i.to_string();
+        draw_text(&mut img, &label, x as isize - (label.len() * 4) as isize, (height - b) as isize + 9, grey);
+    }
     for s in series {
         for i in 1..s.values.len() {
             let (a, c) = (s.values[i - 1], s.values[i]);
@@ -100,6 +112,69 @@ pub fn line_plot(series: &[Series<'_>], log_y: bool, width: usize, height: usize
         }
     }
     img
+}
+
+/// A tick value in at most 6 characters: fixed point for 0.01 ≤ |v| < 10⁴, else mantissa-e-exponent.
+fn tick_label(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if (0.01..10_000.0).contains(&a) {
+        let digits = if a >= 100.0 {
+            0
+        } else if a >= 10.0 {
+            1
+        } else if a >= 1.0 {
+            2
+        } else {
+            3
+        };
+        format!("{v:.digits$}")
+    } else {
+        format!("{v:.0e}")
+    }
+}
+
+/// 3×5 pixel glyphs (rows top to bottom, 3 bits each, left bit first) for digits, '.', '-' and 'e'.
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [0b111, 0b101, 0b101, 0b101, 0b111],
+        '1' => [0b010, 0b110, 0b010, 0b010, 0b111],
+        '2' => [0b111, 0b001, 0b111, 0b100, 0b111],
+        '3' => [0b111, 0b001, 0b111, 0b001, 0b111],
+        '4' => [0b101, 0b101, 0b111, 0b001, 0b001],
+        '5' => [0b111, 0b100, 0b111, 0b001, 0b111],
+        '6' => [0b111, 0b100, 0b111, 0b101, 0b111],
+        '7' => [0b111, 0b001, 0b010, 0b010, 0b010],
+        '8' => [0b111, 0b101, 0b111, 0b101, 0b111],
+        '9' => [0b111, 0b101, 0b111, 0b001, 0b111],
+        '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
+        '-' => [0b000, 0b000, 0b111, 0b000, 0b000],
+        'e' => [0b000, 0b111, 0b111, 0b100, 0b111],
+        _ => return None,
+    })
+}
+
+/// Draw `text` with its top-left corner at `(x, y)`, glyphs scaled 2×, 8 pixels a character.
+fn draw_text(img: &mut Image, text: &str, x: isize, y: isize, c: [u8; 3]) {
+    for (i, ch) in text.chars().enumerate() {
+        let Some(g) = glyph(ch) else { continue };
+        for (row, bits) in g.iter().enumerate() {
+            for col in 0..3 {
+                if bits & (0b100 >> col) == 0 {
+                    continue;
+                }
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let px = x + i as isize * 8 + col as isize * 2 + dx;
+                    let py = y + row as isize * 2 + dy;
+                    if px >= 0 && py >= 0 && (px as usize) < img.width && (py as usize) < img.height {
+                        let k = (py as usize * img.width + px as usize) * 3;
+                        img.rgb[k..k + 3].copy_from_slice(&c);
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn draw_line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
@@ -127,6 +202,15 @@ mod tests {
         let img = line_plot(&[Series { values: &v, color: [200, 30, 30] }], true, 320, 200);
         let red = img.rgb.chunks(3).filter(|p| p == &[200, 30, 30]).count();
         assert!(red > 200, "{red} red pixels");
+        // The tick labels are drawn: the left margin holds grey label pixels.
+        let grey = (0..img.height)
+            .flat_map(|y| (0..50).map(move |x| (y, x)))
+            .filter(|&(y, x)| img.rgb[(y * 320 + x) * 3..][..3] == [90, 90, 90])
+            .count();
+        assert!(grey > 100, "{grey} label pixels");
+        assert_eq!(tick_label(8.4312), "8.43");
+        assert_eq!(tick_label(0.000123), "1e-4");
+        assert_eq!(tick_label(-2.5), "-2.50");
         let bytes = png_bytes(&img).unwrap();
         let dec = png::Decoder::new(std::io::Cursor::new(bytes));
         let reader = dec.read_info().unwrap();

@@ -99,8 +99,28 @@ impl<T: Real> HandEpisode<T> {
         sim: &mut Simulator<N, T>,
         seeds: &[(usize, State<T>)],
     ) -> Result<HandEpisodeGrad<T>, CoupledError> {
+        self.backward_with_poses(rig, sim, seeds, &[])
+    }
+
+    /// [`Self::backward`] plus a loss term on the colliders' positions themselves:
+    /// `position_grads[k][c]` = ∂L/∂(position of collider `c` at boundary `k`), added to what the
+    /// material sends back (missing entries count as zero).
+    pub fn backward_with_poses<const N: usize>(
+        &self,
+        rig: &Rig,
+        sim: &mut Simulator<N, T>,
+        seeds: &[(usize, State<T>)],
+        position_grads: &[Vec<Vec3>],
+    ) -> Result<HandEpisodeGrad<T>, CoupledError> {
         let g = self.episode.backward(sim, seeds)?;
-        let gp: Vec<Vec<PoseGrad>> = g.poses.iter().map(|p| pose_grads(p)).collect();
+        let mut gp: Vec<Vec<PoseGrad>> = g.poses.iter().map(|p| pose_grads(p)).collect();
+        for (k, extra) in position_grads.iter().enumerate() {
+            if let Some(row) = gp.get_mut(k) {
+                for (p, e) in row.iter_mut().zip(extra) {
+                    p.position += *e;
+                }
+            }
+        }
         let hg = rig.backward(&self.rollout, &self.actions, &gp)?;
         Ok(HandEpisodeGrad { actions: hg.actions, hands: hg.initial, particles: g.initial })
     }

@@ -6,6 +6,10 @@
 use alloc::vec;
 use alloc::vec::Vec;
 
+use glam::Vec3;
+
+use crate::geom::{Pose, Shape};
+
 /// Weights of the shape loss. Defaults are PlasticineLab's (`loss.weight` in its env configs:
 /// density 10, sdf 10).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -187,6 +191,75 @@ impl<const N: usize> ShapeLoss<N> {
             })
             .collect();
         (loss, grad)
+    }
+}
+
+/// The contact term that lets trajectory optimisation start from actions that never touch the
+/// material (PlasticineLab's contact loss, for hands): for every step boundary `k` and every
+/// fingertip collider `c`, the gap `d = max(0, min_i sdf_c(x_i))` between the fingertip and the
+/// nearest particle of the material at that boundary; the loss is `weight · mean_{k,c} d`. Its
+/// gradient is taken with respect to the fingertip's position only (the particles and the rotation
+/// are held fixed): it moves each fingertip toward the nearest material and vanishes on contact.
+/// Deviation: PlasticineLab scores each tool's gap on the final state only; summed over every step,
+/// the hand reaches the material early enough for the shape loss to act over the rest of the episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ContactLoss {
+    /// Weight (loss per metre of mean gap).
+    pub weight: f64,
+    /// Indices of the fingertip colliders among all colliders.
+    pub fingertips: Vec<usize>,
+}
+
+impl ContactLoss {
+    /// The contact term over `fingertips` (collider indices) with `weight`.
+    pub fn new(weight: f64, fingertips: Vec<usize>) -> Self {
+        Self { weight, fingertips }
+    }
+
+    /// The loss of collider poses `poses[k]` (every collider at boundary `k`) against the particles
+    /// `particles(k)` at that boundary, and its gradient on every collider's position
+    /// (`grads[k][c]`, zero for the non-fingertip colliders).
+    pub fn eval<'a>(
+        &self,
+        shapes: &[Shape],
+        poses: &[Vec<Pose>],
+        particles: impl Fn(usize) -> &'a [[f32; 3]],
+    ) -> (f64, Vec<Vec<Vec3>>) {
+        let mut grads: Vec<Vec<Vec3>> = poses.iter().map(|p| vec![Vec3::ZERO; p.len()]).collect();
+        let terms = (poses.len() * self.fingertips.len()).max(1) as f64;
+        let mut loss = 0.0;
+        for (k, pk) in poses.iter().enumerate() {
+            let x = particles(k);
+            for &c in &self.fingertips {
+                let (Some(pose), Some(shape)) = (pk.get(c), shapes.get(c)) else { continue };
+                // The nearest particle by signed distance to the fingertip's surface.
+                let mut best = (f32::INFINITY, Vec3::ZERO);
+                for p in x {
+                    let v = Vec3::from(*p);
+                    let d = shape.sdf(pose.inverse_transform_point(v));
+                    if d < best.0 {
+                        best = (d, v);
+                    }
+                }
+                if best.0 > 0.0 && best.0.is_finite() {
+                    loss += f64::from(best.0);
+                    // d(gap)/d(position) = −∇sdf at the particle (moving the collider by δ moves
+                    // the particle by −δ in its frame); ∇sdf by central differences of the
+                    // analytic distance, 1e-4 sim units.
+                    let h = 1e-4f32;
+                    let g = Vec3::from_array(core::array::from_fn(|a| {
+                        let mut e = Vec3::ZERO;
+                        e[a] = h;
+                        let plus = shape.sdf(pose.inverse_transform_point(best.1 + e));
+                        let minus = shape.sdf(pose.inverse_transform_point(best.1 - e));
+                        (plus - minus) / (2.0 * h)
+                    }));
+                    let dir = g.normalize_or_zero();
+                    grads[k][c] = -dir * (self.weight / terms) as f32;
+                }
+            }
+        }
+        (self.weight * loss / terms, grads)
     }
 }
 

@@ -7,8 +7,9 @@ use alloc::vec;
 use alloc::vec::Vec;
 
 use super::env::{Env, EnvError};
-use super::loss::{ShapeLoss, ShapeLossParams};
-use crate::hand::coupling::{self, CoupledError};
+use super::loss::{ContactLoss, ShapeLoss, ShapeLossParams};
+use crate::hand::coupling::{self, CoupledError, HandEpisode};
+use crate::hand::{control::Rig, HandModel};
 use crate::mpm::State;
 
 /// Settings of the optimiser. Defaults are PlasticineLab's TrajOpt (Adam, lr 0.1).
@@ -24,11 +25,27 @@ pub struct TrajOptParams {
     pub beta2: f32,
     /// Shape loss weights.
     pub loss: ShapeLossParams,
+    /// Weight of the fingertip contact term ([`ContactLoss`], loss per metre of mean gap); 0 turns
+    /// it off. Default 1: a hand 10 cm from the dough costs 0.1, small next to the shape loss
+    /// (≈ 8 on a Folding goal), so once the fingers touch, the shape decides.
+    #[serde(default = "default_contact")]
+    pub contact: f64,
+}
+
+fn default_contact() -> f64 {
+    1.0
 }
 
 impl Default for TrajOptParams {
     fn default() -> Self {
-        Self { lr: 0.1, iterations: 50, beta1: 0.9, beta2: 0.999, loss: ShapeLossParams::default() }
+        Self {
+            lr: 0.1,
+            iterations: 50,
+            beta1: 0.9,
+            beta2: 0.999,
+            loss: ShapeLossParams::default(),
+            contact: default_contact(),
+        }
     }
 }
 
@@ -37,8 +54,12 @@ impl Default for TrajOptParams {
 pub struct Iteration {
     /// Iteration index.
     pub iteration: usize,
-    /// Shape loss of the actions before this iteration's update.
+    /// Loss of the actions before this iteration's update (shape + contact).
     pub loss: f64,
+    /// Its shape part.
+    pub shape_loss: f64,
+    /// Its contact part.
+    pub contact_loss: f64,
     /// Norm of the action gradient.
     pub grad_norm: f64,
 }
@@ -80,21 +101,33 @@ pub fn optimise<const N: usize>(
     let (mut m, mut v) = (vec![0.0f32; x.len()], vec![0.0f32; x.len()]);
     let mut best = (f64::INFINITY, x.clone());
     let mut history = Vec::with_capacity(params.iterations);
+    let contact = ContactLoss::new(params.contact, fingertips(&rig));
+    let shapes = rig.shapes();
+    let total = |ep: &HandEpisode| -> (f64, f64, Vec<[f64; 3]>, Vec<Vec<glam::Vec3>>) {
+        let (ls, g) = loss.eval(&ep.episode.last().x);
+        let (lc, gc) = if params.contact > 0.0 {
+            contact.eval(&shapes, &ep.rollout.poses, |k| ep.episode.state(k).x.as_slice())
+        } else {
+            (0.0, Vec::new())
+        };
+        (ls, lc, g, gc)
+    };
     for it in 0..params.iterations {
         let sim = env.simulator_mut();
         let ep = coupling::run(&rig, sim, &hands, start.clone(), &x).map_err(coupled(0))?;
-        let last = ep.episode.last();
-        let (l, g) = loss.eval(&last.x);
+        let (ls, lc, g, gc) = total(&ep);
+        let l = ls + lc;
         if l < best.0 {
             best = (l, x.clone());
         }
+        let last = ep.episode.last();
         let mut seed = State::zeros(last.len());
         for (s, gp) in seed.x.iter_mut().zip(&g) {
             *s = [gp[0] as f32, gp[1] as f32, gp[2] as f32];
         }
-        let grad = ep.backward(&rig, sim, &[(steps, seed)]).map_err(coupled(steps))?;
+        let grad = ep.backward_with_poses(&rig, sim, &[(steps, seed)], &gc).map_err(coupled(steps))?;
         let gn = libm::sqrt(grad.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>());
-        let rec = Iteration { iteration: it, loss: l, grad_norm: gn };
+        let rec = Iteration { iteration: it, loss: l, shape_loss: ls, contact_loss: lc, grad_norm: gn };
         history.push(rec);
         progress(&rec);
         // Adam, then project onto the action box.
@@ -110,11 +143,26 @@ pub fn optimise<const N: usize>(
     }
     // Evaluate the final update too.
     let ep = coupling::run(&rig, env.simulator_mut(), &hands, start, &x).map_err(coupled(0))?;
-    let (l, _) = loss.eval(&ep.episode.last().x);
+    let (ls, lc, _, _) = total(&ep);
+    let l = ls + lc;
     if l < best.0 {
         best = (l, x);
     }
     Ok(TrajOptResult { actions: best.1, loss: best.0, history })
+}
+
+/// Indices (among all the rig's colliders) of the fingertip colliders: the distal capsules.
+pub fn fingertips(rig: &Rig) -> Vec<usize> {
+    let mut out = Vec::new();
+    for (h, hand) in rig.hands.iter().enumerate() {
+        let (_, colliders) = HandModel::tables(hand.model.side);
+        for (c, spec) in colliders.iter().enumerate() {
+            if spec.name.ends_with("distal") {
+                out.push(h * colliders.len() + c);
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -145,5 +193,31 @@ mod tests {
         let first = r.history[0].loss;
         assert!(r.history[0].grad_norm > 0.0, "a touching press gets a gradient");
         assert!(r.loss < 0.9 * first, "loss {first} → {}", r.loss);
+    }
+
+    #[test]
+    fn from_zero_actions_the_contact_term_brings_the_fingers_to_the_dough() {
+        // The TrajOpt baseline from zero actions: without the contact term the hand never touches
+        // the dough and the gradient is exactly zero; with it the fingertips move toward the dough
+        // and the contact gap shrinks.
+        let params = EnvParams { particles_per_object: Some(300), ..EnvParams::default() };
+        let mut env = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        let goal = env.particles().iter().map(|p| [p[0], p[1] * 0.5, p[2]]).collect::<Vec<_>>();
+        let zeros = vec![0.0f32; 12 * env.action_dim()];
+        let off = TrajOptParams { iterations: 1, contact: 0.0, ..TrajOptParams::default() };
+        let r = optimise(&mut env, &goal, &zeros, &off, |_| {}).unwrap();
+        assert_eq!(r.history[0].grad_norm, 0.0, "no contact, no gradient");
+        assert_eq!(fingertips(env.rig()).len(), 5);
+        let on = TrajOptParams { iterations: 6, ..TrajOptParams::default() };
+        let r = optimise(&mut env, &goal, &zeros, &on, |_| {}).unwrap();
+        let (first, last) = (r.history[0], r.history[5]);
+        assert!(first.grad_norm > 0.0 && first.contact_loss > 0.0);
+        assert!(
+            last.contact_loss < 0.8 * first.contact_loss,
+            "gap {} → {}",
+            first.contact_loss,
+            last.contact_loss
+        );
+        assert!(r.loss < first.loss);
     }
 }

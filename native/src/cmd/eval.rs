@@ -26,6 +26,12 @@ pub struct Args {
     /// Particles per object (default: the task's).
     #[arg(long)]
     pub particles: Option<usize>,
+    /// Environment steps optimised from zero actions (default: the task's horizon).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Weight of TrajOpt's fingertip contact term (0 = the shape loss alone).
+    #[arg(long, default_value_t = 1.0)]
+    pub contact: f64,
     /// Output folder.
     #[arg(short, long)]
     pub output: PathBuf,
@@ -59,9 +65,10 @@ pub fn run(a: Args) -> Result<()> {
             task: a.task.clone(),
             goal: g.file.clone(),
             init: None,
-            steps: None,
+            steps: a.steps,
             iterations: a.iterations,
             lr: 0.1,
+            contact: a.contact,
             particles: a.particles,
             seed: Some(0),
             output: a.output.join(format!("{}_{}_{k:02}.npz", a.method, a.task)),
@@ -73,7 +80,8 @@ pub fn run(a: Args) -> Result<()> {
     let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
     let std = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / v.len().max(1) as f64).sqrt();
     let json = serde_json::json!({
-        "method": a.method, "task": a.task, "iterations": a.iterations,
+        "method": a.method, "task": a.task, "iterations": a.iterations, "steps": a.steps,
+        "contact": a.contact, "particles": a.particles,
         "normalized_improvement": { "mean": mean, "std": std, "per_goal": v },
         "goals": rows.iter().map(|r| &r.0).collect::<Vec<_>>(),
         "runs": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),

@@ -71,6 +71,7 @@ pub fn run(a: Args) -> Result<()> {
         steps: None,
         iterations: a.iterations,
         lr: 0.1,
+        contact: 1.0,
         particles: Some(a.opt_particles),
         seed: Some(0),
         output: dir.join("trajopt.npz"),
@@ -79,8 +80,15 @@ pub fn run(a: Args) -> Result<()> {
     println!("[3/3] refinement of the demonstration ({} iterations)", a.iterations);
     // The demonstration's actions at the optimisation's particle count. A small step: Adam moves every
     // action by about lr in its first iterations, and 250 steps of drift undo a delicate fold.
-    let refine =
-        trajopt::Args { init: Some(demo.file.clone()), output: dir.join("refined.npz"), lr: 0.002, ..base };
+    // No contact term: the demonstration already touches, and the term would pull the fingertips
+    // back to the dough when the script lifts the hand away.
+    let refine = trajopt::Args {
+        init: Some(demo.file.clone()),
+        output: dir.join("refined.npz"),
+        lr: 0.002,
+        contact: 0.0,
+        ..base
+    };
     let refined = trajopt::optimise(&refine)?;
     let summary = serde_json::json!({
         "task": a.task,

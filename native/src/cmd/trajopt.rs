@@ -37,6 +37,9 @@ pub struct Args {
     /// Adam learning rate (PlasticineLab's default 0.1).
     #[arg(long, default_value_t = 0.1)]
     pub lr: f32,
+    /// Weight of the fingertip contact term (per metre of mean fingertip-to-dough gap; 0 = off).
+    #[arg(long, default_value_t = 1.0)]
+    pub contact: f64,
     /// Particles per object (default: the task's counts).
     #[arg(long)]
     pub particles: Option<usize>,
@@ -113,7 +116,8 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     }
     let d_init = score(env.particles())?;
     env.reset(seed)?;
-    let p = TrajOptParams { lr: a.lr, iterations: a.iterations, ..TrajOptParams::default() };
+    let p =
+        TrajOptParams { lr: a.lr, iterations: a.iterations, contact: a.contact, ..TrajOptParams::default() };
     let pb = crate::util::progress(a.iterations as u64, "trajopt");
     let r = trajopt::optimise(&mut env, &goal, &actions, &p, |it| {
         pb.set_message(format!("loss {:.4}", it.loss));
@@ -123,7 +127,9 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     // Replay the best actions to record the trajectory and score it.
     env.reset(seed)?;
     let source = if init.is_some() { Source::Refined } else { Source::Trajopt };
-    let meta = serde_json::json!({ "lr": a.lr, "iterations": a.iterations, "init": a.init, "goal": a.goal });
+    let meta = serde_json::json!({
+        "lr": a.lr, "iterations": a.iterations, "contact": a.contact, "init": a.init, "goal": a.goal,
+    });
     let variant = init.as_ref().map_or("default".to_string(), |t| t.meta.variant.clone());
     let mut rec = Recorder::new(&env, &variant, seed, source, meta, 5);
     for act in r.actions.chunks(dim) {
@@ -134,9 +140,16 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     let d_final = score(env.particles())?;
     traj::write(&a.output, &t)?;
     let losses: Vec<f64> = r.history.iter().map(|h| h.loss).collect();
+    let shape: Vec<f64> = r.history.iter().map(|h| h.shape_loss).collect();
+    let contact: Vec<f64> = r.history.iter().map(|h| h.contact_loss).collect();
     let png = a.output.with_file_name(format!("{}_loss.png", stem(&a.output)));
+    // Red: total loss; blue: its shape part; green: its contact part (per iteration).
     let img = crate::picture::line_plot(
-        &[crate::picture::Series { values: &losses, color: [200, 40, 40] }],
+        &[
+            crate::picture::Series { values: &losses, color: [200, 40, 40] },
+            crate::picture::Series { values: &shape, color: [40, 80, 200] },
+            crate::picture::Series { values: &contact, color: [40, 160, 60] },
+        ],
         false,
         480,
         300,
