@@ -3,7 +3,7 @@
 
 pub mod sinkhorn;
 
-pub use sinkhorn::{sinkhorn_divergence, subsample, SinkhornError, SinkhornParams};
+pub use sinkhorn::{sinkhorn_divergence, sinkhorn_with_gradient, subsample, SinkhornError, SinkhornParams};
 
 /// The paper's score of an episode: `(d₀ − d_T) / d₀`, clamped at 0, where `d₀` and `d_T` are the
 /// distances (Sinkhorn divergences, metres) from the initial and the final shape to the goal.

@@ -187,6 +187,11 @@ impl Sinkhorn {
     }
 
     fn run(&self) -> Result<f64, SinkhornError> {
+        Ok(self.solve().value)
+    }
+
+    /// The ε-scaling loop; returns the value and the final extrapolation's potentials (sorted order).
+    fn solve(&self) -> Solution {
         let (n, m) = (self.x.n, self.y.n);
         let a_log = libm::log(1.0 / n as f64);
         let b_log = libm::log(1.0 / m as f64);
@@ -248,8 +253,128 @@ impl Sinkhorn {
         for j in 0..m {
             s += wb * (gt_ab[j] - gt_bb[j]);
         }
-        Ok(s)
+        Solution { value: s, eps, g_ab, f_aa, ft_ba, ft_aa }
     }
+
+    /// `∂S/∂x_i` (input order) from the last extrapolation: the envelope gradient of
+    /// `OT(α, β) − ½ OT(α, α)`, `Σ_j π^ab_ij ∇C(x_i, y_j) − Σ_k π^aa_ik ∇C(x_i, x_k)`, with the plans'
+    /// rows `π_ij = a_i exp((h_j − C_ij)/ε + f_i/ε)` normalised by the new row potentials `f`. Exact
+    /// at convergence; ε-scaling with one update per scale stops short of it (see the test). (The
+    /// mean with the column-normalised plans, equal at convergence, followed the value's central
+    /// differences less closely at the default blur: cosine 0.947 against 0.956.)
+    fn gradient(&self, sol: &Solution) -> Vec<[f64; 3]> {
+        let n = self.x.n;
+        let (x, y) = (&self.x, &self.y);
+        let a_log = libm::log(1.0 / n as f64);
+        let b_log = libm::log(1.0 / y.n as f64);
+        let eps = sol.eps;
+        let base2 = |log_w: f64, pot: &[f64], len: usize| -> Vec<f32> {
+            let mut h = vec![0.0f32; len];
+            fill_h(&mut h, pot.len(), log_w, Some(pot), eps);
+            h
+        };
+        // log₂ of each row's normaliser: Σ_j 2^(h_j − C_ij·log₂e/ε) = 2^(−f_i·log₂e/ε).
+        let shift =
+            |pot: &[f64]| -> Vec<f64> { pot.iter().map(|&v| -v * core::f64::consts::LOG2_E / eps).collect() };
+        let p = &self.params;
+        let ab = directions(eps, x, y, &base2(b_log, &sol.g_ab, y.padded()), &shift(&sol.ft_ba), p);
+        let aa = directions(eps, x, x, &base2(a_log, &sol.f_aa, x.padded()), &shift(&sol.ft_aa), p);
+        let wa = 1.0 / n as f64;
+        let mut out = vec![[0.0f64; 3]; n];
+        for s in 0..n {
+            out[x.index[s] as usize] = core::array::from_fn(|k| wa * (ab[s][k] - aa[s][k]));
+        }
+        out
+    }
+}
+
+/// The value and the potentials the gradient needs (sorted order).
+struct Solution {
+    value: f64,
+    eps: f64,
+    g_ab: Vec<f64>,
+    f_aa: Vec<f64>,
+    ft_ba: Vec<f64>,
+    ft_aa: Vec<f64>,
+}
+
+/// For every row `x_i`: `Σ_j 2^(h_j − C_ij·log₂e/ε − shift_i) (x_i − y_j)/|x_i − y_j|` (`h` and
+/// `shift` in base-2 exponent units, sorted order). Pairs closer than the cost's clamp have no
+/// gradient (the cost is constant there); blocks whose terms all lie more than the truncation below
+/// 1 are skipped (the plans' weights are at most about 1). f64 sums.
+fn directions(
+    eps: f64,
+    rows: &Cloud,
+    cols: &Cloud,
+    h: &[f32],
+    shift: &[f64],
+    p: &SinkhornParams,
+) -> Vec<[f64; 3]> {
+    let hmax: Vec<f32> = h
+        .chunks_exact(BLOCK)
+        .map(|c| c.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }))
+        .collect();
+    let k2 = core::f64::consts::LOG2_E / eps;
+    let cut = f64::from(p.truncation) * core::f64::consts::LOG2_E;
+    let row = |s: usize| -> [f64; 3] {
+        let (px, py, pz) = (rows.xs[s], rows.ys[s], rows.zs[s]);
+        let shift = shift[s];
+        let mut acc = [0.0f64; 3];
+        for b in 0..cols.blocks() {
+            let (lo, hi) = (cols.lo[b], cols.hi[b]);
+            let d2 = [0, 1, 2]
+                .iter()
+                .map(|&k| {
+                    let q = [px, py, pz][k];
+                    let g = f64::from(gap(q, q, lo[k], hi[k]));
+                    g * g
+                })
+                .sum::<f64>();
+            if f64::from(hmax[b]) - libm::sqrt(d2) * k2 - shift < -cut {
+                continue;
+            }
+            for j in b * BLOCK..((b + 1) * BLOCK).min(cols.n) {
+                let d = [
+                    f64::from(px) - f64::from(cols.xs[j]),
+                    f64::from(py) - f64::from(cols.ys[j]),
+                    f64::from(pz) - f64::from(cols.zs[j]),
+                ];
+                let r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                if r2 <= f64::from(p.min_sq_distance) || r2 == 0.0 {
+                    continue;
+                }
+                let r = libm::sqrt(r2);
+                let w = libm::exp2(f64::from(h[j]) - r * k2 - shift);
+                for k in 0..3 {
+                    acc[k] += w * d[k] / r;
+                }
+            }
+        }
+        acc
+    };
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        (0..rows.n).into_par_iter().map(row).collect()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        (0..rows.n).map(row).collect()
+    }
+}
+
+/// The Sinkhorn divergence of [`sinkhorn_divergence`] and its gradient with respect to every point
+/// of `a` (input order, metres per metre): the direction each point of `a` moves to lower the
+/// score, for trajectory optimisation toward a goal cloud `b`.
+pub fn sinkhorn_with_gradient(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    params: &SinkhornParams,
+) -> Result<(f64, Vec<[f64; 3]>), SinkhornError> {
+    let problem = Sinkhorn::new(a, b, params)?;
+    let sol = problem.solve();
+    let g = problem.gradient(&sol);
+    Ok((sol.value, g))
 }
 
 fn check_params(p: &SinkhornParams) -> Result<(), SinkhornError> {
@@ -292,6 +417,8 @@ fn average(f: &mut [f64], ft: &[f64]) {
 /// A cloud sorted along a Morton curve, in structure-of-arrays blocks of [`BLOCK`] points.
 struct Cloud {
     n: usize,
+    /// Input index of each sorted point.
+    index: Vec<u32>,
     xs: Vec<f32>,
     ys: Vec<f32>,
     zs: Vec<f32>,
@@ -351,7 +478,8 @@ impl Cloud {
             blo.push(l);
             bhi.push(h);
         }
-        Self { n, xs, ys, zs, lo: blo, hi: bhi }
+        let index = keyed.iter().map(|k| k.1).collect();
+        Self { n, index, xs, ys, zs, lo: blo, hi: bhi }
     }
 
     fn blocks(&self) -> usize {
@@ -742,6 +870,46 @@ mod tests {
 
     fn s(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
         sinkhorn_divergence(a, b, &SinkhornParams::default()).unwrap()
+    }
+
+    #[test]
+    fn gradient_matches_central_differences() {
+        // The envelope gradient from the last extrapolation's plans against central differences
+        // of the value (h = 1e-3 m). Converged (blur 0.01, scaling 0.95: 60 updates) they must
+        // agree within 3 %: that checks the formula. With one update per scale (scaling 0.5) the
+        // value also depends on the unconverged path and, at blur 1e-4, is rough at 1e-3 m
+        // (assignments switch): there the gradient must still point the same way (measured:
+        // cosine 0.987 / 0.956, norm ratio 0.93 / 0.92).
+        let a = cloud(120, 21, [0.3, 0.0, 0.3], [0.5, 0.1, 0.5]);
+        let b = cloud(100, 22, [0.35, 0.05, 0.32], [0.6, 0.15, 0.52]);
+        for (blur, scaling, min_cos, ratio) in
+            [(1e-2, 0.95, 0.995, 0.97..1.03), (1e-2, 0.5, 0.98, 0.88..1.12), (1e-4, 0.5, 0.94, 0.85..1.15)]
+        {
+            let p = SinkhornParams { blur, scaling, ..SinkhornParams::default() };
+            let val = |a: &[[f32; 3]]| sinkhorn_divergence(a, &b, &p).unwrap();
+            let (v, g) = sinkhorn_with_gradient(&a, &b, &p).unwrap();
+            assert_eq!(v.to_bits(), val(&a).to_bits(), "same value as sinkhorn_divergence");
+            let h = 1e-3f32;
+            let (mut dot, mut nf, mut ng) = (0.0, 0.0, 0.0);
+            for i in (0..a.len()).step_by(7) {
+                for k in 0..3 {
+                    let (mut plus, mut minus) = (a.clone(), a.clone());
+                    plus[i][k] += h;
+                    minus[i][k] -= h;
+                    let fd = (val(&plus) - val(&minus)) / (2.0 * f64::from(h));
+                    dot += fd * g[i][k];
+                    nf += fd * fd;
+                    ng += g[i][k] * g[i][k];
+                }
+            }
+            let cos = dot / (nf.sqrt() * ng.sqrt());
+            let scale = (ng / nf).sqrt();
+            assert!(cos > min_cos && ratio.contains(&scale), "blur {blur}: cosine {cos}, norm ratio {scale}");
+            // Moving a against the gradient lowers the score.
+            let step: Vec<[f32; 3]> =
+                a.iter().zip(&g).map(|(p, d)| [0, 1, 2].map(|k| p[k] - 0.5 * d[k] as f32)).collect();
+            assert!(val(&step) < v, "blur {blur}: {} vs {v}", val(&step));
+        }
     }
 
     #[test]

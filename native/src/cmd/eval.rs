@@ -29,6 +29,9 @@ pub struct Args {
     /// Environment steps optimised from zero actions (default: the task's horizon).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// TrajOpt's loss on the final particles: `sinkhorn` or `shape` (see `dexdeform trajopt`).
+    #[arg(long, default_value = "sinkhorn")]
+    pub loss: String,
     /// Weight of TrajOpt's fingertip contact term (0 = the shape loss alone).
     #[arg(long, default_value_t = 1.0)]
     pub contact: f64,
@@ -69,6 +72,7 @@ pub fn run(a: Args) -> Result<()> {
             iterations: a.iterations,
             lr: 0.1,
             contact: a.contact,
+            loss: a.loss.clone(),
             particles: a.particles,
             seed: Some(0),
             output: a.output.join(format!("{}_{}_{k:02}.npz", a.method, a.task)),
@@ -81,7 +85,7 @@ pub fn run(a: Args) -> Result<()> {
     let std = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / v.len().max(1) as f64).sqrt();
     let json = serde_json::json!({
         "method": a.method, "task": a.task, "iterations": a.iterations, "steps": a.steps,
-        "contact": a.contact, "particles": a.particles,
+        "contact": a.contact, "loss": a.loss, "particles": a.particles,
         "normalized_improvement": { "mean": mean, "std": std, "per_goal": v },
         "goals": rows.iter().map(|r| &r.0).collect::<Vec<_>>(),
         "runs": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),

@@ -72,6 +72,7 @@ pub fn run(a: Args) -> Result<()> {
         iterations: a.iterations,
         lr: 0.1,
         contact: 1.0,
+        loss: "sinkhorn".into(),
         particles: Some(a.opt_particles),
         seed: Some(0),
         output: dir.join("trajopt.npz"),

@@ -11,7 +11,7 @@ use dexdeform_core::io::{
 };
 use dexdeform_core::metric::sinkhorn::{self, SinkhornParams};
 use dexdeform_core::metric::NormalizedImprovement;
-use dexdeform_core::task::trajopt::{self, TrajOptParams};
+use dexdeform_core::task::trajopt::{self, Objective, TrajOptParams};
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
 
 use super::traj;
@@ -37,6 +37,10 @@ pub struct Args {
     /// Adam learning rate (PlasticineLab's default 0.1).
     #[arg(long, default_value_t = 0.1)]
     pub lr: f32,
+    /// Loss on the final particles: `sinkhorn` (the score itself, on 3,000-point subsamples) or
+    /// `shape` (PlasticineLab's grid density + SDF).
+    #[arg(long, default_value = "sinkhorn")]
+    pub loss: String,
     /// Weight of the fingertip contact term (per metre of mean fingertip-to-dough gap; 0 = off).
     #[arg(long, default_value_t = 1.0)]
     pub contact: f64,
@@ -116,8 +120,18 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     }
     let d_init = score(env.particles())?;
     env.reset(seed)?;
-    let p =
-        TrajOptParams { lr: a.lr, iterations: a.iterations, contact: a.contact, ..TrajOptParams::default() };
+    let objective = match a.loss.as_str() {
+        "sinkhorn" => Objective::Sinkhorn { points: SCORE_POINTS },
+        "shape" => Objective::Shape,
+        other => anyhow::bail!("--loss {other:?}: expected `sinkhorn` or `shape`"),
+    };
+    let p = TrajOptParams {
+        lr: a.lr,
+        iterations: a.iterations,
+        contact: a.contact,
+        objective,
+        ..TrajOptParams::default()
+    };
     let pb = crate::util::progress(a.iterations as u64, "trajopt");
     let r = trajopt::optimise(&mut env, &goal, &actions, &p, |it| {
         pb.set_message(format!("loss {:.4}", it.loss));
@@ -128,7 +142,8 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     env.reset(seed)?;
     let source = if init.is_some() { Source::Refined } else { Source::Trajopt };
     let meta = serde_json::json!({
-        "lr": a.lr, "iterations": a.iterations, "contact": a.contact, "init": a.init, "goal": a.goal,
+        "lr": a.lr, "iterations": a.iterations, "contact": a.contact, "loss": a.loss, "init": a.init,
+        "goal": a.goal,
     });
     let variant = init.as_ref().map_or("default".to_string(), |t| t.meta.variant.clone());
     let mut rec = Recorder::new(&env, &variant, seed, source, meta, 5);
