@@ -69,7 +69,7 @@ pub fn read_goal(path: &Path) -> Result<Vec<[f32; 3]>> {
 }
 
 /// What an optimisation produced.
-#[derive(serde::Serialize)]
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct Outcome {
     /// Shape loss before and after.
     pub loss: [f64; 2],
