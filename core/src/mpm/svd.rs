@@ -7,7 +7,7 @@
 //! Deviation, for speed on a CPU: the original's approximate Givens quaternions (designed for SIMD
 //! lanes without branches) converge slowly when singular values are nearly equal — the common case
 //! for dough near rest — so it runs 8 fixed sweeps. We use exact Jacobi rotations (quadratic
-//! convergence whatever the spectrum) for a fixed 5 sweeps, branch-free and eight matrices at a time
+//! convergence whatever the spectrum) for a fixed 4 sweeps, branch-free and eight matrices at a time
 //! in SIMD lanes. The decomposition is the same to f64 precision.
 //!
 //! The adjoint is the standard one (Townsend 2016, as in the original's `compute_svd_grad`), with the
@@ -18,6 +18,10 @@ use super::real::{M3, V3};
 
 /// Pivot threshold of the QR Givens rotations (McAdams' ε).
 const QR_EPS: f64 = 1e-6;
+/// Off-diagonal entries of `FᵀF` below this are left alone by the Jacobi sweeps: their rotation would
+/// move the diagonal by less than `a_pq²/|d|` (nothing next to `O(1)` entries), and squaring them
+/// would underflow (`2r(|d| + r)` → 0 when `d = 0`).
+const JACOBI_TINY: f64 = 1e-150;
 /// Clamp of the `σⱼ² − σᵢ²` differences in the adjoint (the original's value).
 const GRAD_CLAMP: f64 = 1e-6;
 
@@ -46,9 +50,10 @@ fn sqrt(x: f64) -> f64 {
     }
 }
 
-/// Jacobi sweeps (each three exact rotations). Exact rotations converge quadratically, so this is
-/// f64 round-off for any 3×3 input met in practice (the tests check reconstruction to 1e-9).
-pub const SWEEPS: usize = 5;
+/// Jacobi sweeps (each three exact rotations). Exact rotations converge quadratically: after four
+/// sweeps the off-diagonal of `FᵀF` is below 1e-20 of its largest entry for random `F` with entries
+/// of `I ± 0.8` (three leave 1e-5), so four is f64 round-off; the tests check reconstruction to 1e-9.
+pub const SWEEPS: usize = 4;
 
 /// Number of matrices decomposed together by [`svd3_lanes`] (two AVX-512 registers of f64, so two
 /// independent dependency chains keep the divider and square-root units busy).
@@ -110,24 +115,36 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
         for (p, q) in [(0usize, 1usize), (1, 2), (0, 2)] {
             let r = 3 - p - q;
             let apq = s[p][q];
-            // t = tan of the rotation angle, the smaller root of t² + 2θt − 1 = 0 with
-            // θ = (a_qq − a_pp)/(2a_pq), written without θ (one division fewer, a_pq = 0 safe).
-            let t: L<W> = map(|l| {
+            // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
+            // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
+            // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
+            // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
+            // roots and one division per rotation. A negligible a_pq gives the identity (selected).
+            let mut c: L<W> = [1.0; W];
+            let mut sn: L<W> = [0.0; W];
+            let mut shift: L<W> = [0.0; W];
+            for l in 0..W {
                 let d = s[q][q][l] - s[p][p][l];
                 let a2 = 2.0 * apq[l];
-                let den = d.abs() + sqrt(d * d + a2 * a2);
+                let rr = sqrt(d * d + a2 * a2);
+                let den = d.abs() + rr;
+                let g = 1.0 / sqrt(2.0 * rr * den);
                 let sgn = if (d >= 0.0) == (apq[l] >= 0.0) { 1.0 } else { -1.0 };
-                if den == 0.0 {
+                let zero = apq[l].abs() < JACOBI_TINY;
+                c[l] = if zero { 1.0 } else { den * g };
+                sn[l] = if zero { 0.0 } else { sgn * a2.abs() * g };
+                let h = 0.5 * (rr - d.abs());
+                shift[l] = if zero {
                     0.0
+                } else if d >= 0.0 {
+                    h
                 } else {
-                    sgn * a2.abs() / den
-                }
-            });
-            let c: L<W> = map(|l| 1.0 / sqrt(t[l] * t[l] + 1.0));
-            let sn: L<W> = map(|l| t[l] * c[l]);
+                    -h
+                };
+            }
             let (arp, arq) = (s[r][p], s[r][q]);
-            s[p][p] = map(|l| s[p][p][l] - t[l] * apq[l]);
-            s[q][q] = map(|l| s[q][q][l] + t[l] * apq[l]);
+            s[p][p] = map(|l| s[p][p][l] - shift[l]);
+            s[q][q] = map(|l| s[q][q][l] + shift[l]);
             s[p][q] = [0.0; W];
             s[q][p] = [0.0; W];
             s[r][p] = map(|l| c[l] * arp[l] - sn[l] * arq[l]);
@@ -321,6 +338,56 @@ mod tests {
         // Inversion shows up as a negative last singular value.
         let s = svd3(M3::diag(V3([1.0, -0.5, 0.8])));
         assert!(s.sigma.0[2] < 0.0 && (s.sigma.0[2] + 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn near_rest_and_nearly_repeated_inputs_reconstruct_and_lanes_match_scalar_bits() {
+        // Dough near rest: F = R(I + ε) with tiny ε, where singular values nearly coincide and the
+        // Jacobi rotations are large; plus exactly repeated and inverted cases, 16 lanes at a time.
+        let mut rng = Pcg32::new(9, 4);
+        let mut cases: alloc::vec::Vec<M3<f64>> = alloc::vec::Vec::new();
+        for k in 0..320 {
+            let scale = [1e-2, 1e-4, 1e-7, 1e-12][k % 4];
+            let mut m = random_m(&mut rng, scale);
+            if k % 5 == 0 {
+                m.0[2] = [-m.0[2][0], -m.0[2][1], -m.0[2][2]]; // inverted
+            }
+            if k % 7 == 0 {
+                m = M3::diag(V3([1.0 + scale, 1.0 + scale, 1.0])); // exactly repeated pair
+            }
+            cases.push(m);
+        }
+        // Found by the plastic-dent test: equal diagonal and a 1e-11 off-diagonal whose rotations
+        // leave a_02 ≈ 1e-170, whose square underflows.
+        cases[0] = M3::from_array([
+            1.0,
+            0.0,
+            0.0,
+            2.384185791015625e-11,
+            0.9999896910190582,
+            -4.76837158203125e-11,
+            0.0,
+            0.0,
+            1.0,
+        ]);
+        cases[1] = M3::from_array([1.0, 1e-160, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        for group in cases.chunks_exact(LANES) {
+            let lanes: [M3<f64>; LANES] = core::array::from_fn(|l| group[l]);
+            let out = svd3_lanes(&lanes);
+            for (a, s) in group.iter().zip(out.iter()) {
+                let one = svd3(*a);
+                assert_eq!(one.sigma.0.map(f64::to_bits), s.sigma.0.map(f64::to_bits));
+                assert_eq!(one.u.to_array().map(f64::to_bits), s.u.to_array().map(f64::to_bits));
+                assert_eq!(one.v.to_array().map(f64::to_bits), s.v.to_array().map(f64::to_bits));
+                let rec = s.u.mul(M3::diag(s.sigma)).mul(s.v.t());
+                assert!(max_abs(rec - *a) < 1e-13, "reconstruction {a:?}: {}", max_abs(rec - *a));
+                assert!(max_abs(s.u.t().mul(s.u) - M3::identity()) < 1e-13);
+                assert!(max_abs(s.v.t().mul(s.v) - M3::identity()) < 1e-13);
+                assert!(s.sigma.0[0] >= s.sigma.0[1].abs() - 1e-14);
+                assert!(s.sigma.0[1] >= s.sigma.0[2].abs() - 1e-14);
+                assert_eq!(s.sigma.0[2] < 0.0, a.det() < 0.0, "inversion shows in the last value");
+            }
+        }
     }
 
     #[test]

@@ -61,6 +61,7 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
     }
     let fwd = t.elapsed().as_secs_f64();
     let c1 = cpu_seconds();
+    let forward_stages = sim.stage_times();
     let substeps = a.steps * params.substeps;
     let mut seed = State::zeros(n);
     for g in seed.x.iter_mut() {
@@ -97,6 +98,7 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         "checkpoint_bytes_250_steps": (HORIZON + 1) * state_bytes,
         "backward_scratch_bytes": (params.substeps + 1) * state_bytes + sim.tape_bytes(),
         "pose_grad_norm": pose_grad_norm.sqrt(),
+        "forward_stage_seconds": forward_stages,
         "stage_seconds": sim.stage_times(),
     }))
 }
