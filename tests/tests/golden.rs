@@ -52,4 +52,4 @@ portable_test! {
     }
 }
 
-const GOLDEN_MPM_PRESS: u64 = 0x556a1f3f6e7a3400;
+const GOLDEN_MPM_PRESS: u64 = 0x789ed1c1dd8926c5;

@@ -4,49 +4,109 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
-use super::grid::{for_chunks, for_chunks4, node_in_local, LOCAL_NODES};
+use super::grid::{for_chunks, for_chunks4, gather_window, node_in_local, slot_of_rank, LOCAL_NODES};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, ParticleAdj, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
 
+/// Velocity and affine field a particle gathers from the grid.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Gathered<T> {
+    /// `Σ wᵢ vᵢ`.
+    pub v: V3<T>,
+    /// `(4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`.
+    pub c: M3<T>,
+}
+
+/// Velocity and `C` of the particle with stencil `st` from a node window (`off`: its base node in
+/// the window). Separable sums: along `k` per row (plain and `k`-weighted), along `j` per plane,
+/// then along `i`; `C = (4/dx)[Σ wᵢ vᵢ (i, j, k)ᵀ − v fxᵀ]`.
+#[inline(always)]
+pub(crate) fn gather_stencil<T: Real>(
+    st: &Stencil<T>,
+    win: &[[T; 3]; LOCAL_NODES],
+    off: [usize; 3],
+    four_inv_dx: T,
+) -> Gathered<T> {
+    let two = T::from_f64(2.0);
+    let kw = [st.w[2][1], two * st.w[2][2]];
+    let jw = [st.w[1][1], two * st.w[1][2]];
+    let iw = [st.w[0][1], two * st.w[0][2]];
+    let mut v = V3::zero();
+    let mut ci = V3::zero();
+    let mut cj = V3::zero();
+    let mut ck = V3::zero();
+    for ii in 0..3 {
+        let mut s = V3::zero();
+        let mut sj = V3::zero();
+        let mut sk = V3::zero();
+        for jj in 0..3 {
+            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+            let (a, b, c) = (V3(win[row]), V3(win[row + 1]), V3(win[row + 2]));
+            let r = a.scale(st.w[2][0]) + b.scale(st.w[2][1]) + c.scale(st.w[2][2]);
+            let rk = b.scale(kw[0]) + c.scale(kw[1]);
+            s += r.scale(st.w[1][jj]);
+            sk += rk.scale(st.w[1][jj]);
+            if jj > 0 {
+                sj += r.scale(jw[jj - 1]);
+            }
+        }
+        v += s.scale(st.w[0][ii]);
+        cj += sj.scale(st.w[0][ii]);
+        ck += sk.scale(st.w[0][ii]);
+        if ii > 0 {
+            ci += s.scale(iw[ii - 1]);
+        }
+    }
+    let cols = [ci, cj, ck];
+    let mut c = M3::zero();
+    for r in 0..3 {
+        for col in 0..3 {
+            c.0[r][col] = (cols[col].0[r] - v.0[r] * st.fx.0[col]) * four_inv_dx;
+        }
+    }
+    Gathered { v, c }
+}
+
 impl<const N: usize, T: Real> Simulator<N, T> {
-    /// Gather and advect every particle in place.
+    /// Gather and advect every particle in place: first, in block order, velocity and `C` from
+    /// each particle block's node window ([`gather_window`]); then, in particle order, advection,
+    /// clamping, the plastic F and the checks.
     pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
         let (blocks, nodes, mat) = (&self.blocks, &self.nodes, &self.mat);
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
+        let n = state.len();
+        self.gathered.resize(n, Gathered::default());
+        let xs = &state.x;
+        for_chunks(&mut self.gathered, PARTICLE_CHUNK, |ci, out| {
+            let first = ci * PARTICLE_CHUNK;
+            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
+            let mut slot = usize::MAX;
+            for (i, o) in out.iter_mut().enumerate() {
+                let j = first + i;
+                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
+                if s != slot {
+                    slot = s;
+                    gather_window(blocks, slot, |i| nodes[i].v.0, [T::ZERO; 3], &mut win);
+                }
+                let bc = blocks.coords(blocks.pblocks[slot]);
+                let st = Stencil::new(V3(xs[blocks.order[j] as usize]), k.inv_dx);
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                *o = gather_stencil(&st, &win, off, four_inv_dx);
+            }
+            None::<Issue>
+        });
+        let (gathered, rank) = (&self.gathered, &blocks.rank);
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
             let mut first: Option<Issue> = None;
             for i in 0..xs.len() {
                 let p = ci * PARTICLE_CHUNK + i;
+                let Gathered { v, c } = gathered[rank[p] as usize];
                 let x = V3(xs[i]);
-                let st = Stencil::new(x, k.inv_dx);
-                let idx = blocks.stencil_indices(st.base);
-                // C = (4/dx) [Σ w vᵢ (i, j, k)ᵀ − v fxᵀ].
-                let mut v = V3::zero();
-                let mut cols = [V3::zero(); 3];
-                for ii in 0..3 {
-                    for jj in 0..3 {
-                        let wij = st.w[0][ii] * st.w[1][jj];
-                        for kk in 0..3 {
-                            let w = wij * st.w[2][kk];
-                            let wv = nodes[idx[(ii * 3 + jj) * 3 + kk] as usize].v.scale(w);
-                            v += wv;
-                            cols[0] += wv.scale(T::from_i32(ii as i32));
-                            cols[1] += wv.scale(T::from_i32(jj as i32));
-                            cols[2] += wv.scale(T::from_i32(kk as i32));
-                        }
-                    }
-                }
-                let mut c = M3::zero();
-                for r in 0..3 {
-                    for col in 0..3 {
-                        c.0[r][col] = (cols[col].0[r] - v.0[r] * st.fx.0[col]) * four_inv_dx;
-                    }
-                }
                 let moved = x + v.scale(k.dt);
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
                 let f = mat[p].f_new;

@@ -44,6 +44,8 @@ pub struct Blocks {
     pub nb: usize,
     /// Particle indices grouped by block (stable).
     pub order: Vec<u32>,
+    /// Inverse of `order`: `order[rank[p]] == p`.
+    pub rank: Vec<u32>,
     /// `order[start[s]..start[s + 1]]` are the particles of particle block slot `s`.
     pub start: Vec<u32>,
     /// Particle block ids (ascending) that hold particles.
@@ -66,6 +68,7 @@ impl Blocks {
         Self {
             nb,
             order: Vec::new(),
+            rank: Vec::new(),
             start: Vec::new(),
             pblocks: Vec::new(),
             pslot: alloc::vec![NONE; total],
@@ -159,9 +162,12 @@ impl Blocks {
         self.start.push(acc);
         self.order.clear();
         self.order.resize(self.block_of.len(), 0);
+        self.rank.clear();
+        self.rank.resize(self.block_of.len(), 0);
         for (p, &id) in self.block_of.iter().enumerate() {
             let c = &mut self.counts[id as usize];
             self.order[*c as usize] = p as u32;
+            self.rank[p] = *c;
             *c += 1;
         }
         // Node blocks: each particle block reaches itself and its +1 neighbours.
@@ -225,6 +231,49 @@ pub fn gather_block<T: Real, const W: usize>(
                     for c in 0..W {
                         dst[c] += src[c];
                     }
+                }
+            }
+        }
+    }
+}
+
+/// Particle block slot of the particle at position `j` of [`Blocks::order`] (`hint`: a slot at or
+/// before it, for the forward scan).
+#[inline(always)]
+pub fn slot_of_rank(blocks: &Blocks, j: usize, mut hint: usize) -> usize {
+    while blocks.start[hint + 1] as usize <= j {
+        hint += 1;
+    }
+    hint
+}
+
+/// Copy the `6³` window of node values that the particles of particle block `slot` can reach
+/// (its node block and the `+1` neighbours; nodes of absent blocks read as `zero`) into `out`,
+/// laid out like a local scatter buffer ([`node_in_local`]). `get(i)` reads compact node `i`.
+#[inline]
+pub fn gather_window<V: Copy>(
+    blocks: &Blocks,
+    slot: usize,
+    get: impl Fn(usize) -> V,
+    zero: V,
+    out: &mut [V; LOCAL_NODES],
+) {
+    let bc = blocks.coords(blocks.pblocks[slot]);
+    let nb = blocks.nb;
+    for o in 0..8usize {
+        let off = [o >> 2, (o >> 1) & 1, o & 1];
+        let b = [bc[0] + off[0], bc[1] + off[1], bc[2] + off[2]];
+        let ns = if b[0] < nb && b[1] < nb && b[2] < nb { blocks.nslot[blocks.id(b)] } else { NONE };
+        let range = |a: usize| if off[a] == 1 { 0..LOCAL - BLOCK } else { 0..BLOCK };
+        for lx in range(0) {
+            for ly in range(1) {
+                for lz in range(2) {
+                    let dst = node_in_local([lx + BLOCK * off[0], ly + BLOCK * off[1], lz + BLOCK * off[2]]);
+                    out[dst] = if ns == NONE {
+                        zero
+                    } else {
+                        get(ns as usize * BLOCK_NODES + node_in_block([lx, ly, lz]))
+                    };
                 }
             }
         }

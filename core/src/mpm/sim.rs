@@ -6,6 +6,7 @@ use alloc::vec::Vec;
 
 use super::constitutive::{Lame, MaterialPoint};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
+use super::g2p::Gathered;
 use super::grid::Blocks;
 use super::kernel::base_node;
 use super::real::{Real, M3, V3};
@@ -101,6 +102,8 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    /// G2P's gathered velocity and `C`, in block order.
+    pub(crate) gathered: Vec<Gathered<T>>,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice).
@@ -278,6 +281,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_nodes: Vec::new(),
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
+            gathered: Vec::new(),
             times: StageTimes::default(),
             tape_mat: Vec::new(),
             tape_mp: Vec::new(),
