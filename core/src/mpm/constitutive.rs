@@ -53,6 +53,36 @@ pub struct MaterialPoint {
     pub eps_hat_norm: f64,
 }
 
+/// What the adjoint of one material point needs from its forward pass: the tape's record (232 B;
+/// the stress diagonal is recomputed from `sigma_new`, `F_new` and the stress are not needed).
+#[derive(Clone, Copy, Debug)]
+pub struct MaterialRecord {
+    /// SVD of the trial `F*`.
+    pub svd: Svd,
+    /// Whether the return mapping projected (Δγ > 0).
+    pub yielded: bool,
+    /// Singular values after the return mapping.
+    pub sigma_new: V3<f64>,
+    /// Deviatoric Hencky strain of the trial state.
+    pub eps_hat: V3<f64>,
+    /// Its regularised norm `sqrt(‖ε̂‖² + 1e-8)`.
+    pub eps_hat_norm: f64,
+}
+
+impl MaterialPoint {
+    /// The part of the material point its adjoint needs.
+    #[inline(always)]
+    pub fn record(&self) -> MaterialRecord {
+        MaterialRecord {
+            svd: self.svd,
+            yielded: self.yielded,
+            sigma_new: self.sigma_new,
+            eps_hat: self.eps_hat,
+            eps_hat_norm: self.eps_hat_norm,
+        }
+    }
+}
+
 #[inline(always)]
 fn log_strain(sigma: V3<f64>) -> (V3<f64>, V3<f64>, f64) {
     let s = sigma.0;
@@ -116,7 +146,7 @@ pub fn material_point_backward<T: Real>(
     c: M3<T>,
     dt: f64,
     m: &Lame,
-    mp: &MaterialPoint,
+    mp: &MaterialRecord,
     g_f_new: M3<f64>,
     g_stress: M3<f64>,
 ) -> (M3<f64>, M3<f64>) {
@@ -124,9 +154,10 @@ pub fn material_point_backward<T: Real>(
     let c = c.cast::<f64>();
     let (u, v) = (mp.svd.u, mp.svd.v);
     let sn = mp.sigma_new;
+    let (k, _) = stress_diag(m, sn);
     // stress = U diag(k) Uᵀ.
     let g_k = u.t().mul(g_stress).mul(u).diagonal();
-    let mut g_u = (g_stress + g_stress.t()).mul(u).mul(M3::diag(mp.k));
+    let mut g_u = (g_stress + g_stress.t()).mul(u).mul(M3::diag(k));
     let j = sn.0[0] * sn.0[1] * sn.0[2];
     let dj = V3([sn.0[1] * sn.0[2], sn.0[0] * sn.0[2], sn.0[0] * sn.0[1]]);
     let g_vol = (g_k.0[0] + g_k.0[1] + g_k.0[2]) * m.lambda * (2.0 * j - 1.0);
@@ -204,7 +235,7 @@ mod tests {
                 let p = material_point(f, c, dt, &m);
                 p.f_new.ddot(ga) + p.stress.ddot(gb)
             };
-            let (gf, gc) = material_point_backward(f, c, dt, &m, &mp, ga, gb);
+            let (gf, gc) = material_point_backward(f, c, dt, &m, &mp.record(), ga, gb);
             let h = 1e-6;
             for i in 0..9 {
                 let mut fp = f.to_array();

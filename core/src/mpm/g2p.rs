@@ -74,7 +74,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// each particle block's node window ([`gather_window`]); then, in particle order, advection,
     /// clamping, the plastic F and the checks.
     pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
-        let (blocks, nodes, mat) = (&self.blocks, &self.nodes, &self.mat);
+        let (blocks, nodes, f_new) = (&self.blocks, &self.nodes, &self.f_new);
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
@@ -109,7 +109,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let x = V3(xs[i]);
                 let moved = x + v.scale(k.dt);
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
-                let f = mat[p].f_new;
+                let f = f_new[p];
                 let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
                 if first.is_none() {
                     if !(xn.is_finite()

@@ -321,6 +321,37 @@ where
     }
 }
 
+/// Like [`for_chunks`] over three arrays chunked in lock-step.
+#[inline]
+pub fn for_chunks3<A: Send, B: Send, C: Send, E: Send + Ord, F>(
+    a: &mut [A],
+    b: &mut [B],
+    c: &mut [C],
+    n: usize,
+    f: F,
+) -> Option<E>
+where
+    F: Fn(usize, &mut [A], &mut [B], &mut [C]) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(n)
+            .zip(b.par_chunks_mut(n).zip(c.par_chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
+            .min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        a.chunks_mut(n)
+            .zip(b.chunks_mut(n).zip(c.chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
+            .min()
+    }
+}
+
 /// Like [`for_chunks`] over four arrays chunked in lock-step.
 #[inline]
 pub fn for_chunks4<A: Send, B: Send, C: Send, D: Send, E: Send + Ord, F>(

@@ -5,12 +5,12 @@
 //! `mᵢ += wᵢ m`, `(mv)ᵢ += wᵢ (m v + A (xᵢ − x))`.
 
 use super::constitutive::{
-    material_point, material_point_backward, material_point_from_svd, trial, MaterialPoint,
+    material_point, material_point_backward, material_point_from_svd, trial, MaterialRecord,
 };
-use super::grid::{for_chunks, for_chunks2, for_chunks4, node_in_local, LOCAL_NODES};
+use super::grid::{for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, LOCAL_NODES};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
-use super::sim::{Issue, MaterialOut, Simulator, PARTICLE_CHUNK};
+use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
 use super::svd::{svd3_lanes, LANES};
 use super::State;
 
@@ -22,45 +22,51 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let dt = self.k.dt.to_f64();
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
         let (lame, objects) = (&self.lame, &self.objects);
-        // Material points of particles `first..first + out.len()`, in groups of LANES.
-        let run = |first: usize, out: &mut [MaterialOut<T>], mut keep: Option<&mut [MaterialPoint]>| {
-            let mut g = 0;
-            while g < out.len() {
-                let w = (out.len() - g).min(LANES);
-                let mut trials = [M3::<f64>::identity(); LANES];
-                for l in 0..w {
-                    let p = first + g + l;
-                    trials[l] = trial(M3::from_array(state.f[p]), M3::from_array(state.c[p]), dt);
-                }
-                let svds = svd3_lanes(&trials);
-                for l in 0..w {
-                    let p = first + g + l;
-                    let mp = material_point_from_svd(trials[l], svds[l], &lame[objects[p] as usize]);
-                    let c = M3::from_array(state.c[p]);
-                    out[g + l] = MaterialOut {
-                        f_new: mp.f_new.cast::<T>(),
-                        affine: mp.stress.cast::<T>().scale(ss) + c.scale(mass),
-                    };
-                    if let Some(k) = keep.as_deref_mut() {
-                        k[g + l] = mp;
+        // Material points of particles `first..first + fo.len()`, in groups of LANES.
+        let run =
+            |first: usize, fo: &mut [M3<T>], ao: &mut [M3<T>], mut keep: Option<&mut [MaterialRecord]>| {
+                let mut g = 0;
+                while g < fo.len() {
+                    let w = (fo.len() - g).min(LANES);
+                    let mut trials = [M3::<f64>::identity(); LANES];
+                    for l in 0..w {
+                        let p = first + g + l;
+                        trials[l] = trial(M3::from_array(state.f[p]), M3::from_array(state.c[p]), dt);
                     }
+                    let svds = svd3_lanes(&trials);
+                    for l in 0..w {
+                        let p = first + g + l;
+                        let mp = material_point_from_svd(trials[l], svds[l], &lame[objects[p] as usize]);
+                        let c = M3::from_array(state.c[p]);
+                        fo[g + l] = mp.f_new.cast::<T>();
+                        ao[g + l] = mp.stress.cast::<T>().scale(ss) + c.scale(mass);
+                        if let Some(k) = keep.as_deref_mut() {
+                            k[g + l] = mp.record();
+                        }
+                    }
+                    g += w;
                 }
-                g += w;
-            }
-        };
-        self.mat.resize(n, MaterialOut::default());
+            };
+        self.f_new.resize(n, M3::zero());
+        self.affine.resize(n, M3::zero());
         if cache {
             if self.mp.len() != n {
-                let filler = material_point(M3::<f64>::identity(), M3::zero(), 0.0, &lame[0]);
+                let filler = material_point(M3::<f64>::identity(), M3::zero(), 0.0, &lame[0]).record();
                 self.mp.resize(n, filler);
             }
-            for_chunks2(&mut self.mat, PARTICLE_CHUNK, &mut self.mp, PARTICLE_CHUNK, |ci, mo, mps| {
-                run(ci * PARTICLE_CHUNK, mo, Some(mps));
-                None::<Issue>
-            });
+            for_chunks3(
+                &mut self.f_new,
+                &mut self.affine,
+                &mut self.mp,
+                PARTICLE_CHUNK,
+                |ci, fo, ao, mps| {
+                    run(ci * PARTICLE_CHUNK, fo, ao, Some(mps));
+                    None::<Issue>
+                },
+            );
         } else {
-            for_chunks(&mut self.mat, PARTICLE_CHUNK, |ci, mo| {
-                run(ci * PARTICLE_CHUNK, mo, None);
+            for_chunks2(&mut self.f_new, PARTICLE_CHUNK, &mut self.affine, PARTICLE_CHUNK, |ci, fo, ao| {
+                run(ci * PARTICLE_CHUNK, fo, ao, None);
                 None::<Issue>
             });
         }
@@ -69,7 +75,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// Scatter every particle block into its local buffer.
     pub(crate) fn p2g(&mut self, state: &State<T>) {
         let blocks = &self.blocks;
-        let mat = &self.mat;
+        let affine = &self.affine;
         let (mass, dx, inv_dx) = (self.k.mass, self.k.dx, self.k.inv_dx);
         self.local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 4]);
         for_chunks(&mut self.local, LOCAL_NODES, |slot, buf| {
@@ -82,7 +88,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
                 let mv = V3(state.v[p]).scale(mass);
                 // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
-                let adx = mat[p].affine.scale(dx);
+                let adx = affine[p].scale(dx);
                 let cols = [adx.col(0), adx.col(1), adx.col(2)];
                 let b0 = mv - adx.mulv(st.fx);
                 for i in 0..3 {
@@ -111,7 +117,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// G2P share of `dL/dx`; `g.f` holds `dL/dF_new` on entry. Leaves `dL/d(state before)` in `g`.
     pub(crate) fn p2g_backward(&mut self, state: &State<T>, g: &mut State<T>) {
         let blocks = &self.blocks;
-        let (mat, mps, gn, gp) = (&self.mat, &self.mp, &self.g_nodes, &self.g_particles);
+        let (affine, mps, gn, gp) = (&self.affine, &self.mp, &self.g_nodes, &self.g_particles);
         let (lame, objects) = (&self.lame, &self.objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
         let dt = self.k.dt.to_f64();
@@ -121,7 +127,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let p = ci * PARTICLE_CHUNK + i;
                 let st = Stencil::new(V3(state.x[p]), inv_dx);
                 let mv = V3(state.v[p]).scale(mass);
-                let a = mat[p].affine;
+                let a = affine[p];
                 let mut g_x = gp[p].g_x;
                 let idx = blocks.stencil_indices(st.base);
                 // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);

@@ -4,7 +4,7 @@
 
 use alloc::vec::Vec;
 
-use super::constitutive::{Lame, MaterialPoint};
+use super::constitutive::{Lame, MaterialRecord};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
 use super::grid::Blocks;
@@ -18,15 +18,6 @@ pub const MAX_COLLIDERS: usize = 64;
 /// Particles per parallel work item in the particle loops (fixed, so work splits never depend on
 /// the thread count).
 pub(crate) const PARTICLE_CHUNK: usize = 256;
-
-/// Per-particle results of the material pass.
-#[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct MaterialOut<T> {
-    /// Deformation gradient after plasticity (becomes the particle's F).
-    pub f_new: M3<T>,
-    /// APIC affine term `−dt·V·4/dx²·stress + m·C`.
-    pub affine: M3<T>,
-}
 
 /// One grid node of the forward pass.
 #[derive(Clone, Copy, Debug, Default)]
@@ -92,8 +83,12 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) k: Consts<T>,
     // Scratch, reused every substep.
     pub(crate) blocks: Blocks,
-    pub(crate) mat: Vec<MaterialOut<T>>,
-    pub(crate) mp: Vec<MaterialPoint>,
+    /// Material pass: deformation gradient after plasticity (becomes the particle's F).
+    pub(crate) f_new: Vec<M3<T>>,
+    /// Material pass: APIC affine term `−dt·V·4/dx²·stress + m·C`.
+    pub(crate) affine: Vec<M3<T>>,
+    /// Material pass: what the adjoint needs (filled only when taping).
+    pub(crate) mp: Vec<MaterialRecord>,
     pub(crate) local: Vec<[T; 4]>,
     pub(crate) nodes: Vec<Node<T>>,
     pub(crate) cur: Vec<RigidPose<T>>,
@@ -106,9 +101,10 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) gathered: Vec<Gathered<T>>,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
-    /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice).
-    pub(crate) tape_mat: Vec<Vec<MaterialOut<T>>>,
-    pub(crate) tape_mp: Vec<Vec<MaterialPoint>>,
+    /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
+    /// the affine terms and the adjoint records (`F_new` is not needed backwards).
+    pub(crate) tape_affine: Vec<Vec<M3<T>>>,
+    pub(crate) tape_mp: Vec<Vec<MaterialRecord>>,
 }
 
 /// How a substep treats the material tape.
@@ -271,7 +267,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             objects,
             k,
             blocks: Blocks::new(N),
-            mat: alloc::vec![MaterialOut::default(); n],
+            f_new: alloc::vec![M3::zero(); n],
+            affine: alloc::vec![M3::zero(); n],
             mp: Vec::new(),
             local: Vec::new(),
             nodes: Vec::new(),
@@ -283,7 +280,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_particles: Vec::new(),
             gathered: Vec::new(),
             times: StageTimes::default(),
-            tape_mat: Vec::new(),
+            tape_affine: Vec::new(),
             tape_mp: Vec::new(),
         })
     }
@@ -451,18 +448,22 @@ impl<const N: usize, T: Real> Simulator<N, T> {
 
     /// Exchange the live material buffers with tape slot `t` (growing the tape as needed).
     fn swap_tape(&mut self, t: usize) {
-        if self.tape_mat.len() <= t {
-            self.tape_mat.resize_with(t + 1, Vec::new);
+        if self.tape_affine.len() <= t {
+            self.tape_affine.resize_with(t + 1, Vec::new);
             self.tape_mp.resize_with(t + 1, Vec::new);
         }
-        core::mem::swap(&mut self.mat, &mut self.tape_mat[t]);
+        core::mem::swap(&mut self.affine, &mut self.tape_affine[t]);
         core::mem::swap(&mut self.mp, &mut self.tape_mp[t]);
     }
 
     /// Bytes held by the material tape (the adjoint's per-substep scratch).
     pub fn tape_bytes(&self) -> usize {
-        self.tape_mat.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialOut<T>>()).sum::<usize>()
-            + self.tape_mp.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialPoint>()).sum::<usize>()
+        self.tape_affine.iter().map(|v| v.capacity() * core::mem::size_of::<M3<T>>()).sum::<usize>()
+            + self
+                .tape_mp
+                .iter()
+                .map(|v| v.capacity() * core::mem::size_of::<MaterialRecord>())
+                .sum::<usize>()
     }
 
     /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
