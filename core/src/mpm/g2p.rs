@@ -146,20 +146,32 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let (blocks, nodes) = (&self.blocks, &self.nodes);
         self.g_particles.resize(n, ParticleAdj::default());
+        // In block order (`g_particles[j]` belongs to particle `order[j]`), reading node velocities
+        // from each particle block's window.
         for_chunks(&mut self.g_particles, PARTICLE_CHUNK, |ci, pa| {
+            let first = ci * PARTICLE_CHUNK;
+            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
+            let mut slot = usize::MAX;
             for (i, out) in pa.iter_mut().enumerate() {
-                let p = ci * PARTICLE_CHUNK + i;
+                let j = first + i;
+                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
+                if s != slot {
+                    slot = s;
+                    gather_window(blocks, slot, |i| nodes[i].v.0, [T::ZERO; 3], &mut win);
+                }
+                let bc = blocks.coords(blocks.pblocks[slot]);
+                let p = blocks.order[j] as usize;
                 let x = V3(state.x[p]);
                 let st = Stencil::new(x, k.inv_dx);
-                let idx = blocks.stencil_indices(st.base);
-                let mut vis = [V3::zero(); 27];
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                let node = |ii: usize, jj: usize, kk: usize| {
+                    V3(win[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])])
+                };
                 let mut v = V3::zero();
                 for ii in 0..3 {
                     for jj in 0..3 {
                         for kk in 0..3 {
-                            let vi = nodes[idx[(ii * 3 + jj) * 3 + kk] as usize].v;
-                            vis[(ii * 3 + jj) * 3 + kk] = vi;
-                            v += vi.scale(st.weight(ii, jj, kk));
+                            v += node(ii, jj, kk).scale(st.weight(ii, jj, kk));
                         }
                     }
                 }
@@ -184,8 +196,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                         let qij = qi + gcols[1].scale(T::from_i32(jj as i32));
                         for kk in 0..3 {
                             let q = qij + gcols[2].scale(T::from_i32(kk as i32));
-                            let vi = vis[(ii * 3 + jj) * 3 + kk];
-                            g_x += st.weight_grad(ii, jj, kk, k.inv_dx).scale(vi.dot(q));
+                            g_x += st.weight_grad(ii, jj, kk, k.inv_dx).scale(node(ii, jj, kk).dot(q));
                         }
                     }
                 }
@@ -200,11 +211,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
             let bc = blocks.coords(blocks.pblocks[slot]);
             let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
-            for &p in &blocks.order[s..e] {
-                let p = p as usize;
-                let st = Stencil::new(V3(state.x[p]), k.inv_dx);
+            for (&p, &pa) in blocks.order[s..e].iter().zip(&gp[s..e]) {
+                let st = Stencil::new(V3(state.x[p as usize]), k.inv_dx);
                 let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                let pa = gp[p];
                 let gc4 = pa.g_c.scale(four_inv_dx);
                 for ii in 0..3 {
                     for jj in 0..3 {

@@ -128,7 +128,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let st = Stencil::new(V3(state.x[p]), inv_dx);
                 let mv = V3(state.v[p]).scale(mass);
                 let a = affine[p];
-                let mut g_x = gp[p].g_x;
+                let mut g_x = gp[blocks.rank[p] as usize].g_x;
                 let idx = blocks.stencil_indices(st.base);
                 // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);
                 // Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ.

@@ -96,6 +96,7 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_local: Vec<[T; 3]>,
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
+    /// G2P adjoint per particle, in block order (`[j]` is particle `blocks.order[j]`).
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
     /// G2P's gathered velocity and `C`, in block order.
     pub(crate) gathered: Vec<Gathered<T>>,
