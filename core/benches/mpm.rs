@@ -30,7 +30,15 @@ fn kernels(c: &mut Criterion) {
     let mp = material_point(ff, cc, 5e-5, &lame);
     c.bench_function("material_point_backward_f32", |b| {
         b.iter(|| {
-            material_point_backward(black_box(ff), cc, 5e-5, &lame, &mp.record(), M3::identity(), M3::identity())
+            material_point_backward(
+                black_box(ff),
+                cc,
+                5e-5,
+                &lame,
+                &mp.record(),
+                M3::identity(),
+                M3::identity(),
+            )
         })
     });
     let shape = ShapeT::<f32>::Capsule(0.025, 0.056);

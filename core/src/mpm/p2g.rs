@@ -7,12 +7,26 @@
 use super::constitutive::{
     material_point, material_point_backward, material_point_from_svd, trial, MaterialRecord,
 };
-use super::grid::{for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, LOCAL_NODES};
+use super::grid::{
+    for_chunks, for_chunks2, for_chunks3, for_chunks4, gather_window, node_in_local, slot_of_rank,
+    LOCAL_NODES,
+};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
 use super::svd::{svd3_lanes, LANES};
 use super::State;
+
+/// The grid side of one particle's P2G adjoint (block order, see [`Simulator::p2g_backward`]).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct ScatterAdj<T> {
+    /// dL/dx, G2P's share plus P2G's grid side.
+    pub g_x: V3<T>,
+    /// dL/dv.
+    pub g_v: V3<T>,
+    /// dL/d(affine term).
+    pub g_a: M3<T>,
+}
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
@@ -121,15 +135,30 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (lame, objects) = (&self.lame, &self.objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
         let dt = self.k.dt.to_f64();
-        let State { x: gx, v: gv, f: gf, c: gc } = g;
-        for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
-            for i in 0..gx.len() {
-                let p = ci * PARTICLE_CHUNK + i;
+        // Grid side, in block order, reading each particle block's window of node adjoints.
+        self.scatter_adj.resize(state.len(), ScatterAdj::default());
+        for_chunks(&mut self.scatter_adj, PARTICLE_CHUNK, |ci, out| {
+            let first = ci * PARTICLE_CHUNK;
+            let mut win = [[T::ZERO; 4]; LOCAL_NODES];
+            let mut slot = usize::MAX;
+            for (i, o) in out.iter_mut().enumerate() {
+                let j = first + i;
+                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
+                if s != slot {
+                    slot = s;
+                    let get = |i: usize| {
+                        let n = &gn[i];
+                        [n.g_m, n.g_mv.0[0], n.g_mv.0[1], n.g_mv.0[2]]
+                    };
+                    gather_window(blocks, slot, get, [T::ZERO; 4], &mut win);
+                }
+                let bc = blocks.coords(blocks.pblocks[slot]);
+                let p = blocks.order[j] as usize;
                 let st = Stencil::new(V3(state.x[p]), inv_dx);
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
                 let mv = V3(state.v[p]).scale(mass);
                 let a = affine[p];
-                let mut g_x = gp[blocks.rank[p] as usize].g_x;
-                let idx = blocks.stencil_indices(st.base);
+                let mut g_x = gp[j].g_x;
                 // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);
                 // Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ.
                 let adx = a.scale(dx);
@@ -142,17 +171,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     for jj in 0..3 {
                         let bij = bi + cols[1].scale(T::from_i32(jj as i32));
                         for kk in 0..3 {
-                            let node = &gn[idx[(ii * 3 + jj) * 3 + kk] as usize];
+                            let node = win[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])];
                             let w = st.weight(ii, jj, kk);
                             let wgrad = st.weight_grad(ii, jj, kk, inv_dx);
-                            let gmv = node.g_mv;
+                            let gmv = V3([node[1], node[2], node[3]]);
                             let val = bij + cols[2].scale(T::from_i32(kk as i32));
                             let wgm = gmv.scale(w);
                             sum_wg += wgm;
                             s_cols[0] += wgm.scale(T::from_i32(ii as i32));
                             s_cols[1] += wgm.scale(T::from_i32(jj as i32));
                             s_cols[2] += wgm.scale(T::from_i32(kk as i32));
-                            g_x += wgrad.scale(mass * node.g_m + gmv.dot(val));
+                            g_x += wgrad.scale(mass * node[0] + gmv.dot(val));
                         }
                     }
                 }
@@ -164,6 +193,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                         g_a.0[r][col] = (s_cols[col].0[r] - sum_wg.0[r] * st.fx.0[col]) * dx;
                     }
                 }
+                *o = ScatterAdj { g_x, g_v, g_a };
+            }
+            None::<Issue>
+        });
+        // Material side, in particle order.
+        let (sa, rank) = (&self.scatter_adj, &blocks.rank);
+        let State { x: gx, v: gv, f: gf, c: gc } = g;
+        for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
+            for i in 0..gx.len() {
+                let p = ci * PARTICLE_CHUNK + i;
+                let ScatterAdj { g_x, g_v, g_a } = sa[rank[p] as usize];
                 let f = M3::from_array(state.f[p]);
                 let c = M3::from_array(state.c[p]);
                 let g_stress = g_a.scale(ss).cast::<f64>();

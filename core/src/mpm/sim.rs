@@ -9,6 +9,7 @@ use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads
 use super::g2p::Gathered;
 use super::grid::Blocks;
 use super::kernel::base_node;
+use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
 use super::{Collider, ColliderPose, Material, MpmError, Params, State};
 
@@ -98,6 +99,8 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
     /// G2P adjoint per particle, in block order (`[j]` is particle `blocks.order[j]`).
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    /// P2G adjoint's grid side per particle, in block order.
+    pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
     /// G2P's gathered velocity and `C`, in block order.
     pub(crate) gathered: Vec<Gathered<T>>,
     pub(crate) times: StageTimes,
@@ -280,6 +283,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
             gathered: Vec::new(),
+            scatter_adj: Vec::new(),
             times: StageTimes::default(),
             tape_affine: Vec::new(),
             tape_mp: Vec::new(),

@@ -270,12 +270,12 @@ pub fn svd3_backward(s: &Svd, gu: M3<f64>, gsigma: V3<f64>, gv: M3<f64>) -> M3<f
     let sig = s.sigma.0;
     let s2 = [sig[0] * sig[0], sig[1] * sig[1], sig[2] * sig[2]];
     let mut ff = [[0.0f64; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            if i != j {
-                ff[i][j] = 1.0 / clamp_away(s2[j] - s2[i]);
-            }
-        }
+    for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
+        // ff[j][i] = 1/clamp(s2[i] − s2[j]) = −ff[i][j] exactly (IEEE negation), except for equal
+        // values, where both differences are +0 and clamp to +1e-6: three divisions, not six.
+        let d = s2[j] - s2[i];
+        ff[i][j] = 1.0 / clamp_away(d);
+        ff[j][i] = if d == 0.0 { ff[i][j] } else { -ff[i][j] };
     }
     let ut = u.t();
     let vt = v.t();
