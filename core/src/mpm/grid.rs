@@ -190,6 +190,19 @@ impl Blocks {
         }
     }
 
+    /// Bytes held (capacities of every buffer).
+    pub fn bytes(&self) -> usize {
+        4 * (self.order.capacity()
+            + self.rank.capacity()
+            + self.start.capacity()
+            + self.pblocks.capacity()
+            + self.pslot.capacity()
+            + self.nblocks.capacity()
+            + self.nslot.capacity()
+            + self.counts.capacity()
+            + self.block_of.capacity())
+    }
+
     /// Number of live node-block nodes.
     pub fn n_nodes(&self) -> usize {
         self.nblocks.len() * BLOCK_NODES

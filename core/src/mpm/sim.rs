@@ -109,6 +109,10 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// the affine terms and the adjoint records (`F_new` is not needed backwards).
     pub(crate) tape_affine: Vec<Vec<M3<T>>>,
     pub(crate) tape_mp: Vec<Vec<MaterialRecord>>,
+    /// The grid after the update (P2G, contact, boundaries) of every taped substep, and its binning
+    /// (so the adjoint neither re-bins nor redoes P2G and the grid update).
+    pub(crate) tape_nodes: Vec<Vec<Node<T>>>,
+    pub(crate) tape_blocks: Vec<Blocks>,
 }
 
 /// How a substep treats the material tape.
@@ -287,6 +291,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             times: StageTimes::default(),
             tape_affine: Vec::new(),
             tape_mp: Vec::new(),
+            tape_nodes: Vec::new(),
+            tape_blocks: Vec::new(),
         })
     }
 
@@ -402,15 +408,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         s: usize,
         tape: Tape,
     ) {
+        if let Tape::Replay(t) = tape {
+            // The recorded binning, material points and grid of this substep: nothing to redo.
+            self.swap_tape(t);
+            self.set_poses(start, end, s);
+            return;
+        }
         let inv_dx = self.k.inv_dx;
         let mut w = Watch::start();
         self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
         self.times.bin += w.lap();
-        match tape {
-            Tape::Replay(t) => self.swap_tape(t),
-            Tape::Off => self.material_pass(state, false),
-            Tape::Record(_) => self.material_pass(state, true),
-        }
+        self.material_pass(state, tape != Tape::Off);
         self.times.material += w.lap();
         self.p2g(state);
         self.times.p2g += w.lap();
@@ -451,24 +459,37 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         r
     }
 
-    /// Exchange the live material buffers with tape slot `t` (growing the tape as needed).
+    /// Exchange the live binning, material and grid buffers with tape slot `t` (growing the tape
+    /// as needed).
     fn swap_tape(&mut self, t: usize) {
         if self.tape_affine.len() <= t {
             self.tape_affine.resize_with(t + 1, Vec::new);
             self.tape_mp.resize_with(t + 1, Vec::new);
+            self.tape_nodes.resize_with(t + 1, Vec::new);
+            self.tape_blocks.resize_with(t + 1, || Blocks::new(N));
         }
         core::mem::swap(&mut self.affine, &mut self.tape_affine[t]);
         core::mem::swap(&mut self.mp, &mut self.tape_mp[t]);
+        core::mem::swap(&mut self.nodes, &mut self.tape_nodes[t]);
+        core::mem::swap(&mut self.blocks, &mut self.tape_blocks[t]);
     }
 
-    /// Bytes held by the material tape (the adjoint's per-substep scratch).
+    /// Bytes held by the substep tape (the adjoint's per-substep scratch: affine terms, material
+    /// records, grid nodes, binning).
     pub fn tape_bytes(&self) -> usize {
-        self.tape_affine.iter().map(|v| v.capacity() * core::mem::size_of::<M3<T>>()).sum::<usize>()
+        let cap = |n: usize, size: usize| n * size;
+        self.tape_affine.iter().map(|v| cap(v.capacity(), core::mem::size_of::<M3<T>>())).sum::<usize>()
             + self
                 .tape_mp
                 .iter()
-                .map(|v| v.capacity() * core::mem::size_of::<MaterialRecord>())
+                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialRecord>()))
                 .sum::<usize>()
+            + self
+                .tape_nodes
+                .iter()
+                .map(|v| cap(v.capacity(), core::mem::size_of::<Node<T>>()))
+                .sum::<usize>()
+            + self.tape_blocks.iter().map(Blocks::bytes).sum::<usize>()
     }
 
     /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
