@@ -44,6 +44,8 @@ pub struct Blocks {
     pub nb: usize,
     /// Particle indices grouped by block (stable).
     pub order: Vec<u32>,
+    /// Inverse of `order`: `order[rank[p]] == p`.
+    pub rank: Vec<u32>,
     /// `order[start[s]..start[s + 1]]` are the particles of particle block slot `s`.
     pub start: Vec<u32>,
     /// Particle block ids (ascending) that hold particles.
@@ -66,6 +68,7 @@ impl Blocks {
         Self {
             nb,
             order: Vec::new(),
+            rank: Vec::new(),
             start: Vec::new(),
             pblocks: Vec::new(),
             pslot: alloc::vec![NONE; total],
@@ -159,9 +162,12 @@ impl Blocks {
         self.start.push(acc);
         self.order.clear();
         self.order.resize(self.block_of.len(), 0);
+        self.rank.clear();
+        self.rank.resize(self.block_of.len(), 0);
         for (p, &id) in self.block_of.iter().enumerate() {
             let c = &mut self.counts[id as usize];
             self.order[*c as usize] = p as u32;
+            self.rank[p] = *c;
             *c += 1;
         }
         // Node blocks: each particle block reaches itself and its +1 neighbours.
@@ -182,6 +188,19 @@ impl Blocks {
                 self.nblocks.push(id as u32);
             }
         }
+    }
+
+    /// Bytes held (capacities of every buffer).
+    pub fn bytes(&self) -> usize {
+        4 * (self.order.capacity()
+            + self.rank.capacity()
+            + self.start.capacity()
+            + self.pblocks.capacity()
+            + self.pslot.capacity()
+            + self.nblocks.capacity()
+            + self.nslot.capacity()
+            + self.counts.capacity()
+            + self.block_of.capacity())
     }
 
     /// Number of live node-block nodes.
@@ -231,6 +250,49 @@ pub fn gather_block<T: Real, const W: usize>(
     }
 }
 
+/// Particle block slot of the particle at position `j` of [`Blocks::order`] (`hint`: a slot at or
+/// before it, for the forward scan).
+#[inline(always)]
+pub fn slot_of_rank(blocks: &Blocks, j: usize, mut hint: usize) -> usize {
+    while blocks.start[hint + 1] as usize <= j {
+        hint += 1;
+    }
+    hint
+}
+
+/// Copy the `6³` window of node values that the particles of particle block `slot` can reach
+/// (its node block and the `+1` neighbours; nodes of absent blocks read as `zero`) into `out`,
+/// laid out like a local scatter buffer ([`node_in_local`]). `get(i)` reads compact node `i`.
+#[inline]
+pub fn gather_window<V: Copy>(
+    blocks: &Blocks,
+    slot: usize,
+    get: impl Fn(usize) -> V,
+    zero: V,
+    out: &mut [V; LOCAL_NODES],
+) {
+    let bc = blocks.coords(blocks.pblocks[slot]);
+    let nb = blocks.nb;
+    for o in 0..8usize {
+        let off = [o >> 2, (o >> 1) & 1, o & 1];
+        let b = [bc[0] + off[0], bc[1] + off[1], bc[2] + off[2]];
+        let ns = if b[0] < nb && b[1] < nb && b[2] < nb { blocks.nslot[blocks.id(b)] } else { NONE };
+        let range = |a: usize| if off[a] == 1 { 0..LOCAL - BLOCK } else { 0..BLOCK };
+        for lx in range(0) {
+            for ly in range(1) {
+                for lz in range(2) {
+                    let dst = node_in_local([lx + BLOCK * off[0], ly + BLOCK * off[1], lz + BLOCK * off[2]]);
+                    out[dst] = if ns == NONE {
+                        zero
+                    } else {
+                        get(ns as usize * BLOCK_NODES + node_in_block([lx, ly, lz]))
+                    };
+                }
+            }
+        }
+    }
+}
+
 /// Run `f(chunk_index, a_chunk)` over chunks of `a` of size `n`, in parallel with `rayon`.
 /// Returns the smallest error any chunk reported (by `key`), so errors are deterministic too.
 #[inline]
@@ -269,6 +331,37 @@ where
     #[cfg(not(feature = "rayon"))]
     {
         a.chunks_mut(na).zip(b.chunks_mut(nb)).enumerate().filter_map(|(i, (x, y))| f(i, x, y)).min()
+    }
+}
+
+/// Like [`for_chunks`] over three arrays chunked in lock-step.
+#[inline]
+pub fn for_chunks3<A: Send, B: Send, C: Send, E: Send + Ord, F>(
+    a: &mut [A],
+    b: &mut [B],
+    c: &mut [C],
+    n: usize,
+    f: F,
+) -> Option<E>
+where
+    F: Fn(usize, &mut [A], &mut [B], &mut [C]) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(n)
+            .zip(b.par_chunks_mut(n).zip(c.par_chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
+            .min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        a.chunks_mut(n)
+            .zip(b.chunks_mut(n).zip(c.chunks_mut(n)))
+            .enumerate()
+            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
+            .min()
     }
 }
 

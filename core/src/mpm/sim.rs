@@ -4,10 +4,12 @@
 
 use alloc::vec::Vec;
 
-use super::constitutive::{Lame, MaterialPoint};
+use super::constitutive::{Lame, MaterialRecord};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
+use super::g2p::Gathered;
 use super::grid::Blocks;
 use super::kernel::base_node;
+use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
 use super::{Collider, ColliderPose, Material, MpmError, Params, State};
 
@@ -17,15 +19,6 @@ pub const MAX_COLLIDERS: usize = 64;
 /// Particles per parallel work item in the particle loops (fixed, so work splits never depend on
 /// the thread count).
 pub(crate) const PARTICLE_CHUNK: usize = 256;
-
-/// Per-particle results of the material pass.
-#[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct MaterialOut<T> {
-    /// Deformation gradient after plasticity (becomes the particle's F).
-    pub f_new: M3<T>,
-    /// APIC affine term `−dt·V·4/dx²·stress + m·C`.
-    pub affine: M3<T>,
-}
 
 /// One grid node of the forward pass.
 #[derive(Clone, Copy, Debug, Default)]
@@ -91,8 +84,12 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) k: Consts<T>,
     // Scratch, reused every substep.
     pub(crate) blocks: Blocks,
-    pub(crate) mat: Vec<MaterialOut<T>>,
-    pub(crate) mp: Vec<MaterialPoint>,
+    /// Material pass: deformation gradient after plasticity (becomes the particle's F).
+    pub(crate) f_new: Vec<M3<T>>,
+    /// Material pass: APIC affine term `−dt·V·4/dx²·stress + m·C`.
+    pub(crate) affine: Vec<M3<T>>,
+    /// Material pass: what the adjoint needs (filled only when taping).
+    pub(crate) mp: Vec<MaterialRecord>,
     pub(crate) local: Vec<[T; 4]>,
     pub(crate) nodes: Vec<Node<T>>,
     pub(crate) cur: Vec<RigidPose<T>>,
@@ -100,12 +97,22 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_local: Vec<[T; 3]>,
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
+    /// G2P adjoint per particle, in block order (`[j]` is particle `blocks.order[j]`).
     pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    /// P2G adjoint's grid side per particle, in block order.
+    pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
+    /// G2P's gathered velocity and `C`, in block order.
+    pub(crate) gathered: Vec<Gathered<T>>,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
-    /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice).
-    pub(crate) tape_mat: Vec<Vec<MaterialOut<T>>>,
-    pub(crate) tape_mp: Vec<Vec<MaterialPoint>>,
+    /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
+    /// the affine terms and the adjoint records (`F_new` is not needed backwards).
+    pub(crate) tape_affine: Vec<Vec<M3<T>>>,
+    pub(crate) tape_mp: Vec<Vec<MaterialRecord>>,
+    /// The grid after the update (P2G, contact, boundaries) of every taped substep, and its binning
+    /// (so the adjoint neither re-bins nor redoes P2G and the grid update).
+    pub(crate) tape_nodes: Vec<Vec<Node<T>>>,
+    pub(crate) tape_blocks: Vec<Blocks>,
 }
 
 /// How a substep treats the material tape.
@@ -268,7 +275,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             objects,
             k,
             blocks: Blocks::new(N),
-            mat: alloc::vec![MaterialOut::default(); n],
+            f_new: alloc::vec![M3::zero(); n],
+            affine: alloc::vec![M3::zero(); n],
             mp: Vec::new(),
             local: Vec::new(),
             nodes: Vec::new(),
@@ -278,9 +286,13 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_nodes: Vec::new(),
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
+            gathered: Vec::new(),
+            scatter_adj: Vec::new(),
             times: StageTimes::default(),
-            tape_mat: Vec::new(),
+            tape_affine: Vec::new(),
             tape_mp: Vec::new(),
+            tape_nodes: Vec::new(),
+            tape_blocks: Vec::new(),
         })
     }
 
@@ -396,15 +408,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         s: usize,
         tape: Tape,
     ) {
+        if let Tape::Replay(t) = tape {
+            // The recorded binning, material points and grid of this substep: nothing to redo.
+            self.swap_tape(t);
+            self.set_poses(start, end, s);
+            return;
+        }
         let inv_dx = self.k.inv_dx;
         let mut w = Watch::start();
         self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
         self.times.bin += w.lap();
-        match tape {
-            Tape::Replay(t) => self.swap_tape(t),
-            Tape::Off => self.material_pass(state, false),
-            Tape::Record(_) => self.material_pass(state, true),
-        }
+        self.material_pass(state, tape != Tape::Off);
         self.times.material += w.lap();
         self.p2g(state);
         self.times.p2g += w.lap();
@@ -445,20 +459,37 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         r
     }
 
-    /// Exchange the live material buffers with tape slot `t` (growing the tape as needed).
+    /// Exchange the live binning, material and grid buffers with tape slot `t` (growing the tape
+    /// as needed).
     fn swap_tape(&mut self, t: usize) {
-        if self.tape_mat.len() <= t {
-            self.tape_mat.resize_with(t + 1, Vec::new);
+        if self.tape_affine.len() <= t {
+            self.tape_affine.resize_with(t + 1, Vec::new);
             self.tape_mp.resize_with(t + 1, Vec::new);
+            self.tape_nodes.resize_with(t + 1, Vec::new);
+            self.tape_blocks.resize_with(t + 1, || Blocks::new(N));
         }
-        core::mem::swap(&mut self.mat, &mut self.tape_mat[t]);
+        core::mem::swap(&mut self.affine, &mut self.tape_affine[t]);
         core::mem::swap(&mut self.mp, &mut self.tape_mp[t]);
+        core::mem::swap(&mut self.nodes, &mut self.tape_nodes[t]);
+        core::mem::swap(&mut self.blocks, &mut self.tape_blocks[t]);
     }
 
-    /// Bytes held by the material tape (the adjoint's per-substep scratch).
+    /// Bytes held by the substep tape (the adjoint's per-substep scratch: affine terms, material
+    /// records, grid nodes, binning).
     pub fn tape_bytes(&self) -> usize {
-        self.tape_mat.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialOut<T>>()).sum::<usize>()
-            + self.tape_mp.iter().map(|v| v.capacity() * core::mem::size_of::<MaterialPoint>()).sum::<usize>()
+        let cap = |n: usize, size: usize| n * size;
+        self.tape_affine.iter().map(|v| cap(v.capacity(), core::mem::size_of::<M3<T>>())).sum::<usize>()
+            + self
+                .tape_mp
+                .iter()
+                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialRecord>()))
+                .sum::<usize>()
+            + self
+                .tape_nodes
+                .iter()
+                .map(|v| cap(v.capacity(), core::mem::size_of::<Node<T>>()))
+                .sum::<usize>()
+            + self.tape_blocks.iter().map(Blocks::bytes).sum::<usize>()
     }
 
     /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
