@@ -31,6 +31,15 @@ pub fn side_camera() -> Camera {
     Camera { eye: Vec3::new(1.2, 0.55, 0.2), target: Vec3::new(0.5, 0.08, 0.58), fov_y: 0.75 }
 }
 
+/// The camera of a task's renders: [`side_camera`], raised for Flip, whose wrapper is tossed above the
+/// hand at y 0.3–0.6 (the table camera's view ends near y 0.45 there).
+pub fn camera_for(task: &str) -> Camera {
+    match task {
+        "flip" => Camera { eye: Vec3::new(1.25, 0.8, 0.25), target: Vec3::new(0.5, 0.38, 0.55), fov_y: 0.75 },
+        _ => side_camera(),
+    }
+}
+
 /// Render every frame of a trajectory (particles and the hand colliders at that step).
 pub fn render_frames(t: &Trajectory, camera: &Camera, width: usize, height: usize) -> Result<Vec<Image>> {
     let task = HandTask::by_name(&t.meta.task).with_context(|| format!("task {:?}", t.meta.task))?;
@@ -64,7 +73,7 @@ pub fn save_renders(
     height: usize,
     key_frames: usize,
 ) -> Result<PathBuf> {
-    let frames = render_frames(t, &side_camera(), width, height)?;
+    let frames = render_frames(t, &camera_for(&t.meta.task), width, height)?;
     let gif = stem.with_extension("gif");
     crate::picture::save_gif(&frames, 8, &gif)?;
     if key_frames > 0 && !frames.is_empty() {

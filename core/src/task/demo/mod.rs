@@ -13,6 +13,9 @@ use crate::hand::teleop::{self, TeleopInput, TeleopParams};
 use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
 use crate::rng::Pcg32;
 
+pub mod flip;
+pub mod wrap;
+
 /// A target for one hand at a point in time of the script.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Waypoint {
@@ -58,11 +61,14 @@ impl Script {
         let mut rng = Pcg32::new(index, 0x5eed);
         match task {
             TaskKind::Folding => Some(folding(variant, initial, &mut rng)?),
+            TaskKind::Wrap if variant == "default" => wrap::script(initial, &mut rng),
+            TaskKind::Flip if variant == "default" => flip::script(initial, &mut rng),
             _ => None,
         }
     }
 
-    /// The action that moves the hands from `hands` toward the script's targets at `step`.
+    /// The action that moves the hands from `hands` toward the script's targets at `step`. A fixed-base
+    /// hand (Flip) gets only the 20 joint values; its waypoints' base pose is not used.
     pub fn action<const N: usize>(&self, env: &Env<N>) -> Vec<f32> {
         let step = env.step_index();
         let rig = env.rig();
@@ -292,10 +298,13 @@ pub fn folding_goal(initial: &[[f32; 3]], dir: Vec3, centre: Vec3) -> Vec<[f32; 
 pub const FOLDING_CENTRE: Vec3 = Vec3::new(0.5, 0.0, 0.6);
 
 /// The intended final shape of `task`/`variant` from the initial particles, for the tasks whose
-/// scripted demonstrator achieves it (Folding); `None` for the others and for unknown variants.
+/// scripted demonstrator achieves it (Folding, Wrap, Flip); `None` for the others and for unknown
+/// variants.
 pub fn goal(task: TaskKind, variant: &str, initial: &[[f32; 3]]) -> Option<Vec<[f32; 3]>> {
     match task {
         TaskKind::Folding => Some(folding_goal(initial, folding_direction(variant)?, FOLDING_CENTRE)),
+        TaskKind::Wrap if variant == "default" => Some(wrap::goal(initial)),
+        TaskKind::Flip if variant == "default" => Some(flip::goal(initial)),
         _ => None,
     }
 }
