@@ -32,10 +32,12 @@ pub fn side_camera() -> Camera {
 }
 
 /// The camera of a task's renders: [`side_camera`], raised for Flip, whose wrapper is tossed above the
-/// hand at y 0.3–0.6 (the table camera's view ends near y 0.45 there).
+/// hand at y 0.3–0.6 (the table camera's view ends near y 0.45 there), and for Wrap from beyond the
+/// rope's far side, so the rope runs across the picture and the hand does not hide the ball.
 pub fn camera_for(task: &str) -> Camera {
     match task {
         "flip" => Camera { eye: Vec3::new(1.25, 0.8, 0.25), target: Vec3::new(0.5, 0.38, 0.55), fov_y: 0.75 },
+        "wrap" => Camera { eye: Vec3::new(0.85, 0.6, 1.25), target: Vec3::new(0.5, 0.1, 0.5), fov_y: 0.75 },
         _ => side_camera(),
     }
 }
