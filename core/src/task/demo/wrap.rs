@@ -9,6 +9,9 @@
 //! pinch of the kinematic hand would cut through it. Random per index: where the palm meets the ball
 //! and how hard, where on the rope the ball goes, where the rope's side is taken and let go, how far the
 //! flap is pressed.
+//! Known limit: it does the task at reduced particle counts (2000 per object: normalized improvement
+//! 0.76–0.78), not yet at the task's counts (10,000 + 3,333), where the heavier, denser rope's lifted
+//! side peels the rope from under the ball and carries the ball off toward −x (mean 0.09 over 10).
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
