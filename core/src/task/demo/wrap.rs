@@ -10,7 +10,7 @@
 //! and how hard, where on the rope the ball goes, where the rope's side is taken and let go, how far the
 //! flap is pressed.
 //! Known limit: it does the task at reduced particle counts (2000 per object: normalized improvement
-//! 0.76–0.78), not yet at the task's counts (10,000 + 3,333), where the heavier, denser rope's lifted
+//! 0.47–0.81, mean 0.68 over 10), not yet at the task's counts (10,000 + 3,333), where the denser rope's lifted
 //! side peels the rope from under the ball and carries the ball off toward −x (mean 0.09 over 10).
 
 use alloc::string::ToString;
