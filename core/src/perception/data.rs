@@ -2,10 +2,16 @@
 //! labelled occupancy samples made from their frames, and a synthetic trajectory generator used until
 //! simulated demonstrations exist.
 //!
-//! A trajectory on disk holds the keys of the project's trajectory format: `particles` `[F, N, 3]` f32
-//! (unit cube), `objects` `[N]` u8 (object id per particle), `hand_points` `[F, M, 3]` f32 (points on
-//! or inside the hands), `actions` `[T, A]` f32 with `T = F − 1`. [`Trajectory::from_tensors`] reads
-//! them from any name → tensor map (today `.safetensors`; `.npz` readers produce the same map).
+//! The project's recorded trajectories (`io::trajectory`, what `dexdeform demos` writes) become
+//! learning data with [`Trajectory::from_recording`]: hand surface points of every stored frame are
+//! computed from the stored hand state by forward kinematics and `hand::observe::hand_points`, as the
+//! environment observes them.
+//!
+//! The learning form on disk (synthetic data and the caches): `particles` `[F, N, 3]` f32 (unit cube),
+//! `objects` `[N]` u8 (object id per particle), `hand_points` `[F, M, 3]` f32 (points on or inside the
+//! hands), `actions` `[T, A]` f32 (one per environment step) and `frame_steps` `[F]` i64 (the step of
+//! each frame: 0, …, T; optional, `0..F` with `T = F − 1` when absent). [`Trajectory::from_tensors`]
+//! reads them from any name → tensor map (`.safetensors`; [`Trajectory::from_npz`] for `.npz`).
 
 use alloc::string::{String, ToString};
 use alloc::vec::Vec;
@@ -48,7 +54,7 @@ pub enum DataError {
     },
 }
 
-/// One demonstration: object particles, hand points and actions per frame.
+/// One demonstration: object particles and hand points per stored frame, actions per step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Trajectory {
     /// Object particles per frame, `[F][N]`.
@@ -57,7 +63,9 @@ pub struct Trajectory {
     pub objects: Vec<u8>,
     /// Hand points per frame, `[F][M]`.
     pub hand_points: Vec<Vec<[f32; 3]>>,
-    /// Actions, `[F − 1][A]`.
+    /// Environment step of each frame, `[F]`: strictly increasing, first 0, last `T`.
+    pub frame_steps: Vec<usize>,
+    /// Actions per environment step, `[T][A]`.
     pub actions: Vec<Vec<f32>>,
 }
 
@@ -83,6 +91,24 @@ fn points3(t: &Tensor, what: &str, key: &'static str) -> Result<Vec<Vec<[f32; 3]
         out.push(pts);
     }
     Ok(out)
+}
+
+fn check_frame_steps(steps: &[usize], frames: usize, t: usize, what: &str) -> Result<(), DataError> {
+    let bad = |problem: String| DataError::Invalid { what: what.to_string(), key: "frame_steps", problem };
+    if steps.len() != frames {
+        return Err(bad(alloc::format!("has {} entries for {frames} frames", steps.len())));
+    }
+    if steps.first().is_some_and(|&s| s != 0) || steps.last().is_some_and(|&s| s != t) {
+        return Err(bad(alloc::format!(
+            "must run from 0 to the {t} actions, has {:?}…{:?}",
+            steps.first(),
+            steps.last()
+        )));
+    }
+    if let Some(i) = (1..steps.len()).find(|&i| steps[i] <= steps[i - 1]) {
+        return Err(bad(alloc::format!("is not increasing at entry {i}")));
+    }
+    Ok(())
 }
 
 impl Trajectory {
@@ -114,17 +140,30 @@ impl Trajectory {
                 ),
             });
         }
-        if actions.len() + 1 != particles.len() {
-            return Err(DataError::Invalid {
-                what: what.to_string(),
-                key: "actions",
-                problem: alloc::format!(
-                    "has {} steps for {} frames (expected frames − 1)",
-                    actions.len(),
-                    particles.len()
-                ),
-            });
-        }
+        let frame_steps: Vec<usize> = match map.get("frame_steps") {
+            Some(t) => t
+                .to_dtype(DType::I64)
+                .and_then(|t| t.to_vec1::<i64>())
+                .map_err(cand)?
+                .into_iter()
+                .map(|s| usize::try_from(s).unwrap_or(usize::MAX))
+                .collect(),
+            None => {
+                if actions.len() + 1 != particles.len() {
+                    return Err(DataError::Invalid {
+                        what: what.to_string(),
+                        key: "actions",
+                        problem: alloc::format!(
+                            "has {} steps for {} frames (expected frames − 1 without `frame_steps`)",
+                            actions.len(),
+                            particles.len()
+                        ),
+                    });
+                }
+                (0..particles.len()).collect()
+            }
+        };
+        check_frame_steps(&frame_steps, particles.len(), actions.len(), what)?;
         if actions.iter().flatten().any(|a| !a.is_finite()) {
             return Err(DataError::Invalid {
                 what: what.to_string(),
@@ -132,7 +171,104 @@ impl Trajectory {
                 problem: "has non-finite values".into(),
             });
         }
-        Ok(Self { particles, objects, hand_points, actions })
+        Ok(Self { particles, objects, hand_points, frame_steps, actions })
+    }
+
+    /// Learning data of a recorded trajectory (the project's format): the stored particle frames, and
+    /// per frame `per_hand` surface points of each hand, computed from the stored joint angles and
+    /// base pose by forward kinematics and sampled as [`crate::task::Env::observe`] does (seed
+    /// `seed`, stream per frame). The recorded collider poses must agree with the kinematics
+    /// (within 1e-4), which checks the file against this hand model; `what` names it in errors.
+    pub fn from_recording(
+        rec: &crate::io::trajectory::Trajectory,
+        per_hand: usize,
+        seed: u64,
+        what: &str,
+    ) -> Result<Self, DataError> {
+        use crate::hand::{CapsuleConvention, HandTask, Rig};
+        let bad =
+            |key: &'static str, problem: String| DataError::Invalid { what: what.to_string(), key, problem };
+        let task = HandTask::by_name(&rec.meta.task)
+            .map_err(|e| bad("meta", alloc::format!("task {:?}: {e}", rec.meta.task)))?;
+        // The environment's default convention; trajectories do not record it (EnvParams::default).
+        let rig = Rig::for_task(task, CapsuleConvention::Original);
+        let shapes = rig.shapes();
+        let t = rec.steps();
+        let labels: Vec<u8> = alloc::vec![1; task.hands.len()];
+        let mut hand_points = Vec::with_capacity(rec.frames.len());
+        for (f, &step) in rec.frame_steps.iter().enumerate() {
+            let hands = rec.hands.get(step).ok_or_else(|| {
+                bad("qpos", alloc::format!("has no hand state for step {step} (frame {f})"))
+            })?;
+            if hands.len() != task.hands.len() {
+                return Err(bad(
+                    "qpos",
+                    alloc::format!(
+                        "has {} hands, task {} has {}",
+                        hands.len(),
+                        rec.meta.task,
+                        task.hands.len()
+                    ),
+                ));
+            }
+            let poses = rig.colliders(hands);
+            if let Some(stored) = rec.collider_poses.get(step) {
+                for (c, (p, q)) in poses.iter().zip(stored).enumerate() {
+                    let d = (p.position - glam::Vec3::new(q[0], q[1], q[2])).abs().max_element();
+                    if d > 1e-4 {
+                        return Err(bad(
+                            "collider_poses",
+                            alloc::format!(
+                                "collider {c} at step {step} is {d} from the kinematics of `qpos`/`base`"
+                            ),
+                        ));
+                    }
+                }
+            }
+            let stream = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(f as u64);
+            let (pts, _) = crate::hand::observe::hand_points(&shapes, &poses, per_hand, &labels, stream);
+            hand_points.push(pts.into_iter().map(|p| p.to_array()).collect());
+        }
+        let a = rec.action_dim.max(1);
+        let actions: Vec<Vec<f32>> = rec.actions.chunks_exact(a).map(<[f32]>::to_vec).collect();
+        check_frame_steps(&rec.frame_steps, rec.frames.len(), t, what)?;
+        Ok(Self {
+            particles: rec.frames.clone(),
+            objects: rec.objects.clone(),
+            hand_points,
+            frame_steps: rec.frame_steps.clone(),
+            actions,
+        })
+    }
+
+    /// For every environment step `0..=T`, the index of the latest frame at or before it (the
+    /// scene state a step sees when frames are stored every few steps).
+    pub fn frame_of_step(&self) -> Vec<usize> {
+        let t = self.actions.len();
+        let mut out = Vec::with_capacity(t + 1);
+        let mut f = 0;
+        for s in 0..=t {
+            while f + 1 < self.frame_steps.len() && self.frame_steps[f + 1] <= s {
+                f += 1;
+            }
+            out.push(f);
+        }
+        out
+    }
+
+    /// Start steps of the samples of `skills` skills of `k` steps each: a start is a frame step and
+    /// every skill boundary after it (start + i·k, i = 1..=skills) is a stored frame, so the
+    /// dynamics targets are real frames; steps within a skill see the latest frame.
+    pub fn skill_starts(&self, k: usize, skills: usize) -> Vec<usize> {
+        let window = k * skills;
+        self.frame_steps
+            .iter()
+            .copied()
+            .filter(|&s| {
+                s + window <= self.actions.len()
+                    && (1..=skills).all(|i| self.frame_steps.binary_search(&(s + i * k)).is_ok())
+            })
+            .collect()
     }
 
     /// Read a trajectory from a `.npz` archive (the project's trajectory files) with the same keys
@@ -163,6 +299,20 @@ impl Trajectory {
         let t = Tensor::from_vec(v, shape, &dev)
             .map_err(|source| DataError::Candle { what: what.to_string(), source })?;
         map.insert("objects".to_string(), t);
+        if npz.arrays.contains_key("frame_steps") {
+            let steps = npz
+                .get("frame_steps", crate::io::npy::Dtype::I64, &[None])
+                .and_then(|a| a.to_i64())
+                .map_err(|e| DataError::Invalid {
+                    what: what.to_string(),
+                    key: "frame_steps",
+                    problem: e.to_string(),
+                })?;
+            let n = steps.len();
+            let t = Tensor::from_vec(steps, n, &dev)
+                .map_err(|source| DataError::Candle { what: what.to_string(), source })?;
+            map.insert("frame_steps".to_string(), t);
+        }
         Self::from_tensors(&map, what)
     }
 
@@ -180,7 +330,9 @@ impl Trajectory {
         w.f32("particles", &[f, n, 3], &flat(&self.particles))
             .f32("hand_points", &[f, m, 3], &flat(&self.hand_points))
             .u8("objects", &[n], &self.objects)
-            .f32("actions", &[f.saturating_sub(1), a], &acts);
+            .f32("actions", &[self.actions.len(), a], &acts);
+        let steps: Vec<i64> = self.frame_steps.iter().map(|&s| s as i64).collect();
+        w.add("frame_steps", &crate::io::npy::Array::from_i64(&[steps.len()], &steps));
         w.finish()
     }
 
@@ -199,7 +351,9 @@ impl Trajectory {
         out.insert("hand_points".to_string(), Tensor::from_vec(flat(&self.hand_points), (f, m, 3), &dev)?);
         out.insert("objects".to_string(), Tensor::from_vec(self.objects.clone(), n, &dev)?);
         let acts: Vec<f32> = self.actions.iter().flatten().copied().collect();
-        out.insert("actions".to_string(), Tensor::from_vec(acts, (f - 1, a), &dev)?);
+        out.insert("actions".to_string(), Tensor::from_vec(acts, (self.actions.len(), a), &dev)?);
+        let steps: Vec<i64> = self.frame_steps.iter().map(|&s| s as i64).collect();
+        out.insert("frame_steps".to_string(), Tensor::from_vec(steps, f, &dev)?);
         Ok(out)
     }
 
@@ -303,7 +457,8 @@ pub fn synthetic_trajectory(cfg: &SyntheticConfig, rng: &mut Pcg32) -> Trajector
             p[1] = p[1].max(0.0);
         }
     }
-    Trajectory { particles, objects: alloc::vec![0; cfg.particles], hand_points, actions }
+    let frame_steps = (0..particles.len()).collect();
+    Trajectory { particles, objects: alloc::vec![0; cfg.particles], hand_points, frame_steps, actions }
 }
 
 /// How occupancy samples are drawn from a frame.
@@ -538,6 +693,9 @@ mod tests {
         let mut m = t.to_tensors().unwrap();
         m.insert("actions".into(), Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap());
         let e = Trajectory::from_tensors(&m, "x.safetensors").unwrap_err().to_string();
+        assert!(e.contains("frame_steps") && e.contains("0 to the 3 actions"), "{e}");
+        m.remove("frame_steps");
+        let e = Trajectory::from_tensors(&m, "x.safetensors").unwrap_err().to_string();
         assert!(e.contains("actions") && e.contains("3 steps for 51 frames"), "{e}");
     }
 
@@ -566,5 +724,44 @@ mod tests {
         }
         let set = OccupancySet { samples: alloc::vec![s] };
         assert_eq!(OccupancySet::from_tensors(&set.to_tensors().unwrap(), "t").unwrap(), set);
+    }
+
+    #[test]
+    fn recorded_trajectories_get_hand_points_on_the_kinematic_hand_of_each_frame() {
+        use crate::io::trajectory::{Recorder, Source};
+        use crate::task::{Env, EnvParams, TaskKind};
+        let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
+        let mut env = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        let mut rec = Recorder::new(&env, "front", 0, Source::Scripted, serde_json::json!({}), 5);
+        for i in 0..12 {
+            let a: Vec<f32> = (0..env.action_dim()).map(|j| (((i + j) % 3) as f32 - 1.0) * 0.5).collect();
+            env.step(&a).unwrap();
+            rec.record(&env, &a);
+        }
+        let rec = rec.finish(&env);
+        let t = Trajectory::from_recording(&rec, 100, 3, "rec").unwrap();
+        assert_eq!(t.frame_steps, [0, 5, 10, 12]);
+        assert_eq!(t.actions.len(), 12);
+        assert_eq!(t.frame_of_step(), [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 3]);
+        assert_eq!(t.skill_starts(5, 2), [0]);
+        assert_eq!(t.skill_starts(5, 1), [0, 5]);
+        // The last frame's points lie on the surface of the hand as the environment holds it.
+        let shapes = env.collider_shapes();
+        let poses = env.colliders_world();
+        for p in &t.hand_points[3] {
+            let d = shapes
+                .iter()
+                .zip(&poses)
+                .map(|(s, q)| s.sdf(q.inverse_transform_point(glam::Vec3::from_array(*p))))
+                .fold(f32::INFINITY, f32::min);
+            assert!(d.abs() < 1e-4, "hand point {p:?} is {d} off the hand");
+        }
+        assert_ne!(t.hand_points[0], t.hand_points[3]);
+        assert_eq!(Trajectory::from_npz(&t.to_npz(), "t.npz").unwrap(), t);
+        // A file whose collider poses disagree with its joint angles is refused, naming the array.
+        let mut bad = rec.clone();
+        bad.collider_poses[5][0][0] += 0.01;
+        let e = Trajectory::from_recording(&bad, 100, 3, "bad.npz").unwrap_err().to_string();
+        assert!(e.contains("bad.npz") && e.contains("collider_poses") && e.contains("step 5"), "{e}");
     }
 }

@@ -56,13 +56,7 @@ pub struct Args {
 }
 
 fn trajectory(p: &Path) -> Result<Trajectory> {
-    let what = p.display().to_string();
-    if p.extension().is_some_and(|e| e == "npz") {
-        let bytes = std::fs::read(p).with_context(|| format!("reading {what}"))?;
-        Ok(Trajectory::from_npz(&bytes, &what)?)
-    } else {
-        Ok(Trajectory::from_tensors(&learn::load_tensors(p)?, &what)?)
-    }
+    learn::read_trajectory(p, None, 0)
 }
 
 /// Run the planner.

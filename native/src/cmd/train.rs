@@ -40,7 +40,8 @@ pub enum Preset {
 /// Arguments shared by the stages.
 #[derive(clap::Args, Clone)]
 pub struct Args {
-    /// Folder of trajectories (`*.safetensors` with particles, objects, hand_points, actions).
+    /// Folder of trajectories: the project's recorded `.npz` files (`dexdeform demos`; hand points
+    /// are computed by forward kinematics, cached in DATA/cache) or learning-form `.npz`/`.safetensors`.
     #[arg(long)]
     pub data: PathBuf,
     /// Run folder (all stages of one model share it).
@@ -187,9 +188,10 @@ fn occupancy_sets(a: &Args, trajs: &[(PathBuf, Trajectory)]) -> Result<(Occupanc
     let mut out = Vec::new();
     for (name, part) in [("train", tr), ("val", va)] {
         let files: Vec<PathBuf> = part.iter().map(|p| p.0.clone()).collect();
-        let key = learn::data_key(&files, &format!("{}|{name}|{}", serde_json::to_string(&oc)?, a.seed));
+        let key = learn::data_key(&files, &format!("{}|{name}|{}", serde_json::to_string(&oc)?, a.seed))?;
         let path = a.data.join("cache").join(format!("occupancy-{name}-{key}.safetensors"));
         let set = if path.exists() {
+            eprintln!("reusing the {name} occupancy samples cached in {}", path.display());
             OccupancySet::from_tensors(&learn::load_tensors(&path)?, &path.display().to_string())?
         } else {
             let t: Vec<Trajectory> = part.iter().map(|p| p.1.clone()).collect();
@@ -322,13 +324,11 @@ fn latents(
     dev: &Device,
 ) -> Result<Vec<Vec<Vec<f32>>>> {
     let files: Vec<PathBuf> = trajs.iter().map(|t| t.0.clone()).collect();
-    let ck = |n: &str| {
-        std::fs::metadata(a.output.join(n)).map(|m| format!("{:?}", m.modified().ok())).unwrap_or_default()
-    };
+    let ck = |n: &str| std::fs::read(a.output.join(n)).map(|b| learn::digest_bytes(&b)).unwrap_or_default();
     let key = learn::data_key(
         &files,
         &format!("latents|{}|{}|{}", a.seed, ck("perception.safetensors"), ck("vae.safetensors")),
-    );
+    )?;
     let path = a.output.join(format!("latents-{key}.safetensors"));
     if path.exists() {
         let m = learn::load_tensors(&path)?;
@@ -397,9 +397,21 @@ fn skill(a: Args) -> Result<()> {
         c
     };
     let window = cfg.horizon * cfg.skills;
-    for (p, t) in &trajs {
-        if t.actions.len() < window {
-            bail!("{}: {} actions, a skill sample needs {window}", p.display(), t.actions.len());
+    // Steps between stored frames see the latest frame's latent; samples start where every skill
+    // boundary is a stored frame (exact with stride 1; `demos` stores every 5th step, K = 10).
+    let starts: Vec<Vec<usize>> =
+        trajs.iter().map(|(_, t)| t.skill_starts(cfg.horizon, cfg.skills)).collect();
+    let hold: Vec<Vec<usize>> = trajs.iter().map(|(_, t)| t.frame_of_step()).collect();
+    for ((p, t), st) in trajs.iter().zip(&starts) {
+        if st.is_empty() {
+            bail!(
+                "{}: no {window}-step sample whose skill boundaries (every {} steps) are stored frames \
+                 ({} actions, frames at steps {:?}…)",
+                p.display(),
+                cfg.horizon,
+                t.actions.len(),
+                &t.frame_steps[..t.frame_steps.len().min(4)]
+            );
         }
         if t.actions.first().map_or(0, Vec::len) != act_dim {
             bail!(
@@ -418,16 +430,19 @@ fn skill(a: Args) -> Result<()> {
     let model = SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
     let sample = |ids: &[(usize, usize)]| -> Result<SkillBatch> {
         let acts: Vec<&[Vec<f32>]> = ids.iter().map(|&(t, s)| &trajs[t].1.actions[s..s + window]).collect();
-        let sts: Vec<&[Vec<f32>]> = ids.iter().map(|&(t, s)| &lat[t][s..s + window + 1]).collect();
+        let sts: Vec<Vec<Vec<f32>>> = ids
+            .iter()
+            .map(|&(t, s)| (s..=s + window).map(|k| lat[t][hold[t][k]].clone()).collect())
+            .collect();
+        let sts: Vec<&[Vec<f32>]> = sts.iter().map(Vec::as_slice).collect();
         Ok(SkillBatch::new(&acts, &sts, &dev)?)
     };
-    let starts = |t: usize| trajs[t].1.actions.len() - window + 1;
     let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
         let mut rng = Pcg32::new(a.seed, 100 + step);
         let ids: Vec<(usize, usize)> = (0..bs)
             .map(|_| {
                 let t = tr[rng.below(tr.len() as u32) as usize];
-                (t, rng.below(starts(t) as u32) as usize)
+                (t, starts[t][rng.below(starts[t].len() as u32) as usize])
             })
             .collect();
         let l = model.loss(&sample(&ids)?, Some(&mut rng))?;
@@ -435,7 +450,7 @@ fn skill(a: Args) -> Result<()> {
         Ok(l.total.to_scalar()?)
     };
     let mut val_fn = || -> Result<f32> {
-        let ids: Vec<(usize, usize)> = va.iter().map(|&t| (t, 0)).collect();
+        let ids: Vec<(usize, usize)> = va.iter().map(|&t| (t, starts[t][0])).collect();
         Ok(model.loss(&sample(&ids)?, None)?.total.to_scalar()?)
     };
     train_loop("skill", &a, iters, &vm, &mut step_fn, &mut val_fn)

@@ -28,8 +28,55 @@ pub fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
         .with_context(|| format!("reading {}", path.display()))
 }
 
-/// The trajectories of a data folder (`*.npz` or `*.safetensors` with the trajectory keys, sorted by
-/// name).
+/// Hand surface points per hand and frame computed for recorded trajectories.
+pub const HAND_POINTS_PER_HAND: usize = 512;
+
+/// Bump when the conversion of recorded trajectories changes (invalidates the caches).
+const CONVERSION_VERSION: u32 = 1;
+
+/// Read one trajectory file as learning data. The project's recorded trajectories (`.npz` with a
+/// `meta` array, what `dexdeform demos` writes) are converted with forward kinematics
+/// ([`Trajectory::from_recording`]); the result is cached in `cache` (when given) under a key of the
+/// file's content digest and the conversion's settings, and reused. Other `.npz` and `.safetensors`
+/// files hold the learning form directly.
+pub fn read_trajectory(p: &Path, cache: Option<&Path>, seed: u64) -> Result<Trajectory> {
+    let what = p.display().to_string();
+    if p.extension().is_some_and(|e| e == "npz") {
+        let bytes = std::fs::read(p).with_context(|| format!("reading {what}"))?;
+        let z = dexdeform_core::io::npz::Npz::read(&bytes).with_context(|| format!("parsing {what}"))?;
+        if !z.arrays.contains_key("meta") {
+            return Ok(Trajectory::from_npz(&bytes, &what)?);
+        }
+        let key = format!(
+            "{:016x}",
+            fnv(&format!(
+                "frames|v{CONVERSION_VERSION}|{}|{HAND_POINTS_PER_HAND}|{seed}",
+                digest_bytes(&bytes)
+            ))
+        );
+        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let cached = cache.map(|c| c.join(format!("frames-{stem}-{key}.npz")));
+        if let Some(c) = cached.as_ref().filter(|c| c.exists()) {
+            let cb = std::fs::read(c).with_context(|| format!("reading {}", c.display()))?;
+            return Ok(Trajectory::from_npz(&cb, &c.display().to_string())?);
+        }
+        let rec = dexdeform_core::io::trajectory::Trajectory::from_npz(&bytes)
+            .with_context(|| format!("reading trajectory {what}"))?;
+        let t = Trajectory::from_recording(&rec, HAND_POINTS_PER_HAND, seed, &what)?;
+        if let Some(c) = &cached {
+            std::fs::create_dir_all(c.parent().expect("cache file has a folder"))
+                .with_context(|| format!("creating the folder of {}", c.display()))?;
+            crate::util::write_atomic(c, &t.to_npz())?;
+            eprintln!("cached the learning frames of {what} in {}", c.display());
+        }
+        Ok(t)
+    } else {
+        Ok(Trajectory::from_tensors(&load_tensors(p)?, &what)?)
+    }
+}
+
+/// The trajectories of a data folder (`*.npz` or `*.safetensors`, sorted by name; recorded
+/// trajectories converted and cached in DATA/cache, see [`read_trajectory`]).
 /// When the folder holds none and `synthetic > 0`, that many synthetic trajectories are made first
 /// (seeded by `seed`) and written there, so the next run reads the same data.
 pub fn trajectories(dir: &Path, synthetic: usize, seed: u64) -> Result<Vec<(PathBuf, Trajectory)>> {
@@ -59,16 +106,11 @@ pub fn trajectories(dir: &Path, synthetic: usize, seed: u64) -> Result<Vec<(Path
             dir.display()
         );
     }
+    let cache = dir.join("cache");
     files
         .into_iter()
         .map(|p| {
-            let what = p.display().to_string();
-            let t = if p.extension().is_some_and(|e| e == "npz") {
-                let bytes = std::fs::read(&p).with_context(|| format!("reading {what}"))?;
-                Trajectory::from_npz(&bytes, &what)?
-            } else {
-                Trajectory::from_tensors(&load_tensors(&p)?, &what)?
-            };
+            let t = read_trajectory(&p, Some(&cache), 0)?;
             Ok((p, t))
         })
         .collect()
@@ -90,14 +132,20 @@ pub fn fnv(s: &str) -> u64 {
     s.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100000001b3))
 }
 
-/// A key naming the exact data a cache was made from: file names, sizes and a config description.
-pub fn data_key(files: &[PathBuf], what: &str) -> String {
+/// FNV-1a digest of bytes, as 16 hex digits.
+pub fn digest_bytes(bytes: &[u8]) -> String {
+    format!("{:016x}", dexdeform_core::digest::Fnv64::default().bytes(bytes).finish())
+}
+
+/// A key naming the exact data a cache was made from: the content digest of every file, in order,
+/// and a config description.
+pub fn data_key(files: &[PathBuf], what: &str) -> Result<String> {
     let mut s = String::from(what);
     for f in files {
-        let len = std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
-        s.push_str(&format!("|{}:{len}", f.display()));
+        let bytes = std::fs::read(f).with_context(|| format!("reading {} for its digest", f.display()))?;
+        s.push_str(&format!("|{}", digest_bytes(&bytes)));
     }
-    format!("{:016x}", fnv(&s))
+    Ok(format!("{:016x}", fnv(&s)))
 }
 
 /// The run folder's `config.json` as a JSON object (empty when absent).
