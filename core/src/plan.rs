@@ -4,17 +4,19 @@
 //! with Adam on the cross-entropy of "object" at those points; the best candidate's skills are decoded
 //! into M·K actions by the action decoder (feature `learn`).
 //!
-//! Open loop: without a simulator in the loop each skill's K actions are decoded at the latent the
-//! dynamics predict for the start of that skill. A closed-loop caller re-encodes the scene after every
-//! executed skill and plans again.
+//! [`Planner::plan`] is one open-loop plan: each skill's K actions are decoded at the latent the
+//! dynamics predict for the start of that skill. [`closed_loop`] is Algorithm 1: observe the
+//! simulated scene, encode it, plan, execute the first M skills' M·K actions in the simulator,
+//! re-observe and re-plan until the horizon.
 
 use alloc::vec::Vec;
 
 use candle_core::{Result, Tensor, Var, D};
 
 use crate::perception::checkpoint::Adam;
+use crate::perception::data::{occupancy_sample, OccupancyConfig};
 use crate::perception::decoder::{Queries, OBJECT};
-use crate::perception::{OccupancyDecoder, SceneVae};
+use crate::perception::{OccupancyDecoder, PointBatch, SceneEncoder, SceneVae};
 use crate::rng::Pcg32;
 use crate::skill::SkillModel;
 
@@ -131,6 +133,124 @@ impl Planner<'_> {
     }
 }
 
+/// What can go wrong in closed-loop planning.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    /// A network failed (shapes, weights).
+    #[error("planning model at environment step {step}: {source}")]
+    Model {
+        /// Environment step.
+        step: usize,
+        /// The error.
+        source: candle_core::Error,
+    },
+    /// The simulator refused an action or diverged.
+    #[error("executing the plan: {0}")]
+    Env(#[from] crate::task::EnvError),
+    /// A decoded action is NaN or infinite.
+    #[error("decoded action for environment step {step} has a non-finite value")]
+    NonFinite {
+        /// Environment step.
+        step: usize,
+    },
+}
+
+/// Parameters of closed-loop planning (Algorithm 1).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ClosedLoopConfig {
+    /// The planner's parameters for every re-plan (the seed is offset by the round).
+    pub plan: PlanConfig,
+    /// Skills executed before re-planning (the paper's M; at most `plan.skills`). Default 1.
+    pub execute: usize,
+    /// Hand surface points per hand in each observation (as the training data). Default 512.
+    pub hand_points: usize,
+    /// Environment steps to run (`None`: to the task's horizon).
+    pub steps: Option<usize>,
+}
+
+impl Default for ClosedLoopConfig {
+    fn default() -> Self {
+        Self { plan: PlanConfig::default(), execute: 1, hand_points: 512, steps: None }
+    }
+}
+
+/// One round of closed-loop planning.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Round {
+    /// Environment step at which the round planned.
+    pub step: usize,
+    /// Objective of the chosen candidate before and after optimisation.
+    pub objective: (f32, f32),
+    /// Actions executed.
+    pub executed: usize,
+}
+
+/// The scene latent `[1, S]` (VAE posterior mean) of the environment's current scene, encoded as
+/// the training data are: `oc.object_points` particles and `oc.hand_points` of `per_hand` hand
+/// surface points per hand, drawn with seed `seed`.
+pub fn scene_latent<const N: usize>(
+    env: &crate::task::Env<N>,
+    encoder: &SceneEncoder,
+    vae: &SceneVae,
+    oc: &OccupancyConfig,
+    per_hand: usize,
+    seed: u64,
+) -> Result<Tensor> {
+    let obs = env.observe(per_hand, seed);
+    let (mut objects, mut hands) = (Vec::new(), Vec::new());
+    for (p, &l) in obs.points.iter().zip(&obs.labels) {
+        if l >= crate::task::HAND_LABEL {
+            hands.push(*p);
+        } else {
+            objects.push(*p);
+        }
+    }
+    let oc = OccupancyConfig { queries: 0, ..*oc };
+    let s = occupancy_sample(&objects, &hands, &oc, &mut Pcg32::new(seed, 1));
+    let dev = candle_core::Device::Cpu;
+    let planes = encoder
+        .forward(&PointBatch { points: alloc::vec![s.points], labels: alloc::vec![s.labels] }, &dev)?;
+    Ok(vae.encode(&planes)?.0)
+}
+
+/// Algorithm 1: until `cfg.steps` (or the horizon), encode the scene, plan toward `goal`, decode the
+/// first `cfg.execute` skills into actions and execute them in `env`; `on_step` sees every executed
+/// step. Returns the rounds.
+pub fn closed_loop<const N: usize>(
+    env: &mut crate::task::Env<N>,
+    encoder: &SceneEncoder,
+    planner: &Planner<'_>,
+    goal: &[[f32; 3]],
+    oc: &OccupancyConfig,
+    cfg: &ClosedLoopConfig,
+    on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
+) -> core::result::Result<Vec<Round>, PlanError> {
+    let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
+    let k = planner.skill.config().horizon;
+    let execute = cfg.execute.clamp(1, cfg.plan.skills.max(1));
+    let mut rounds = Vec::new();
+    while env.step_index() < end {
+        let step = env.step_index();
+        let model = |source| PlanError::Model { step, source };
+        let seed = cfg.plan.seed.wrapping_add(rounds.len() as u64);
+        let s0 = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, seed).map_err(model)?;
+        let plan = planner.plan(&s0, goal, &PlanConfig { seed, ..cfg.plan }).map_err(model)?;
+        let n = (execute * k).min(end - step).min(plan.actions.len());
+        for a in &plan.actions[..n] {
+            if a.iter().any(|x| !x.is_finite()) {
+                return Err(PlanError::NonFinite { step: env.step_index() });
+            }
+            env.step(a)?;
+            on_step(env, a);
+        }
+        rounds.push(Round { step, objective: (plan.initial[plan.best], plan.last[plan.best]), executed: n });
+        if n == 0 {
+            break;
+        }
+    }
+    Ok(rounds)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -195,5 +315,65 @@ mod tests {
         assert_eq!(plan.skills.len(), 2);
         let again = planner.plan(&s0, &goal, &cfg).unwrap();
         assert_eq!(again.actions, plan.actions);
+    }
+
+    #[test]
+    fn closed_loop_replans_from_the_simulated_scene_until_the_step_budget() {
+        use crate::perception::SceneEncoderConfig;
+        use crate::task::{Env, EnvParams, TaskKind};
+        let vm = VarMap::new();
+        let vb = crate::perception::checkpoint::seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu);
+        let enc = SceneEncoder::new(
+            SceneEncoderConfig {
+                hidden: 8,
+                c_dim: 8,
+                blocks: 2,
+                plane_reso: 8,
+                unet_depth: 2,
+                unet_filters: 4,
+                padding: 0.1,
+            },
+            vb.pp("enc"),
+        )
+        .unwrap();
+        let (vae, occ, _) = models(&vm);
+        let mut sc = SkillConfig::small(26);
+        sc.state_dim = 16;
+        sc.latent_dim = 8;
+        sc.dynamics_hidden = alloc::vec![16];
+        sc.decoder_hidden = alloc::vec![16];
+        let skill = SkillModel::new(sc, vb.pp("skill26")).unwrap();
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
+        let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
+        let oc = OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() };
+        let cfg = ClosedLoopConfig {
+            plan: PlanConfig { candidates: 2, skills: 2, iterations: 3, lr: 0.1, seed: 4 },
+            execute: 1,
+            hand_points: 64,
+            steps: Some(12),
+        };
+        let run = || {
+            let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+            let mut acts = Vec::new();
+            let rounds =
+                closed_loop(&mut env, &enc, &planner, &goal, &oc, &cfg, &mut |_, a| acts.push(a.to_vec()))
+                    .unwrap();
+            (rounds, acts, env.particle_state().clone())
+        };
+        let (rounds, acts, state) = run();
+        // K = 10, one skill per round: plans at steps 0 and 10, the second one cut at the budget.
+        assert_eq!(rounds.iter().map(|r| (r.step, r.executed)).collect::<Vec<_>>(), [(0, 10), (10, 2)]);
+        assert_eq!(acts.len(), 12);
+        assert!(acts.iter().all(|a| a.len() == 26));
+        // The second round planned from the re-observed scene: its actions are not the first plan's.
+        let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+        let s0 = scene_latent(&env, &enc, &vae, &oc, 64, 4).unwrap();
+        let open = planner.plan(&s0, &goal, &PlanConfig { seed: 4, ..cfg.plan }).unwrap();
+        assert_eq!(open.actions[..10], acts[..10]);
+        assert_ne!(open.actions[10..12], acts[10..12]);
+        env.step(&acts[0]).unwrap();
+        let (again, acts2, state2) = run();
+        assert_eq!((again, acts2, state2), (rounds, acts, state));
     }
 }

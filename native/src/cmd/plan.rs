@@ -1,122 +1,168 @@
-//! `dexdeform plan`: plan in skill space with a trained run (the paper's Algorithm 1, open loop):
-//! encode the initial frame, optimise J skill sequences toward the goal points, decode the best into
-//! actions and write them as `.npz` (`actions` [M·K, A], `skills` [M, Z], `objective_initial` and
-//! `objective_final` [J], `best` [1]).
+//! `dexdeform plan`: closed-loop planning in skill space with a trained run (the paper's
+//! Algorithm 1): observe the simulated scene, encode it, optimise J skill sequences toward the goal,
+//! decode the first M skills into M·K actions, execute them in the simulator, re-observe and re-plan
+//! until the horizon. Writes the episode as a trajectory `.npz` (source `planned`; the rounds in
+//! `meta.parameters`) and prints the score against the goal.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use candle_nn::VarMap;
+use dexdeform_core::io::trajectory::{Recorder, Source};
+use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint;
-use dexdeform_core::perception::data::{occupancy_sample, OccupancyConfig, Trajectory};
-use dexdeform_core::perception::{PerceptionConfig, PointBatch, ScenePerception, SceneVae};
-use dexdeform_core::plan::{PlanConfig, Planner};
+use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
+use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, PlanConfig, Planner};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
+use dexdeform_core::task::{Env, EnvParams, TaskKind};
 
 use crate::learn;
 
 /// Arguments of `dexdeform plan`.
 #[derive(clap::Args)]
 pub struct Args {
+    /// Task (folding, bun, …).
+    #[arg(long)]
+    pub task: String,
+    /// Goal: a `.ply` point cloud, or a trajectory `.npz` whose final particles are the goal.
+    #[arg(long)]
+    pub goal: PathBuf,
     /// Run folder with trained perception, vae and skill stages.
     #[arg(long)]
     pub model: PathBuf,
-    /// Trajectory (`.npz` or `.safetensors`) whose frame `--frame` is the initial scene.
+    /// Particles per object (default: the task's counts).
     #[arg(long)]
-    pub init: PathBuf,
-    /// Frame of `--init` to start from.
+    pub particles: Option<usize>,
+    /// Seed of the initial particles, the skills and the subsamples.
     #[arg(long, default_value_t = 0)]
-    pub frame: usize,
-    /// Goal: a `.ply` point cloud, or a trajectory whose last frame's particles are the goal.
+    pub seed: u64,
+    /// Environment steps to run (default: the task's horizon).
     #[arg(long)]
-    pub goal: PathBuf,
+    pub steps: Option<usize>,
     /// Candidate skill sequences J.
     #[arg(long, default_value_t = 10)]
     pub candidates: usize,
-    /// Skills per sequence M.
+    /// Skills per planned sequence.
     #[arg(long, default_value_t = 5)]
     pub skills: usize,
-    /// Adam iterations.
+    /// Skills executed before re-planning (M).
+    #[arg(long, default_value_t = 1)]
+    pub execute: usize,
+    /// Adam iterations per plan.
     #[arg(long, default_value_t = 1000)]
     pub iterations: usize,
     /// Adam learning rate.
     #[arg(long, default_value_t = 0.1)]
     pub lr: f64,
-    /// Goal points used (a seeded subsample).
+    /// Goal points used by the planner (a seeded subsample).
     #[arg(long, default_value_t = 1024)]
     pub goal_points: usize,
-    /// Seed of the initial skills and the subsamples.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Output `.npz`.
+    /// Points per cloud for the score (seeded subsample; 0 = all particles).
+    #[arg(long, default_value_t = 3000)]
+    pub score_points: usize,
+    /// Environment steps between stored particle frames.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Output trajectory `.npz`.
     #[arg(short, long)]
     pub output: PathBuf,
 }
 
-fn trajectory(p: &Path) -> Result<Trajectory> {
-    learn::read_trajectory(p, None, 0)
+/// The goal points of a `.ply` file or a trajectory (recorded: its final state, and its variant;
+/// learning form: its last frame).
+pub fn goal_points(p: &Path) -> Result<(Vec<[f32; 3]>, Option<String>)> {
+    let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+    let (pts, variant) = if p.extension().is_some_and(|e| e == "ply") {
+        let c = dexdeform_core::io::ply::read(&bytes).with_context(|| format!("parsing {}", p.display()))?;
+        (c.points, None)
+    } else if let Ok(t) = dexdeform_core::io::trajectory::Trajectory::from_npz(&bytes) {
+        (t.final_state.x, Some(t.meta.variant))
+    } else {
+        (learn::read_trajectory(p, None, 0)?.particles.last().cloned().unwrap_or_default(), None)
+    };
+    anyhow::ensure!(!pts.is_empty(), "{}: no goal points", p.display());
+    Ok((pts, variant))
 }
 
-/// Run the planner.
+/// The trained models of a run folder.
+pub fn load_models(run: &Path, dev: &Device) -> Result<(ScenePerception, SceneVae, SkillModel)> {
+    let pcfg: PerceptionConfig = learn::stage_config(run, "perception", "model")?;
+    let scfg: SkillConfig = learn::stage_config(run, "skill", "model")?;
+    let (pvm, vvm, svm) = (VarMap::new(), VarMap::new(), VarMap::new());
+    let perc = ScenePerception::new(&pcfg, checkpoint::seeded_var_builder(&pvm, 0, DType::F32, dev))?;
+    let vae = SceneVae::new(pcfg.vae.clone(), checkpoint::seeded_var_builder(&vvm, 0, DType::F32, dev))?;
+    let skill = SkillModel::new(scfg, checkpoint::seeded_var_builder(&svm, 0, DType::F32, dev))?;
+    checkpoint::load(&run.join("perception.safetensors"), &pvm)?;
+    checkpoint::load(&run.join("vae.safetensors"), &vvm)?;
+    checkpoint::load(&run.join("skill.safetensors"), &svm)?;
+    Ok((perc, vae, skill))
+}
+
+/// Run the planner in closed loop.
 pub fn run(a: Args) -> Result<()> {
     let dev = Device::Cpu;
-    let pcfg: PerceptionConfig = learn::stage_config(&a.model, "perception", "model")?;
-    let scfg: SkillConfig = learn::stage_config(&a.model, "skill", "model")?;
-    let (pvm, vvm, svm) = (VarMap::new(), VarMap::new(), VarMap::new());
-    let perc = ScenePerception::new(&pcfg, checkpoint::seeded_var_builder(&pvm, 0, DType::F32, &dev))?;
-    let vae = SceneVae::new(pcfg.vae.clone(), checkpoint::seeded_var_builder(&vvm, 0, DType::F32, &dev))?;
-    let skill = SkillModel::new(scfg, checkpoint::seeded_var_builder(&svm, 0, DType::F32, &dev))?;
-    checkpoint::load(&a.model.join("perception.safetensors"), &pvm)?;
-    checkpoint::load(&a.model.join("vae.safetensors"), &vvm)?;
-    checkpoint::load(&a.model.join("skill.safetensors"), &svm)?;
-
-    let init = trajectory(&a.init)?;
-    let f = a.frame;
-    anyhow::ensure!(f < init.frames(), "{}: frame {f} of {} frames", a.init.display(), init.frames());
+    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let (perc, vae, skill) = load_models(&a.model, &dev)?;
+    let params =
+        EnvParams { particles_per_object: a.particles, score_points: a.score_points, ..EnvParams::default() };
+    let mut env = Env::<64>::new(kind, params)?;
+    env.reset(a.seed)?;
+    anyhow::ensure!(
+        skill.config().act_dim == env.action_dim(),
+        "{}: the skill model decodes {} action values, task {} needs {}",
+        a.model.display(),
+        skill.config().act_dim,
+        a.task,
+        env.action_dim()
+    );
+    let (goal_all, goal_variant) = goal_points(&a.goal)?;
     let mut rng = Pcg32::new(a.seed, 1);
-    let oc = OccupancyConfig { queries: 0, ..crate::cmd::train::occupancy_config() };
-    let s = occupancy_sample(&init.particles[f], &init.hand_points[f], &oc, &mut rng);
-    let planes =
-        perc.encoder.forward(&PointBatch { points: vec![s.points], labels: vec![s.labels] }, &dev)?;
-    let (s0, _) = vae.encode(&planes)?;
-
-    let goal_all: Vec<[f32; 3]> = if a.goal.extension().is_some_and(|e| e == "ply") {
-        let bytes = std::fs::read(&a.goal).with_context(|| format!("reading {}", a.goal.display()))?;
-        dexdeform_core::io::ply::read(&bytes).with_context(|| format!("parsing {}", a.goal.display()))?.points
-    } else {
-        trajectory(&a.goal)?.particles.last().cloned().unwrap_or_default()
-    };
-    anyhow::ensure!(!goal_all.is_empty(), "{}: no goal points", a.goal.display());
     let goal: Vec<[f32; 3]> =
         (0..a.goal_points).map(|_| goal_all[rng.below(goal_all.len() as u32) as usize]).collect();
-
-    let cfg = PlanConfig {
-        candidates: a.candidates,
-        skills: a.skills,
-        iterations: a.iterations,
-        lr: a.lr,
-        seed: a.seed,
+    env.set_goal(Some(goal_all))?;
+    let d0 = env.score()?;
+    let cfg = ClosedLoopConfig {
+        plan: PlanConfig {
+            candidates: a.candidates,
+            skills: a.skills,
+            iterations: a.iterations,
+            lr: a.lr,
+            seed: a.seed,
+        },
+        execute: a.execute,
+        hand_points: learn::HAND_POINTS_PER_HAND,
+        steps: a.steps,
     };
     let planner = Planner { vae: &vae, occupancy: &perc.decoder, skill: &skill };
-    let plan = planner.plan(&s0, &goal, &cfg)?;
-    let (n, ad) = (plan.actions.len(), plan.actions.first().map_or(0, Vec::len));
-    let zd = plan.skills.first().map_or(0, Vec::len);
-    let mut w = dexdeform_core::io::npz::NpzWriter::new();
-    let acts: Vec<f32> = plan.actions.iter().flatten().copied().collect();
-    let sk: Vec<f32> = plan.skills.iter().flatten().copied().collect();
-    w.f32("actions", &[n, ad], &acts)
-        .f32("skills", &[plan.skills.len(), zd], &sk)
-        .f32("objective_initial", &[plan.initial.len()], &plan.initial)
-        .f32("objective_final", &[plan.last.len()], &plan.last)
-        .f32("best", &[1], &[plan.best as f32]);
-    crate::util::write_atomic(&a.output, &w.finish())?;
+    let oc = crate::cmd::train::occupancy_config();
+    // The variant label: the goal demonstration's, else the task's first.
+    let variant =
+        goal_variant.unwrap_or_else(|| kind.variants().first().copied().unwrap_or("default").into());
+    let mut rec = Recorder::new(&env, &variant, a.seed, Source::Planned, serde_json::json!({}), a.stride);
+    let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
+    let pb = crate::util::progress(total as u64, "plan");
+    let rounds = closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &mut |e, act| {
+        rec.record(e, act);
+        pb.inc(1);
+    })?;
+    pb.finish_and_clear();
+    let mut t = rec.finish(&env);
+    t.meta.parameters = serde_json::json!({
+        "model": a.model.display().to_string(),
+        "goal": a.goal.display().to_string(),
+        "closed_loop": cfg,
+        "rounds": rounds,
+    });
+    crate::cmd::traj::write(&a.output, &t)?;
+    let dt = env.score()?;
     println!(
-        "plan: best candidate {} objective {:.4} (initial {:.4}); {n} actions written to {}",
-        plan.best,
-        plan.last[plan.best],
-        plan.initial[plan.best],
+        "plan: {} rounds, {} steps; score d0 {d0:.4} → dT {dt:.4}, normalized improvement {:.3}; \
+         trajectory {}",
+        rounds.len(),
+        env.step_index(),
+        NormalizedImprovement::new(d0, dt).value(),
         a.output.display()
     );
     Ok(())
