@@ -8,6 +8,7 @@
 //! each with a gradient check.
 
 pub mod checkpoint;
+pub mod conv;
 pub mod data;
 pub mod decoder;
 pub mod encoder;

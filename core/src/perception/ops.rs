@@ -228,17 +228,15 @@ impl Module for UpConv2x2 {
     }
 }
 
-/// A k×k convolution (k odd, "same" padding k/2, stride 1 or 2) as im2col + one matrix product, built
-/// from `pad`/`narrow`/`stack`/`matmul` so that candle's backward is the fast transpose of the same
-/// products (candle's own conv2d backward computes the kernel gradient as a convolution with an
-/// image-sized kernel, which is orders of magnitude slower on CPU).
+/// A k×k convolution (k odd, "same" padding k/2, stride 1 or 2) with bias, computed by the im2col +
+/// GEMM operation of [`super::conv`] and its own backward (candle's conv2d backward computes the
+/// kernel gradient as a convolution with an image-sized kernel, orders of magnitude slower on CPU).
 ///
 /// Parameters as `candle_nn::Conv2d` and PyTorch: `weight` `[O, C, k, k]`, `bias` `[O]`.
 #[derive(Clone, Debug)]
 pub struct ConvGemm {
     weight: Tensor,
     bias: Tensor,
-    k: usize,
     stride: usize,
 }
 
@@ -253,65 +251,17 @@ impl ConvGemm {
         let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
         let weight = vb.get_with_hints((c_out, c_in, k, k), "weight", init)?;
         let bias = vb.get_with_hints(c_out, "bias", init)?;
-        Ok(Self { weight, bias, k, stride })
+        Ok(Self { weight, bias, stride })
     }
-}
-
-/// im2col as one gather: for output pixel (y, x) of a k×k convolution with stride `stride` and
-/// "same" padding, the flat source pixel of tap (dy, dx) in an `h × w` image — or `h·w`, the index of
-/// a zero row appended to the image, for taps in the padding. `dilate` = 2 reads the image as if zeros
-/// had been inserted after every row and column (the transposed convolution's input). Ordered
-/// (output pixel, tap), length ho·wo·k².
-fn im2col_index(h: usize, w: usize, k: usize, stride: usize, dilate: usize) -> Vec<u32> {
-    let (hh, ww) = (h * dilate, w * dilate);
-    let (ho, wo) = (hh / stride, ww / stride);
-    let p = (k / 2) as i64;
-    let d = dilate as i64;
-    let zero = (h * w) as u32;
-    let mut idx = Vec::with_capacity(k * k * ho * wo);
-    for y in 0..ho as i64 {
-        for x in 0..wo as i64 {
-            for dy in 0..k as i64 {
-                for dx in 0..k as i64 {
-                    let sy = y * stride as i64 + dy - p;
-                    let sx = x * stride as i64 + dx - p;
-                    let inside = sy >= 0 && sx >= 0 && sy < hh as i64 && sx < ww as i64;
-                    idx.push(if inside && sy % d == 0 && sx % d == 0 {
-                        ((sy / d) * w as i64 + sx / d) as u32
-                    } else {
-                        zero
-                    });
-                }
-            }
-        }
-    }
-    idx
 }
 
 impl ConvGemm {
     /// The convolution of `x` read through `dilate` (1: plain; 2: zeros inserted after every row and
     /// column, making this the stride-2 transposed convolution of [`UpConv3x3`]).
-    ///
-    /// Pixels-major layout: the image as rows of channels `[B, H·W (+ zero row), C]`, gathered into
-    /// `[B, Ho·Wo, k²·C]` and multiplied by the kernel as `[k²·C, O]` — one large GEMM with a shared
-    /// right-hand side, and contiguous C-long rows for the gather and its backward.
     fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        let (o, k) = (self.weight.dim(0)?, self.k);
-        let (ho, wo) = (h * dilate / self.stride, w * dilate / self.stride);
-        let rows = x.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
-        let cols = if k == 1 && self.stride == 1 && dilate == 1 {
-            rows
-        } else {
-            let padded = Tensor::cat(&[&rows, &Tensor::zeros((b, 1, c), x.dtype(), x.device())?], 1)?;
-            let idx = im2col_index(h, w, k, self.stride, dilate);
-            let idx = Tensor::from_vec(idx, ho * wo * k * k, x.device())?;
-            padded.index_select(&idx, 1)?.reshape((b, ho * wo, k * k * c))?
-        };
-        // weight [O, C, k, k] → [k·k·C, O] with row (dy·k + dx)·C + c, matching the gathered columns.
-        let wt = self.weight.permute((2, 3, 1, 0))?.reshape((k * k * c, o))?;
-        let out = cols.broadcast_matmul(&wt)?.broadcast_add(&self.bias)?;
-        out.permute((0, 2, 1))?.reshape((b, o, ho, wo))
+        let o = self.weight.dim(0)?;
+        super::conv::conv2d(x, &self.weight, self.stride, dilate)?
+            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
     }
 }
 

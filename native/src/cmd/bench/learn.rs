@@ -27,9 +27,15 @@ pub struct Args {
     /// Action size of the skill model (26: one Shadow hand with a free base).
     #[arg(long, default_value_t = 26)]
     pub act_dim: usize,
+    /// Run only the cases whose name contains this (perception, vae, skill-mlp, skill-lstm).
+    #[arg(long)]
+    pub only: Option<String>,
 }
 
 fn time(steps: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<(f64, f64)> {
+    if steps == 0 {
+        return Ok((f64::NAN, f64::NAN));
+    }
     f()?;
     let mut v = Vec::with_capacity(steps);
     for _ in 0..steps.max(1) {
@@ -76,34 +82,43 @@ pub fn run(a: Args) -> Result<()> {
         "planes": [bs, 3, cfg.encoder.c_dim, reso, reso], "unet_depth": cfg.encoder.unet_depth,
         "unet_filters": cfg.encoder.unet_filters, "hidden": cfg.encoder.hidden, "decoder_hidden": cfg.decoder.hidden,
     });
-    let r = time(a.steps, &mut || {
+    let want = |case: &str| a.only.as_deref().is_none_or(|o| case.contains(o));
+    let steps = |case: &str| if want(case) { a.steps } else { 0 };
+    let r = time(steps("perception"), &mut || {
         let b = OccupancyBatch::new(&s, reso, pad, &dev)?;
         let (loss, _) = perc.loss(&b, &dev)?;
         opt.step(&loss.backward()?)?;
         Ok(())
     })?;
-    report(&a, "perception", bs, shapes, r);
+    if want("perception") {
+        report(&a, "perception", bs, shapes, r);
+    }
 
-    // Scene VAE on fixed planes.
-    let planes = perc.encoder.forward(
-        &dexdeform_core::perception::PointBatch {
-            points: s.iter().map(|x| x.points.clone()).collect(),
-            labels: s.iter().map(|x| x.labels.clone()).collect(),
-        },
-        &dev,
-    )?;
+    // Scene VAE on fixed planes (detached, as `train vae` does: no backward into the encoder).
+    let planes = perc
+        .encoder
+        .forward(
+            &dexdeform_core::perception::PointBatch {
+                points: s.iter().map(|x| x.points.clone()).collect(),
+                labels: s.iter().map(|x| x.labels.clone()).collect(),
+            },
+            &dev,
+        )?
+        .detach();
     let vvm = VarMap::new();
     let vae = SceneVae::new(cfg.vae.clone(), checkpoint::seeded_var_builder(&vvm, 0, DType::F32, &dev))?;
     let mut vopt = Adam::new(&vvm, 1e-3)?;
     let shapes =
         serde_json::json!({"planes": planes.dims(), "channels": cfg.vae.channels, "z": [bs, cfg.vae.z_dim]});
-    let r = time(a.steps, &mut || {
+    let r = time(steps("vae"), &mut || {
         let out = vae.forward(&planes, Some(&mut rng))?;
         let (total, _, _) = vae.loss(&out, &planes)?;
         vopt.step(&total.backward()?)?;
         Ok(())
     })?;
-    report(&a, "vae", bs, shapes, r);
+    if want("vae") {
+        report(&a, "vae", bs, shapes, r);
+    }
 
     // Skill model, both encoders.
     for kind in [SkillEncoderKind::Mlp, SkillEncoderKind::Lstm] {
@@ -122,16 +137,18 @@ pub fn run(a: Args) -> Result<()> {
         let svm = VarMap::new();
         let model = SkillModel::new(sc, checkpoint::seeded_var_builder(&svm, 0, DType::F32, &dev))?;
         let mut sopt = Adam::new(&svm, 1e-3)?;
-        let r = time(a.steps, &mut || {
-            let l = model.loss(&batch, Some(&mut rng))?;
-            sopt.step(&l.total.backward()?)?;
-            Ok(())
-        })?;
         let case = match kind {
             SkillEncoderKind::Mlp => "skill-mlp",
             SkillEncoderKind::Lstm => "skill-lstm",
         };
-        report(&a, case, b, shapes, r);
+        let r = time(steps(case), &mut || {
+            let l = model.loss(&batch, Some(&mut rng))?;
+            sopt.step(&l.total.backward()?)?;
+            Ok(())
+        })?;
+        if want(case) {
+            report(&a, case, b, shapes, r);
+        }
     }
     Ok(())
 }

@@ -1,0 +1,439 @@
+//! 2D convolution as im2col + GEMM in one candle custom operation, with its own backward (candle
+//! 0.11's CPU conv2d is ~8× slower than PyTorch, and its kernel gradient far slower still).
+//!
+//! `x` `[B, C, H, W]`, kernel `w` `[O, C, k, k]` (k odd), "same" padding k/2, stride 1 or 2, and
+//! `dilate` 1 or 2: with 2 the input is read as if a zero had been inserted after every row and
+//! column, which makes a stride-1 convolution the stride-2 transposed convolution (output 2H × 2W).
+//! Per image: the columns `[C·k², Ho·Wo]` are gathered through a tap table, multiplied by the kernel
+//! `[O, C·k²]` with the `gemm` crate (no threads: the same bits on every machine and in wasm);
+//! backward: `dX` = col2im(`Wᵀ·dY`), `dW` = Σ_images `dY·colsᵀ` in image order.
+
+use alloc::vec::Vec;
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+
+/// Sizes of one convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Geometry {
+    b: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    k: usize,
+    stride: usize,
+    dilate: usize,
+}
+
+impl Geometry {
+    fn ho(&self) -> usize {
+        self.h * self.dilate / self.stride
+    }
+    fn wo(&self) -> usize {
+        self.w * self.dilate / self.stride
+    }
+    /// Output pixels per image.
+    fn p(&self) -> usize {
+        self.ho() * self.wo()
+    }
+    /// Rows of the column matrix, `C·k²`.
+    fn kk(&self) -> usize {
+        self.c * self.k * self.k
+    }
+    /// For tap t and output pixel p, the flat source pixel in the `H × W` image, or `u32::MAX` for
+    /// padding and inserted zeros; ordered (tap, pixel).
+    fn taps(&self) -> Vec<u32> {
+        let (ho, wo, k, s, d) = (self.ho(), self.wo(), self.k, self.stride, self.dilate);
+        let (hh, ww) = ((self.h * d) as i64, (self.w * d) as i64);
+        let pad = (k / 2) as i64;
+        let mut out = Vec::with_capacity(k * k * ho * wo);
+        for dy in 0..k as i64 {
+            for dx in 0..k as i64 {
+                for y in 0..ho as i64 {
+                    for x in 0..wo as i64 {
+                        let sy = y * s as i64 + dy - pad;
+                        let sx = x * s as i64 + dx - pad;
+                        let d = d as i64;
+                        let inside = sy >= 0 && sx >= 0 && sy < hh && sx < ww && sy % d == 0 && sx % d == 0;
+                        out.push(if inside { ((sy / d) * self.w as i64 + sx / d) as u32 } else { u32::MAX });
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The element types the operation runs on.
+trait Element: Copy + Default + core::ops::AddAssign + 'static {
+    const ONE: Self;
+}
+impl Element for f32 {
+    const ONE: Self = 1.0;
+}
+impl Element for f64 {
+    const ONE: Self = 1.0;
+}
+
+/// `dst[m×n] (+)= lhs[m×k]·rhs[k×n]`, each given by (row stride, column stride); one thread.
+#[allow(clippy::too_many_arguments)]
+fn gemm<T: Element>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    accumulate: bool,
+    lhs: &[T],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[T],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    let last = |rs: usize, cs: usize, r: usize, c: usize| (r.max(1) - 1) * rs + (c.max(1) - 1) * cs;
+    assert!(
+        dst.len() >= m * n
+            && lhs.len() > last(lhs_rs, lhs_cs, m, k)
+            && rhs.len() > last(rhs_rs, rhs_cs, k, n)
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the asserts above keep every index the strides reach inside the three slices; `dst`
+    // is row-major m × n and does not alias the inputs (it is a distinct `&mut`).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// im2col of image `img` `[C, H·W]` into `cols` `[C·k², P]`.
+fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
+    let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
+    for c in 0..g.c {
+        let src = &img[c * hw..(c + 1) * hw];
+        for tap in 0..t {
+            let row = &mut cols[(c * t + tap) * p..(c * t + tap + 1) * p];
+            for (dst, &i) in row.iter_mut().zip(&taps[tap * p..(tap + 1) * p]) {
+                *dst = if i == u32::MAX { T::default() } else { src[i as usize] };
+            }
+        }
+    }
+}
+
+/// col2im: add `cols` `[C·k², P]` into image gradient `img` `[C, H·W]` (fixed order).
+fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], img: &mut [T]) {
+    let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
+    for c in 0..g.c {
+        let dst = &mut img[c * hw..(c + 1) * hw];
+        for tap in 0..t {
+            let row = &cols[(c * t + tap) * p..(c * t + tap + 1) * p];
+            for (&v, &i) in row.iter().zip(&taps[tap * p..(tap + 1) * p]) {
+                if i != u32::MAX {
+                    dst[i as usize] += v;
+                }
+            }
+        }
+    }
+}
+
+fn forward<T: Element>(g: &Geometry, x: &[T], w: &[T]) -> Vec<T> {
+    let (p, kk, taps) = (g.p(), g.kk(), g.taps());
+    let mut out = alloc::vec![T::default(); g.b * g.o * p];
+    let mut cols = alloc::vec![T::default(); kk * p];
+    for n in 0..g.b {
+        im2col(g, &taps, &x[n * g.c * g.h * g.w..(n + 1) * g.c * g.h * g.w], &mut cols);
+        gemm(g.o, p, kk, &mut out[n * g.o * p..(n + 1) * g.o * p], false, w, (kk, 1), &cols, (p, 1));
+    }
+    out
+}
+
+fn backward_input<T: Element>(g: &Geometry, w: &[T], dy: &[T]) -> Vec<T> {
+    let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
+    let mut dx = alloc::vec![T::default(); g.b * chw];
+    let mut cols = alloc::vec![T::default(); kk * p];
+    for n in 0..g.b {
+        // Wᵀ [C·k², O] (element (r, o) at w[o·kk + r]) times dY [O, P].
+        gemm(kk, p, g.o, &mut cols, false, w, (1, kk), &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1));
+        col2im(g, &taps, &cols, &mut dx[n * chw..(n + 1) * chw]);
+    }
+    dx
+}
+
+fn backward_kernel<T: Element>(g: &Geometry, x: &[T], dy: &[T]) -> Vec<T> {
+    let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
+    let mut dw = alloc::vec![T::default(); g.o * kk];
+    let mut cols = alloc::vec![T::default(); kk * p];
+    for n in 0..g.b {
+        im2col(g, &taps, &x[n * chw..(n + 1) * chw], &mut cols);
+        // dY [O, P] times colsᵀ [P, C·k²] (element (p, r) at cols[r·P + p]), summed over images.
+        gemm(g.o, kk, p, &mut dw, n > 0, &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1), &cols, (1, p));
+    }
+    dw
+}
+
+fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    let v = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("conv2d-gemm: {what} must be contiguous"),
+    }
+}
+
+/// Which product an operation computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pass {
+    /// `(x, w) → y`.
+    Forward,
+    /// `(w, dy) → dx`.
+    Input,
+    /// `(x, dy) → dw`.
+    Kernel,
+}
+
+/// The convolution (and, with `pass`, its two gradients) as a candle operation.
+#[derive(Clone, Copy, Debug)]
+struct Conv2dGemm {
+    geometry: Geometry,
+    pass: Pass,
+}
+
+impl Conv2dGemm {
+    fn run<T: Element + candle_core::WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<Vec<T>> {
+        let g = &self.geometry;
+        let (a, b) = (slice::<T>(s1, l1, "first input")?, slice::<T>(s2, l2, "second input")?);
+        Ok(match self.pass {
+            Pass::Forward => forward(g, a, b),
+            Pass::Input => backward_input(g, a, b),
+            Pass::Kernel => backward_kernel(g, a, b),
+        })
+    }
+}
+
+impl CustomOp2 for Conv2dGemm {
+    fn name(&self) -> &'static str {
+        "conv2d-gemm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = &self.geometry;
+        let shape: Shape = match self.pass {
+            Pass::Forward => (g.b, g.o, g.ho(), g.wo()).into(),
+            Pass::Input => (g.b, g.c, g.h, g.w).into(),
+            Pass::Kernel => (g.o, g.c, g.k, g.k).into(),
+        };
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(self.run::<f32>(s1, l1, s2, l2)?),
+            CpuStorage::F64(_) => CpuStorage::F64(self.run::<f64>(s1, l1, s2, l2)?),
+            _ => candle_core::bail!("conv2d-gemm: f32 or f64 only"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let dx = w.apply_op2_no_bwd(&dy, &Self { pass: Pass::Input, ..*self })?;
+        let dw = x.apply_op2_no_bwd(&dy, &Self { pass: Pass::Kernel, ..*self })?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// The convolution with a bias, as one operation: the bias is added in place and its gradient is
+/// a contiguous row sum (candle's backward of a broadcast add reduces over strided axes, slowly).
+#[derive(Clone, Copy, Debug)]
+struct Conv2dGemmBias(Conv2dGemm);
+
+impl CustomOp3 for Conv2dGemmBias {
+    fn name(&self) -> &'static str {
+        "conv2d-gemm-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn add<T: Element + candle_core::WithDType>(y: &mut [T], bias: &[T], p: usize) {
+            for (row, &b) in y.chunks_exact_mut(p).zip(bias.iter().cycle()) {
+                for v in row {
+                    *v += b;
+                }
+            }
+        }
+        let (out, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
+        let p = self.0.geometry.p();
+        let out = match out {
+            CpuStorage::F32(mut y) => {
+                add(&mut y, slice::<f32>(s3, l3, "bias")?, p);
+                CpuStorage::F32(y)
+            }
+            CpuStorage::F64(mut y) => {
+                add(&mut y, slice::<f64>(s3, l3, "bias")?, p);
+                CpuStorage::F64(y)
+            }
+            _ => candle_core::bail!("conv2d-gemm: f32 or f64 only"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _bias: &Tensor,
+        res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (dx, dw) = self.0.bwd(x, w, res, &dy)?;
+        let g = &self.0.geometry;
+        let db = dy.reshape((g.b, g.o, g.p()))?.sum(2)?.sum(0)?;
+        Ok((dx, dw, Some(db)))
+    }
+}
+
+/// [`conv2d`] plus a bias `[O]` per output channel, in one differentiable operation.
+pub fn conv2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize, dilate: usize) -> Result<Tensor> {
+    let geometry = geometry(x, w, stride, dilate)?;
+    if bias.dims() != [geometry.o] || bias.dtype() != x.dtype() {
+        candle_core::bail!(
+            "conv2d-gemm: bias {:?} {:?} for {} output channels",
+            bias.dims(),
+            bias.dtype(),
+            geometry.o
+        );
+    }
+    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Forward });
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, op)
+}
+
+fn geometry(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Geometry> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (o, c2, k, k2) = w.dims4()?;
+    if c != c2 || k != k2 || k % 2 == 0 || !matches!(stride, 1 | 2) || !matches!(dilate, 1 | 2) {
+        candle_core::bail!(
+            "conv2d-gemm: input {:?}, kernel {:?}, stride {stride}, dilate {dilate}",
+            x.dims(),
+            w.dims()
+        );
+    }
+    if x.dtype() != w.dtype() {
+        candle_core::bail!("conv2d-gemm: input is {:?}, kernel {:?}", x.dtype(), w.dtype());
+    }
+    Ok(Geometry { b, c, h, w: wd, o, k, stride, dilate })
+}
+
+/// The convolution of `x` `[B, C, H, W]` with kernel `w` `[O, C, k, k]` (no bias): k odd, padding
+/// k/2, `stride` 1 or 2, `dilate` 1 or 2 (see the module documentation). Differentiable in both.
+pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Tensor> {
+    let geometry = geometry(x, w, stride, dilate)?;
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dGemm { geometry, pass: Pass::Forward })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::perception::ops::tests::grad_check;
+    use crate::rng::Pcg32;
+    use candle_core::{DType, Device};
+
+    fn random(shape: &[usize], rng: &mut Pcg32) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| f64::from(rng.normal_f32())).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn gemm_convolution_equals_candles_and_both_gradients_match_central_differences() {
+        let mut rng = Pcg32::new(11, 0);
+        let x = random(&[2, 3, 6, 4], &mut rng);
+        for (k, stride) in [(3, 1), (3, 2), (1, 1), (5, 1)] {
+            let w = random(&[4, 3, k, k], &mut rng);
+            let want = x.conv2d(&w, k / 2, stride, 1, 1).unwrap();
+            let got = conv2d(&x, &w, stride, 1).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let diff: f64 = (&got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+            assert!(diff < 1e-12, "k {k} stride {stride}: {diff}");
+            let m = random(want.dims(), &mut rng);
+            let f = |xx: &Tensor, ww: &Tensor| (conv2d(xx, ww, stride, 1)? * &m)?.sum_all();
+            let ex = grad_check(&x, &|t| f(t, &w)).unwrap();
+            let ew = grad_check(&w, &|t| f(&x, t)).unwrap();
+            assert!(ex < 1e-6 && ew < 1e-6, "k {k} stride {stride}: gradient errors {ex}, {ew}");
+            let bias = random(&[4], &mut rng);
+            let with = conv2d_bias(&x, &w, &bias, stride, 1).unwrap();
+            let want_b = want.broadcast_add(&bias.reshape((1, 4, 1, 1)).unwrap()).unwrap();
+            let diff: f64 = (&with - &want_b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+            assert!(diff < 1e-12, "k {k} stride {stride} with bias: {diff}");
+            let fb =
+                |xx: &Tensor, ww: &Tensor, bb: &Tensor| (conv2d_bias(xx, ww, bb, stride, 1)? * &m)?.sum_all();
+            let ex = grad_check(&x, &|t| fb(t, &w, &bias)).unwrap();
+            let ew = grad_check(&w, &|t| fb(&x, t, &bias)).unwrap();
+            let eb = grad_check(&bias, &|t| fb(&x, &w, t)).unwrap();
+            assert!(ex < 1e-6 && ew < 1e-6 && eb < 1e-6, "with bias: gradient errors {ex}, {ew}, {eb}");
+        }
+    }
+
+    #[test]
+    fn dilated_gemm_convolution_is_candles_transposed_convolution() {
+        // Stride-2 transposed 3×3 convolution, padding 1, output padding 1 (PyTorch's
+        // ConvTranspose2d): the direct kernel is the transposed one flipped, with in/out swapped.
+        let mut rng = Pcg32::new(12, 0);
+        let x = random(&[2, 3, 3, 4], &mut rng);
+        let wt = random(&[3, 5, 3, 3], &mut rng); // [C_in, C_out, k, k]
+        let want = x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
+        let direct = wt.flip(&[2, 3]).unwrap().transpose(0, 1).unwrap().contiguous().unwrap();
+        let got = conv2d(&x, &direct, 1, 2).unwrap();
+        assert_eq!(got.dims(), [2, 5, 6, 8]);
+        assert_eq!(got.dims(), want.dims());
+        let diff: f64 = (&got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-12, "{diff}");
+        let m = random(want.dims(), &mut rng);
+        let ex = grad_check(&x, &|t| (conv2d(t, &direct, 1, 2)? * &m)?.sum_all()).unwrap();
+        let ew = grad_check(&direct, &|t| (conv2d(&x, t, 1, 2)? * &m)?.sum_all()).unwrap();
+        assert!(ex < 1e-6 && ew < 1e-6, "gradient errors {ex}, {ew}");
+        // f32 gives the same values to single precision.
+        let (x32, w32) = (x.to_dtype(DType::F32).unwrap(), direct.to_dtype(DType::F32).unwrap());
+        let g32 = conv2d(&x32, &w32, 1, 2).unwrap().to_dtype(DType::F64).unwrap();
+        let d32: f64 = (&g32 - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(d32 < 1e-4, "{d32}");
+    }
+}
