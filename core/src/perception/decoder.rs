@@ -5,7 +5,9 @@
 use alloc::vec::Vec;
 
 use candle_core::{Device, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::ops::Affine;
 
 use super::ops::{points_tensor, PlaneSamples, ResnetBlockFc};
 
@@ -73,24 +75,24 @@ impl Queries {
 #[derive(Clone, Debug)]
 pub struct OccupancyDecoder {
     cfg: OccupancyDecoderConfig,
-    fc_p: Linear,
-    fc_c: Vec<Linear>,
+    fc_p: Affine,
+    fc_c: Vec<Affine>,
     blocks: Vec<ResnetBlockFc>,
-    fc_out: Linear,
+    fc_out: Affine,
 }
 
 impl OccupancyDecoder {
     /// Build under `vb`.
     pub fn new(cfg: OccupancyDecoderConfig, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden;
-        let fc_p = candle_nn::linear(3, h, vb.pp("fc_p"))?;
+        let fc_p = super::ops::affine(3, h, vb.pp("fc_p"))?;
         let fc_c = (0..cfg.blocks)
-            .map(|i| candle_nn::linear(cfg.c_dim, h, vb.pp(alloc::format!("fc_c{i}"))))
+            .map(|i| super::ops::affine(cfg.c_dim, h, vb.pp(alloc::format!("fc_c{i}"))))
             .collect::<Result<_>>()?;
         let blocks = (0..cfg.blocks)
             .map(|i| ResnetBlockFc::new(h, h, vb.pp(alloc::format!("block{i}"))))
             .collect::<Result<_>>()?;
-        let fc_out = candle_nn::linear(h, CLASSES, vb.pp("fc_out"))?;
+        let fc_out = super::ops::affine(h, CLASSES, vb.pp("fc_out"))?;
         Ok(Self { cfg, fc_p, fc_c, blocks, fc_out })
     }
 

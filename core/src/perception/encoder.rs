@@ -5,7 +5,9 @@
 use alloc::vec::Vec;
 
 use candle_core::{Device, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::ops::Affine;
 
 use super::ops::{local_max_pool, plane_cells, scatter_mean_planes, ResnetBlockFc};
 use super::unet::{UNet, UNetConfig};
@@ -92,9 +94,9 @@ impl PointBatch {
 #[derive(Clone, Debug)]
 pub struct SceneEncoder {
     cfg: SceneEncoderConfig,
-    fc_pos: Linear,
+    fc_pos: Affine,
     blocks: Vec<ResnetBlockFc>,
-    fc_c: Linear,
+    fc_c: Affine,
     unet: UNet,
 }
 
@@ -102,11 +104,11 @@ impl SceneEncoder {
     /// Build under `vb`.
     pub fn new(cfg: SceneEncoderConfig, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden;
-        let fc_pos = candle_nn::linear(4, 2 * h, vb.pp("fc_pos"))?;
+        let fc_pos = super::ops::affine(4, 2 * h, vb.pp("fc_pos"))?;
         let blocks = (0..cfg.blocks)
             .map(|i| ResnetBlockFc::new(2 * h, h, vb.pp(alloc::format!("block{i}"))))
             .collect::<Result<_>>()?;
-        let fc_c = candle_nn::linear(h, cfg.c_dim, vb.pp("fc_c"))?;
+        let fc_c = super::ops::affine(h, cfg.c_dim, vb.pp("fc_c"))?;
         let unet = UNet::new(
             UNetConfig { channels: cfg.c_dim, depth: cfg.unet_depth, start_filters: cfg.unet_filters },
             vb.pp("unet"),

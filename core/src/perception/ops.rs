@@ -11,7 +11,7 @@
 use alloc::vec::Vec;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// The three canonical planes in ConvONet's order, as pairs of coordinate axes (first → W, second → H).
 pub const PLANE_AXES: [(usize, usize); 3] = [(0, 2), (0, 1), (1, 2)];
@@ -294,27 +294,75 @@ impl Module for UpConv3x3 {
     }
 }
 
+/// A linear layer `y = x·Wᵀ + b` over the last axis of an input of any rank, as candle_nn's `Linear`
+/// (same `weight` `[O, I]` / `bias` `[O]` names and initialisation), computed on the 2D view with the
+/// bias added as a rank-1 matrix product, so that its gradient is one GEMM (candle's backward of a
+/// broadcast add reduces over strided leading axes, which dominated the MLP training steps).
+#[derive(Clone, Debug)]
+pub struct Affine {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Affine {
+    /// From a weight `[O, I]` and an optional bias `[O]`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+}
+
+/// An `inp → out` [`Affine`] layer with bias under `vb` (candle_nn's `linear` initialisation).
+pub fn affine(inp: usize, out: usize, vb: VarBuilder) -> Result<Affine> {
+    let l = candle_nn::linear(inp, out, vb)?;
+    Ok(Affine { weight: l.weight().clone(), bias: l.bias().cloned() })
+}
+
+/// An `inp → out` [`Affine`] layer without bias under `vb`.
+pub fn affine_no_bias(inp: usize, out: usize, vb: VarBuilder) -> Result<Affine> {
+    let l = candle_nn::linear_no_bias(inp, out, vb)?;
+    Ok(Affine { weight: l.weight().clone(), bias: None })
+}
+
+impl Module for Affine {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let i = *dims.last().unwrap_or(&0);
+        let m = x.elem_count() / i.max(1);
+        let o = self.weight.dim(0)?;
+        let mut y = x.reshape((m, i))?.matmul(&self.weight.t()?)?;
+        if let Some(b) = &self.bias {
+            let ones = Tensor::ones((m, 1), x.dtype(), x.device())?;
+            y = (y + ones.matmul(&b.reshape((1, o))?)?)?;
+        }
+        let mut out = dims.to_vec();
+        if let Some(l) = out.last_mut() {
+            *l = o;
+        }
+        y.reshape(out)
+    }
+}
+
 /// ConvONet's fully connected ResNet block: `x_s + fc_1(relu(fc_0(relu(x))))`, with a bias-free
 /// linear shortcut when the sizes differ and `fc_1` initialised to zero.
 #[derive(Clone, Debug)]
 pub struct ResnetBlockFc {
-    fc_0: Linear,
-    fc_1: Linear,
-    shortcut: Option<Linear>,
+    fc_0: Affine,
+    fc_1: Affine,
+    shortcut: Option<Affine>,
 }
 
 impl ResnetBlockFc {
     /// A block `size_in → size_out` with hidden size `min(size_in, size_out)`.
     pub fn new(size_in: usize, size_out: usize, vb: VarBuilder) -> Result<Self> {
         let size_h = size_in.min(size_out);
-        let fc_0 = candle_nn::linear(size_in, size_h, vb.pp("fc_0"))?;
+        let fc_0 = affine(size_in, size_h, vb.pp("fc_0"))?;
         let w1 = vb.pp("fc_1").get_with_hints((size_out, size_h), "weight", candle_nn::Init::Const(0.0))?;
         let b1 = vb.pp("fc_1").get_with_hints(size_out, "bias", candle_nn::init::ZERO)?;
-        let fc_1 = Linear::new(w1, Some(b1));
+        let fc_1 = Affine::new(w1, Some(b1));
         let shortcut = if size_in == size_out {
             None
         } else {
-            Some(candle_nn::linear_no_bias(size_in, size_out, vb.pp("shortcut"))?)
+            Some(affine_no_bias(size_in, size_out, vb.pp("shortcut"))?)
         };
         Ok(Self { fc_0, fc_1, shortcut })
     }
@@ -504,5 +552,28 @@ pub(crate) mod tests {
             let err = grad_check(&x, &|t| weighted_sum(&conv.forward(t)?, &w)).unwrap();
             assert!(err < 1e-6, "k {k} stride {stride}: gradient error {err}");
         }
+    }
+
+    #[test]
+    fn affine_equals_candles_linear_and_its_bias_gradient_is_right() {
+        let mut rng = Pcg32::new(8, 0);
+        let (w, b) = (random(&[5, 4], &mut rng), random(&[5], &mut rng));
+        let x = random(&[2, 3, 4], &mut rng);
+        let ours = Affine::new(w.clone(), Some(b.clone()));
+        let theirs = candle_nn::Linear::new(w.clone(), Some(b.clone()));
+        let diff: f64 = (ours.forward(&x).unwrap() - theirs.forward(&x).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(diff < 1e-12, "{diff}");
+        let m = random(&[2, 3, 5], &mut rng);
+        let eb = grad_check(&b, &|t| weighted_sum(&Affine::new(w.clone(), Some(t.clone())).forward(&x)?, &m))
+            .unwrap();
+        let ex = grad_check(&x, &|t| weighted_sum(&ours.forward(t)?, &m)).unwrap();
+        assert!(eb < 1e-6 && ex < 1e-6, "gradient errors: bias {eb}, input {ex}");
     }
 }

@@ -9,7 +9,9 @@
 use alloc::vec::Vec;
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::ops::Affine;
 
 use super::ops::{ConvGemm, UpConv3x3};
 
@@ -82,9 +84,9 @@ pub struct VaeOutput {
 pub struct SceneVae {
     cfg: SceneVaeConfig,
     enc: Vec<ConvGemm>,
-    fc_mu: Linear,
-    fc_logvar: Linear,
-    fc_dec: Linear,
+    fc_mu: Affine,
+    fc_logvar: Affine,
+    fc_dec: Affine,
     dec: Vec<UpConv3x3>,
     final_up: UpConv3x3,
     final_conv: ConvGemm,
@@ -113,9 +115,9 @@ impl SceneVae {
         }
         let last = *cfg.channels.last().expect("non-empty");
         let flat = last * s * s;
-        let fc_mu = candle_nn::linear(flat, cfg.z_dim, vb.pp("fc_mu"))?;
-        let fc_logvar = candle_nn::linear(flat, cfg.z_dim, vb.pp("fc_logvar"))?;
-        let fc_dec = candle_nn::linear(cfg.z_dim, flat, vb.pp("fc_dec"))?;
+        let fc_mu = super::ops::affine(flat, cfg.z_dim, vb.pp("fc_mu"))?;
+        let fc_logvar = super::ops::affine(flat, cfg.z_dim, vb.pp("fc_logvar"))?;
+        let fc_dec = super::ops::affine(cfg.z_dim, flat, vb.pp("fc_dec"))?;
         let rev: Vec<usize> = cfg.channels.iter().rev().copied().collect();
         let mut dec = Vec::new();
         for i in 0..rev.len() - 1 {

@@ -12,7 +12,9 @@ use alloc::vec::Vec;
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::rnn::{LSTMConfig, LSTM, RNN};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::perception::ops::Affine;
 
 use crate::perception::vae::{kl_normal, normal_like};
 use crate::rng::Pcg32;
@@ -95,10 +97,10 @@ impl SkillConfig {
     }
 }
 
-/// Linear layers with ReLU between them (none after the last).
+/// Affine layers with ReLU between them (none after the last).
 #[derive(Clone, Debug)]
 pub struct Mlp {
-    layers: Vec<Linear>,
+    layers: Vec<Affine>,
 }
 
 impl Mlp {
@@ -107,7 +109,7 @@ impl Mlp {
         let layers = sizes
             .windows(2)
             .enumerate()
-            .map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(alloc::format!("l{i}"))))
+            .map(|(i, w)| crate::perception::ops::affine(w[0], w[1], vb.pp(alloc::format!("l{i}"))))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
@@ -137,8 +139,8 @@ enum EncoderBody {
 pub struct SkillEncoder {
     body: EncoderBody,
     head: Mlp,
-    fc_mu: Linear,
-    fc_logvar: Linear,
+    fc_mu: Affine,
+    fc_logvar: Affine,
 }
 
 impl SkillEncoder {
@@ -168,8 +170,8 @@ impl SkillEncoder {
             }
         };
         let head = Mlp::new(&[flat, cfg.head, cfg.head], vb.pp("head"))?;
-        let fc_mu = candle_nn::linear(cfg.head, cfg.latent_dim, vb.pp("fc_mu"))?;
-        let fc_logvar = candle_nn::linear(cfg.head, cfg.latent_dim, vb.pp("fc_logvar"))?;
+        let fc_mu = crate::perception::ops::affine(cfg.head, cfg.latent_dim, vb.pp("fc_mu"))?;
+        let fc_logvar = crate::perception::ops::affine(cfg.head, cfg.latent_dim, vb.pp("fc_logvar"))?;
         Ok(Self { body, head, fc_mu, fc_logvar })
     }
 
