@@ -206,6 +206,9 @@ enum Pass {
     Input,
     /// `(x, dy) → dw`.
     Kernel,
+    /// `(x, w) → y` of the transposed convolution: the adjoint of the convolution with kernel `w`
+    /// whose output `x` is (`y` has the convolution's input shape).
+    Transposed,
 }
 
 /// The convolution (and, with `pass`, its two gradients) as a candle operation.
@@ -229,6 +232,7 @@ impl Conv2dGemm {
             Pass::Forward => forward(g, a, b),
             Pass::Input => backward_input(g, a, b),
             Pass::Kernel => backward_kernel(g, a, b),
+            Pass::Transposed => backward_input(g, b, a),
         })
     }
 }
@@ -248,7 +252,7 @@ impl CustomOp2 for Conv2dGemm {
         let g = &self.geometry;
         let shape: Shape = match self.pass {
             Pass::Forward => (g.b, g.o, g.ho(), g.wo()).into(),
-            Pass::Input => (g.b, g.c, g.h, g.w).into(),
+            Pass::Input | Pass::Transposed => (g.b, g.c, g.h, g.w).into(),
             Pass::Kernel => (g.o, g.c, g.k, g.k).into(),
         };
         let out = match s1 {
@@ -267,6 +271,13 @@ impl CustomOp2 for Conv2dGemm {
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
+        if self.pass == Pass::Transposed {
+            // y = Aᵀx: dx = A·dy (the convolution of dy), dw = the kernel gradient of A at input dy
+            // and output gradient x.
+            let dx = dy.apply_op2_no_bwd(w, &Self { pass: Pass::Forward, ..*self })?;
+            let dw = dy.apply_op2_no_bwd(x, &Self { pass: Pass::Kernel, ..*self })?;
+            return Ok((Some(dx), Some(dw)));
+        }
         let dx = w.apply_op2_no_bwd(&dy, &Self { pass: Pass::Input, ..*self })?;
         let dw = x.apply_op2_no_bwd(&dy, &Self { pass: Pass::Kernel, ..*self })?;
         Ok((Some(dx), Some(dw)))
@@ -300,7 +311,7 @@ impl CustomOp3 for Conv2dGemmBias {
             }
         }
         let (out, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
-        let p = self.0.geometry.p();
+        let p = shape.dims()[2..].iter().product();
         let out = match out {
             CpuStorage::F32(mut y) => {
                 add(&mut y, slice::<f32>(s3, l3, "bias")?, p);
@@ -325,8 +336,8 @@ impl CustomOp3 for Conv2dGemmBias {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
         let (dx, dw) = self.0.bwd(x, w, res, &dy)?;
-        let g = &self.0.geometry;
-        let db = dy.reshape((g.b, g.o, g.p()))?.sum(2)?.sum(0)?;
+        let (b, ch) = (dy.dim(0)?, dy.dim(1)?);
+        let db = dy.reshape((b, ch, ()))?.sum(2)?.sum(0)?;
         Ok((dx, dw, Some(db)))
     }
 }
@@ -360,6 +371,27 @@ fn geometry(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Geom
         candle_core::bail!("conv2d-gemm: input is {:?}, kernel {:?}", x.dtype(), w.dtype());
     }
     Ok(Geometry { b, c, h, w: wd, o, k, stride, dilate })
+}
+
+/// The stride-2 transposed convolution of `x` `[B, C, H, W]` with kernel `w` `[C, O, k, k]`
+/// (PyTorch's `ConvTranspose2d` layout; padding k/2, output padding 1) plus a bias `[O]`:
+/// `[B, O, 2H, 2W]`, the adjoint of the stride-2 convolution with the same kernel. Computed as
+/// GEMM + col2im on the input pixels (no inserted zeros); differentiable in all three.
+pub fn conv_transpose2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (c2, o, k, k2) = w.dims4()?;
+    if c != c2 || k != k2 || k % 2 == 0 || x.dtype() != w.dtype() || bias.dims() != [o] {
+        candle_core::bail!(
+            "conv-transpose2d-gemm: input {:?}, kernel {:?}, bias {:?}",
+            x.dims(),
+            w.dims(),
+            bias.dims()
+        );
+    }
+    // The convolution it is the adjoint of: input [B, O, 2H, 2W] → output [B, C, H, W].
+    let geometry = Geometry { b, c: o, h: 2 * h, w: 2 * wd, o: c, k, stride: 2, dilate: 1 };
+    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Transposed });
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, op)
 }
 
 /// The convolution of `x` `[B, C, H, W]` with kernel `w` `[O, C, k, k]` (no bias): k odd, padding
@@ -430,6 +462,17 @@ mod tests {
         let ex = grad_check(&x, &|t| (conv2d(t, &direct, 1, 2)? * &m)?.sum_all()).unwrap();
         let ew = grad_check(&direct, &|t| (conv2d(&x, t, 1, 2)? * &m)?.sum_all()).unwrap();
         assert!(ex < 1e-6 && ew < 1e-6, "gradient errors {ex}, {ew}");
+        // The transposed operation (GEMM + col2im, no zeros) gives the same, with its gradients.
+        let bias = random(&[5], &mut rng);
+        let t = conv_transpose2d_bias(&x, &wt, &bias).unwrap();
+        let want_b = want.broadcast_add(&bias.reshape((1, 5, 1, 1)).unwrap()).unwrap();
+        let diff: f64 = (&t - &want_b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-12, "transposed: {diff}");
+        let ft = |xx: &Tensor, ww: &Tensor, bb: &Tensor| (conv_transpose2d_bias(xx, ww, bb)? * &m)?.sum_all();
+        let ex = grad_check(&x, &|v| ft(v, &wt, &bias)).unwrap();
+        let ew = grad_check(&wt, &|v| ft(&x, v, &bias)).unwrap();
+        let eb = grad_check(&bias, &|v| ft(&x, &wt, v)).unwrap();
+        assert!(ex < 1e-6 && ew < 1e-6 && eb < 1e-6, "transposed gradient errors {ex}, {ew}, {eb}");
         // f32 gives the same values to single precision.
         let (x32, w32) = (x.to_dtype(DType::F32).unwrap(), direct.to_dtype(DType::F32).unwrap());
         let g32 = conv2d(&x32, &w32, 1, 2).unwrap().to_dtype(DType::F64).unwrap();

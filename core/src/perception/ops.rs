@@ -289,8 +289,10 @@ impl UpConv3x3 {
 
 impl Module for UpConv3x3 {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // Input (i, j) lands on (2i, 2j) of a 2H × 2W image of zeros, read without materialising it.
-        self.conv.conv(x, 2)
+        // The stored direct kernel [O, C, 3, 3] is the transposed kernel [C, O, 3, 3] flipped; the
+        // transposed form skips the ¾ of taps that would read inserted zeros.
+        let wt = self.conv.weight.flip(&[2, 3])?.transpose(0, 1)?;
+        super::conv::conv_transpose2d_bias(x, &wt, &self.conv.bias)
     }
 }
 
