@@ -41,8 +41,11 @@ impl Geometry {
         self.c * self.k * self.k
     }
     /// For tap t and output pixel p, the flat source pixel in the `H × W` image, or `u32::MAX` for
-    /// padding and inserted zeros; ordered (tap, pixel).
+    /// padding and inserted zeros; ordered (tap, pixel). Empty for dilate 1 (ranges are computed).
     fn taps(&self) -> Vec<u32> {
+        if self.dilate == 1 {
+            return Vec::new();
+        }
         let (ho, wo, k, s, d) = (self.ho(), self.wo(), self.k, self.stride, self.dilate);
         let (hh, ww) = ((self.h * d) as i64, (self.w * d) as i64);
         let pad = (k / 2) as i64;
@@ -124,15 +127,45 @@ fn gemm<T: Element>(
     }
 }
 
-/// im2col of image `img` `[C, H·W]` into `cols` `[C·k², P]`.
+/// For tap offset `d` (0..k) along an axis of `n_in` source pixels read with `stride`, padding
+/// `pad`: the output range `[lo, hi)` whose source `o·stride + d − pad` lies inside.
+fn valid(n_out: usize, n_in: usize, stride: usize, d: usize, pad: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(d).div_ceil(stride);
+    // o·stride + d − pad ≤ n_in − 1  ⇔  o ≤ (n_in − 1 + pad − d) / stride
+    let hi = if n_in + pad > d { ((n_in - 1 + pad - d) / stride + 1).min(n_out) } else { 0 };
+    (lo.min(hi), hi)
+}
+
+/// im2col of image `img` `[C, H·W]` into `cols` `[C·k², P]`. With dilate 1 the rows are gathered
+/// by their valid ranges (contiguous copies for stride 1); dilate 2 goes through the tap table.
 fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
     let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
+    let (ho, wo, s, pad) = (g.ho(), g.wo(), g.stride, g.k / 2);
     for c in 0..g.c {
         let src = &img[c * hw..(c + 1) * hw];
         for tap in 0..t {
             let row = &mut cols[(c * t + tap) * p..(c * t + tap + 1) * p];
-            for (dst, &i) in row.iter_mut().zip(&taps[tap * p..(tap + 1) * p]) {
-                *dst = if i == u32::MAX { T::default() } else { src[i as usize] };
+            if g.dilate != 1 {
+                for (dst, &i) in row.iter_mut().zip(&taps[tap * p..(tap + 1) * p]) {
+                    *dst = if i == u32::MAX { T::default() } else { src[i as usize] };
+                }
+                continue;
+            }
+            let (dy, dx) = (tap / g.k, tap % g.k);
+            let (y0, y1) = valid(ho, g.h, s, dy, pad);
+            let (x0, x1) = valid(wo, g.w, s, dx, pad);
+            row.fill(T::default());
+            for y in y0..y1 {
+                let sy = y * s + dy - pad;
+                let out = &mut row[y * wo + x0..y * wo + x1];
+                let first = sy * g.w + x0 * s + dx - pad;
+                if s == 1 {
+                    out.copy_from_slice(&src[first..first + (x1 - x0)]);
+                } else {
+                    for (j, v) in out.iter_mut().enumerate() {
+                        *v = src[first + j * s];
+                    }
+                }
             }
         }
     }
@@ -141,13 +174,27 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
 /// col2im: add `cols` `[C·k², P]` into image gradient `img` `[C, H·W]` (fixed order).
 fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], img: &mut [T]) {
     let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
+    let (ho, wo, s, pad) = (g.ho(), g.wo(), g.stride, g.k / 2);
     for c in 0..g.c {
         let dst = &mut img[c * hw..(c + 1) * hw];
         for tap in 0..t {
             let row = &cols[(c * t + tap) * p..(c * t + tap + 1) * p];
-            for (&v, &i) in row.iter().zip(&taps[tap * p..(tap + 1) * p]) {
-                if i != u32::MAX {
-                    dst[i as usize] += v;
+            if g.dilate != 1 {
+                for (&v, &i) in row.iter().zip(&taps[tap * p..(tap + 1) * p]) {
+                    if i != u32::MAX {
+                        dst[i as usize] += v;
+                    }
+                }
+                continue;
+            }
+            let (dy, dx) = (tap / g.k, tap % g.k);
+            let (y0, y1) = valid(ho, g.h, s, dy, pad);
+            let (x0, x1) = valid(wo, g.w, s, dx, pad);
+            for y in y0..y1 {
+                let sy = y * s + dy - pad;
+                let first = sy * g.w + x0 * s + dx - pad;
+                for (j, &v) in row[y * wo + x0..y * wo + x1].iter().enumerate() {
+                    dst[first + j * s] += v;
                 }
             }
         }

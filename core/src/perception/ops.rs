@@ -220,11 +220,13 @@ impl Module for UpConv2x2 {
         let (b, c, h, w) = x.dims4()?;
         let o = self.out_channels;
         let rows = x.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
-        rows.matmul(&self.weight)?
+        // The bias as a rank-1 product (its gradient is then a GEMM, not a strided reduction).
+        let bias4 = self.bias.reshape((o, 1))?.broadcast_as((o, 4))?.reshape((1, o * 4))?;
+        let ones = Tensor::ones((b * h * w, 1), x.dtype(), x.device())?;
+        (rows.matmul(&self.weight)? + ones.matmul(&bias4)?)?
             .reshape((b, h, w, o, 2, 2))?
             .permute((0, 3, 1, 4, 2, 5))?
-            .reshape((b, o, 2 * h, 2 * w))?
-            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
+            .reshape((b, o, 2 * h, 2 * w))
     }
 }
 
