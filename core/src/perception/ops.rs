@@ -11,7 +11,7 @@
 use alloc::vec::Vec;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// The three canonical planes in ConvONet's order, as pairs of coordinate axes (first → W, second → H).
 pub const PLANE_AXES: [(usize, usize); 3] = [(0, 2), (0, 1), (1, 2)];
@@ -220,25 +220,25 @@ impl Module for UpConv2x2 {
         let (b, c, h, w) = x.dims4()?;
         let o = self.out_channels;
         let rows = x.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
-        rows.matmul(&self.weight)?
+        // The bias as a rank-1 product (its gradient is then a GEMM, not a strided reduction).
+        let bias4 = self.bias.reshape((o, 1))?.broadcast_as((o, 4))?.reshape((1, o * 4))?;
+        let ones = Tensor::ones((b * h * w, 1), x.dtype(), x.device())?;
+        (rows.matmul(&self.weight)? + ones.matmul(&bias4)?)?
             .reshape((b, h, w, o, 2, 2))?
             .permute((0, 3, 1, 4, 2, 5))?
-            .reshape((b, o, 2 * h, 2 * w))?
-            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
+            .reshape((b, o, 2 * h, 2 * w))
     }
 }
 
-/// A k×k convolution (k odd, "same" padding k/2, stride 1 or 2) as im2col + one matrix product, built
-/// from `pad`/`narrow`/`stack`/`matmul` so that candle's backward is the fast transpose of the same
-/// products (candle's own conv2d backward computes the kernel gradient as a convolution with an
-/// image-sized kernel, which is orders of magnitude slower on CPU).
+/// A k×k convolution (k odd, "same" padding k/2, stride 1 or 2) with bias, computed by the im2col +
+/// GEMM operation of [`super::conv`] and its own backward (candle's conv2d backward computes the
+/// kernel gradient as a convolution with an image-sized kernel, orders of magnitude slower on CPU).
 ///
 /// Parameters as `candle_nn::Conv2d` and PyTorch: `weight` `[O, C, k, k]`, `bias` `[O]`.
 #[derive(Clone, Debug)]
 pub struct ConvGemm {
     weight: Tensor,
     bias: Tensor,
-    k: usize,
     stride: usize,
 }
 
@@ -253,65 +253,17 @@ impl ConvGemm {
         let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
         let weight = vb.get_with_hints((c_out, c_in, k, k), "weight", init)?;
         let bias = vb.get_with_hints(c_out, "bias", init)?;
-        Ok(Self { weight, bias, k, stride })
+        Ok(Self { weight, bias, stride })
     }
-}
-
-/// im2col as one gather: for output pixel (y, x) of a k×k convolution with stride `stride` and
-/// "same" padding, the flat source pixel of tap (dy, dx) in an `h × w` image — or `h·w`, the index of
-/// a zero row appended to the image, for taps in the padding. `dilate` = 2 reads the image as if zeros
-/// had been inserted after every row and column (the transposed convolution's input). Ordered
-/// (output pixel, tap), length ho·wo·k².
-fn im2col_index(h: usize, w: usize, k: usize, stride: usize, dilate: usize) -> Vec<u32> {
-    let (hh, ww) = (h * dilate, w * dilate);
-    let (ho, wo) = (hh / stride, ww / stride);
-    let p = (k / 2) as i64;
-    let d = dilate as i64;
-    let zero = (h * w) as u32;
-    let mut idx = Vec::with_capacity(k * k * ho * wo);
-    for y in 0..ho as i64 {
-        for x in 0..wo as i64 {
-            for dy in 0..k as i64 {
-                for dx in 0..k as i64 {
-                    let sy = y * stride as i64 + dy - p;
-                    let sx = x * stride as i64 + dx - p;
-                    let inside = sy >= 0 && sx >= 0 && sy < hh as i64 && sx < ww as i64;
-                    idx.push(if inside && sy % d == 0 && sx % d == 0 {
-                        ((sy / d) * w as i64 + sx / d) as u32
-                    } else {
-                        zero
-                    });
-                }
-            }
-        }
-    }
-    idx
 }
 
 impl ConvGemm {
     /// The convolution of `x` read through `dilate` (1: plain; 2: zeros inserted after every row and
     /// column, making this the stride-2 transposed convolution of [`UpConv3x3`]).
-    ///
-    /// Pixels-major layout: the image as rows of channels `[B, H·W (+ zero row), C]`, gathered into
-    /// `[B, Ho·Wo, k²·C]` and multiplied by the kernel as `[k²·C, O]` — one large GEMM with a shared
-    /// right-hand side, and contiguous C-long rows for the gather and its backward.
     fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        let (o, k) = (self.weight.dim(0)?, self.k);
-        let (ho, wo) = (h * dilate / self.stride, w * dilate / self.stride);
-        let rows = x.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
-        let cols = if k == 1 && self.stride == 1 && dilate == 1 {
-            rows
-        } else {
-            let padded = Tensor::cat(&[&rows, &Tensor::zeros((b, 1, c), x.dtype(), x.device())?], 1)?;
-            let idx = im2col_index(h, w, k, self.stride, dilate);
-            let idx = Tensor::from_vec(idx, ho * wo * k * k, x.device())?;
-            padded.index_select(&idx, 1)?.reshape((b, ho * wo, k * k * c))?
-        };
-        // weight [O, C, k, k] → [k·k·C, O] with row (dy·k + dx)·C + c, matching the gathered columns.
-        let wt = self.weight.permute((2, 3, 1, 0))?.reshape((k * k * c, o))?;
-        let out = cols.broadcast_matmul(&wt)?.broadcast_add(&self.bias)?;
-        out.permute((0, 2, 1))?.reshape((b, o, ho, wo))
+        let o = self.weight.dim(0)?;
+        super::conv::conv2d(x, &self.weight, self.stride, dilate)?
+            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
     }
 }
 
@@ -339,8 +291,58 @@ impl UpConv3x3 {
 
 impl Module for UpConv3x3 {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // Input (i, j) lands on (2i, 2j) of a 2H × 2W image of zeros, read without materialising it.
-        self.conv.conv(x, 2)
+        // The stored direct kernel [O, C, 3, 3] is the transposed kernel [C, O, 3, 3] flipped; the
+        // transposed form skips the ¾ of taps that would read inserted zeros.
+        let wt = self.conv.weight.flip(&[2, 3])?.transpose(0, 1)?;
+        super::conv::conv_transpose2d_bias(x, &wt, &self.conv.bias)
+    }
+}
+
+/// A linear layer `y = x·Wᵀ + b` over the last axis of an input of any rank, as candle_nn's `Linear`
+/// (same `weight` `[O, I]` / `bias` `[O]` names and initialisation), computed on the 2D view with the
+/// bias added as a rank-1 matrix product, so that its gradient is one GEMM (candle's backward of a
+/// broadcast add reduces over strided leading axes, which dominated the MLP training steps).
+#[derive(Clone, Debug)]
+pub struct Affine {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Affine {
+    /// From a weight `[O, I]` and an optional bias `[O]`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+}
+
+/// An `inp → out` [`Affine`] layer with bias under `vb` (candle_nn's `linear` initialisation).
+pub fn affine(inp: usize, out: usize, vb: VarBuilder) -> Result<Affine> {
+    let l = candle_nn::linear(inp, out, vb)?;
+    Ok(Affine { weight: l.weight().clone(), bias: l.bias().cloned() })
+}
+
+/// An `inp → out` [`Affine`] layer without bias under `vb`.
+pub fn affine_no_bias(inp: usize, out: usize, vb: VarBuilder) -> Result<Affine> {
+    let l = candle_nn::linear_no_bias(inp, out, vb)?;
+    Ok(Affine { weight: l.weight().clone(), bias: None })
+}
+
+impl Module for Affine {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let i = *dims.last().unwrap_or(&0);
+        let m = x.elem_count() / i.max(1);
+        let o = self.weight.dim(0)?;
+        let mut y = x.reshape((m, i))?.matmul(&self.weight.t()?)?;
+        if let Some(b) = &self.bias {
+            let ones = Tensor::ones((m, 1), x.dtype(), x.device())?;
+            y = (y + ones.matmul(&b.reshape((1, o))?)?)?;
+        }
+        let mut out = dims.to_vec();
+        if let Some(l) = out.last_mut() {
+            *l = o;
+        }
+        y.reshape(out)
     }
 }
 
@@ -348,23 +350,23 @@ impl Module for UpConv3x3 {
 /// linear shortcut when the sizes differ and `fc_1` initialised to zero.
 #[derive(Clone, Debug)]
 pub struct ResnetBlockFc {
-    fc_0: Linear,
-    fc_1: Linear,
-    shortcut: Option<Linear>,
+    fc_0: Affine,
+    fc_1: Affine,
+    shortcut: Option<Affine>,
 }
 
 impl ResnetBlockFc {
     /// A block `size_in → size_out` with hidden size `min(size_in, size_out)`.
     pub fn new(size_in: usize, size_out: usize, vb: VarBuilder) -> Result<Self> {
         let size_h = size_in.min(size_out);
-        let fc_0 = candle_nn::linear(size_in, size_h, vb.pp("fc_0"))?;
+        let fc_0 = affine(size_in, size_h, vb.pp("fc_0"))?;
         let w1 = vb.pp("fc_1").get_with_hints((size_out, size_h), "weight", candle_nn::Init::Const(0.0))?;
         let b1 = vb.pp("fc_1").get_with_hints(size_out, "bias", candle_nn::init::ZERO)?;
-        let fc_1 = Linear::new(w1, Some(b1));
+        let fc_1 = Affine::new(w1, Some(b1));
         let shortcut = if size_in == size_out {
             None
         } else {
-            Some(candle_nn::linear_no_bias(size_in, size_out, vb.pp("shortcut"))?)
+            Some(affine_no_bias(size_in, size_out, vb.pp("shortcut"))?)
         };
         Ok(Self { fc_0, fc_1, shortcut })
     }
@@ -554,5 +556,28 @@ pub(crate) mod tests {
             let err = grad_check(&x, &|t| weighted_sum(&conv.forward(t)?, &w)).unwrap();
             assert!(err < 1e-6, "k {k} stride {stride}: gradient error {err}");
         }
+    }
+
+    #[test]
+    fn affine_equals_candles_linear_and_its_bias_gradient_is_right() {
+        let mut rng = Pcg32::new(8, 0);
+        let (w, b) = (random(&[5, 4], &mut rng), random(&[5], &mut rng));
+        let x = random(&[2, 3, 4], &mut rng);
+        let ours = Affine::new(w.clone(), Some(b.clone()));
+        let theirs = candle_nn::Linear::new(w.clone(), Some(b.clone()));
+        let diff: f64 = (ours.forward(&x).unwrap() - theirs.forward(&x).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(diff < 1e-12, "{diff}");
+        let m = random(&[2, 3, 5], &mut rng);
+        let eb = grad_check(&b, &|t| weighted_sum(&Affine::new(w.clone(), Some(t.clone())).forward(&x)?, &m))
+            .unwrap();
+        let ex = grad_check(&x, &|t| weighted_sum(&ours.forward(t)?, &m)).unwrap();
+        assert!(eb < 1e-6 && ex < 1e-6, "gradient errors: bias {eb}, input {ex}");
     }
 }
