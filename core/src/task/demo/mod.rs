@@ -13,6 +13,10 @@ use crate::hand::teleop::{self, TeleopInput, TeleopParams};
 use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
 use crate::rng::Pcg32;
 
+pub mod bun;
+pub mod dumpling;
+pub mod rope;
+
 /// A target for one hand at a point in time of the script.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Waypoint {
@@ -58,6 +62,9 @@ impl Script {
         let mut rng = Pcg32::new(index, 0x5eed);
         match task {
             TaskKind::Folding => Some(folding(variant, initial, &mut rng)?),
+            TaskKind::Bun if variant == "default" => bun::script(initial, &mut rng),
+            TaskKind::Rope if variant == "default" => rope::script(initial, &mut rng),
+            TaskKind::Dumpling if variant == "default" => dumpling::script(initial, &mut rng),
             _ => None,
         }
     }
@@ -104,7 +111,7 @@ impl Script {
 }
 
 /// Lowest point of a collider shape at a pose along the unit direction `up` (its coordinate `·up`).
-fn lowest_along(shape: &Shape, pose: &Pose, up: Vec3) -> f32 {
+pub(super) fn lowest_along(shape: &Shape, pose: &Pose, up: Vec3) -> f32 {
     let c = pose.position.dot(up);
     let reach = match *shape {
         Shape::Sphere { radius } => radius,
@@ -119,7 +126,7 @@ fn lowest_along(shape: &Shape, pose: &Pose, up: Vec3) -> f32 {
 }
 
 /// Lowest point (world y) of a collider shape at a pose.
-fn lowest_y(shape: &Shape, pose: &Pose) -> f32 {
+pub(super) fn lowest_y(shape: &Shape, pose: &Pose) -> f32 {
     lowest_along(shape, pose, Vec3::Y)
 }
 
@@ -292,10 +299,16 @@ pub fn folding_goal(initial: &[[f32; 3]], dir: Vec3, centre: Vec3) -> Vec<[f32; 
 pub const FOLDING_CENTRE: Vec3 = Vec3::new(0.5, 0.0, 0.6);
 
 /// The intended final shape of `task`/`variant` from the initial particles, for the tasks whose
-/// scripted demonstrator achieves it (Folding); `None` for the others and for unknown variants.
+/// scripted demonstrator achieves it (Folding, Rope, Bun, Dumpling); `None` for the others and for
+/// unknown variants.
 pub fn goal(task: TaskKind, variant: &str, initial: &[[f32; 3]]) -> Option<Vec<[f32; 3]>> {
     match task {
         TaskKind::Folding => Some(folding_goal(initial, folding_direction(variant)?, FOLDING_CENTRE)),
+        TaskKind::Bun if variant == "default" => Some(bun::goal(initial, bun::GOAL_RADIUS)),
+        TaskKind::Rope if variant == "default" => {
+            Some(rope::goal(initial, rope::GOAL_SPAN, rope::GOAL_TAPER, rope::GOAL_BEND))
+        }
+        TaskKind::Dumpling if variant == "default" => Some(dumpling::goal(initial, dumpling::GOAL_BASE)),
         _ => None,
     }
 }
@@ -339,6 +352,6 @@ mod tests {
         let ni = (d0 - d1) / d0;
         assert!(ni > 0.4, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
         assert!(goal(TaskKind::Folding, "sideways", env.particles()).is_none());
-        assert!(goal(TaskKind::Bun, "default", env.particles()).is_none());
+        assert!(goal(TaskKind::Bun, "front", env.particles()).is_none());
     }
 }
