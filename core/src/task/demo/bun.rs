@@ -1,30 +1,93 @@
 //! Bun: two hands pinch and push the wrapper together. The left hand (palm up, as it starts) scoops the
-//! far half (z > 0.6) and turns it up and over onto the middle; the right hand, upright as it starts,
-//! holds its flat palm against the near rim and pushes it in toward the centre, pinching the wrapper
-//! between itself and the folded half. Plus the intended shape: a compact dome.
+//! far half (z > 0.6) and turns it up until it leans in over the middle; the right hand, upright as it
+//! starts, pushes the near half in against it with its flat palm, pinching the wrapper into a lump.
+//! Plus the intended shape: a compact dome.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
 use glam::{Mat3, Quat, Vec3};
 
 use super::dumpling::{Scoop, CENTRE, MID_Y, RADIUS};
-use super::{lowest_along, lowest_y, Script, Waypoint};
+use super::{lowest_along, Script, Waypoint};
 use crate::geom::Pose;
 use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
 use crate::rng::Pcg32;
 use crate::task::spec::TaskKind;
 
-/// Bun: the left hand folds the far half over (a [`Scoop`] of 2.5–2.75 rad about a line 0.02–0.04 past
-/// the centre), and the right hand's palm, upright with the fingers along −x, waits at the near rim and,
-/// once the far half stands, pushes the near half in to 0.03–0.06 short of the centre line. Random per
-/// index: lateral offsets, the left hand's tilt, dip, insertion, hinge and turn, the push's end.
+/// One hand's push along a horizontal `axis` (x or z): an upright flat hand, palm toward +`axis`,
+/// comes down outside the rim on the −`axis` side and pushes the wrapper in to `stop` short of the
+/// centre, then holds.
+struct Push {
+    side: Side,
+    /// Base orientation (held throughout).
+    rotation: Quat,
+    /// Unit axis of the push (world x or z).
+    axis: Vec3,
+    /// Offset of the hand's middle along the other horizontal axis, from the centre.
+    lateral: f32,
+    /// Height of the hand's lowest point while pushing.
+    floor: f32,
+    /// Where the palm stops, short of the centre.
+    stop: f32,
+    /// Step before which the push does not start.
+    first: f32,
+}
+
+impl Push {
+    fn waypoints(&self, start: &HandState, scale: f32, horizon: f32) -> Vec<Waypoint> {
+        let model = HandModel::new(self.side, scale, CapsuleConvention::Original);
+        let shapes = model.shapes();
+        let q = [0.0f32; NUM_JOINTS];
+        let fk = kinematics::forward(&model, &Pose::new(Vec3::ZERO, self.rotation), &q);
+        // Extent of palm and fingers (not wrist or thumb) along a direction, base at the origin.
+        let reach = |d: Vec3| {
+            (1..16).map(|c| -lowest_along(&shapes[c], &fk.colliders[c], -d)).fold(f32::MIN, f32::max)
+        };
+        let a = self.axis;
+        let other = Vec3::Y.cross(a).normalize();
+        let face = reach(a);
+        let low = -reach(-Vec3::Y);
+        let mid = 0.5 * (reach(other) - reach(-other));
+        // Base that puts the palm at coordinate `c` along the axis and the lowest point at `y`.
+        let at = |c: f32, y: f32| {
+            a * (c - face) + other * (CENTRE.dot(other) + self.lateral - mid) + Vec3::Y * (y - low)
+        };
+        let c0 = CENTRE.dot(a);
+        let ready = at(c0 - RADIUS - 0.03, self.floor);
+        let pushed = at(c0 - self.stop, self.floor);
+        // A hand that starts under the table passes under the wrapper and rises outside it.
+        let below = start.base.position.y < 0.0;
+        let under = Vec3::new(ready.x, start.base.position.y.min(ready.y - 0.3), ready.z);
+        let first_stop = if below { under } else { ready + Vec3::Y * 0.15 };
+        let travel = (first_stop - start.base.position).abs().max_element() / 0.01;
+        let spin = self.rotation.angle_between(start.base.rotation) / 0.015;
+        let s0 = travel.max(spin) + 4.0;
+        let rise = if below { (ready.y - under.y) / 0.01 + 4.0 } else { 15.0 };
+        let s1 = s0.max(self.first - rise) + rise;
+        let s2 = s1 + (pushed - ready).length() / 0.005;
+        [(s0, first_stop), (s1, ready), (s2, pushed), (horizon, pushed)]
+            .iter()
+            .map(|&(s, p)| Waypoint {
+                step: s.min(horizon) as usize,
+                position: p,
+                rotation: self.rotation,
+                qpos: q,
+            })
+            .collect()
+    }
+}
+
+/// Bun: the left hand scoops the far half (a [`Scoop`] about a line 0.02–0.035 past the centre) and
+/// turns it up until it leans in over the middle (1.85–2.0 rad); once it stands, the right hand, upright
+/// with its palm facing +z, pushes the near half in against it, to 0.0–0.02 short of the centre line,
+/// pinching the wrapper between palm and flap so it bunches up. Random per index: lateral offsets, the
+/// left hand's tilt, dip, insertion, hinge and turn, the right hand's height and stop.
 pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let spec = TaskKind::Bun.spec();
     let horizon = spec.horizon as f32;
     let (left, right) = (initial.first()?, initial.get(1)?);
-    // Left hand: scoop and fold the far half.
-    let hinge = rng.range_f32(0.02, 0.04);
-    let lateral = rng.range_f32(-0.03, 0.03);
+    let hinge = rng.range_f32(0.02, 0.035);
+    let lateral = rng.range_f32(-0.02, 0.02);
     let dir = -Vec3::Z;
     let scoop = Scoop {
         side: Side::Left,
@@ -35,48 +98,27 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         tilt: rng.range_f32(0.08, 0.14),
         low: rng.range_f32(0.028, 0.034),
         insertion: RADIUS - hinge - rng.range_f32(0.0, 0.02),
-        turn: rng.range_f32(2.5, 2.75),
+        turn: rng.range_f32(1.85, 2.0),
         flexion: 0.45,
-        push: 0.02,
+        push: 0.0,
         earliest: 0.0,
         release: false,
     };
     let left_wps = scoop.waypoints(left, spec.hand_scale, horizon);
-    // Right hand: upright, palm facing +x (hand x up, palm normal −y_hand → +x), fingers along +z,
-    // 45° from its start; it pushes the wrapper from the −x side toward the centre.
-    let model = HandModel::new(Side::Right, spec.hand_scale, CapsuleConvention::Original);
-    let shapes = model.shapes();
-    let rot = Quat::from_mat3(&Mat3::from_cols(Vec3::Y, -Vec3::X, Vec3::Z)).normalize();
-    let q = [0.0f32; NUM_JOINTS];
-    let fk = kinematics::forward(&model, &Pose::new(Vec3::ZERO, rot), &q);
-    // The palm's face toward +x, the lowest point and the middle along z of the fingers and palm.
-    let ext = |c: usize, d: Vec3| -lowest_along(&shapes[c], &fk.colliders[c], -d);
-    let face = (1..16).map(|c| ext(c, Vec3::X)).fold(f32::MIN, f32::max);
-    let low = (1..16).map(|c| lowest_y(&shapes[c], &fk.colliders[c])).fold(f32::MAX, f32::min);
-    let z_lo = (1..16).map(|c| -ext(c, -Vec3::Z)).fold(f32::MAX, f32::min);
-    let z_hi = (1..16).map(|c| ext(c, Vec3::Z)).fold(f32::MIN, f32::max);
-    let z_mid = 0.5 * (z_lo + z_hi);
-    let lateral_r = rng.range_f32(-0.03, 0.03);
-    let floor = rng.range_f32(0.035, 0.042);
-    let stop = rng.range_f32(0.06, 0.09);
-    // Base position that puts the face at x, the lowest point at y and the middle at z 0.6.
-    let place = |x: f32, y: f32| Vec3::new(x - face, y - low, CENTRE.z + lateral_r - z_mid);
-    let ready = place(CENTRE.x - RADIUS - 0.02, floor);
-    // Pass under the table to the −x side, then rise there, clear of the wrapper.
-    let under = Vec3::new(ready.x, right.base.position.y.min(ready.y - 0.3), ready.z);
-    let spin = rot.angle_between(right.base.rotation) / 0.015;
-    let travel = (under - right.base.position).abs().max_element() / 0.01;
-    let s0 = travel.max(spin) + 4.0;
-    let s1 = s0 + (ready.y - under.y) / 0.01 + 4.0;
-    // Start pushing when the far half has turned about half way.
-    let fold_mid = left_wps.get(7).map_or(horizon * 0.6, |w| w.step as f32);
-    let s2 = s1.max(fold_mid - 20.0);
-    let push_to = place(CENTRE.x - stop, floor);
-    let s3 = (s2 + (push_to.x - ready.x) / 0.004).min(horizon - 10.0);
-    let right_wps = [(s0, under), (s1, ready), (s2, ready), (s3, push_to), (horizon, push_to)]
-        .iter()
-        .map(|&(s, p)| Waypoint { step: s.min(horizon) as usize, position: p, rotation: rot, qpos: q })
-        .collect();
+    let stands = left_wps.get(7).map_or(horizon * 0.6, |w| w.step as f32);
+    let (lat_r, floor_r, stop_r) =
+        (rng.range_f32(-0.02, 0.02), rng.range_f32(0.035, 0.042), rng.range_f32(0.0, 0.02));
+    // Right hand: hand x up, palm normal (−y of the hand) +z, fingers −x (45° from its start).
+    let push = Push {
+        side: Side::Right,
+        rotation: Quat::from_mat3(&Mat3::from_cols(Vec3::Y, -Vec3::Z, -Vec3::X)).normalize(),
+        axis: Vec3::Z,
+        lateral: lat_r,
+        floor: floor_r,
+        stop: stop_r,
+        first: stands,
+    };
+    let right_wps = push.waypoints(right, spec.hand_scale, horizon);
     Some(Script {
         task: TaskKind::Bun,
         variant: "default".to_string(),
@@ -84,7 +126,7 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         parameters: serde_json::json!({
             "left": { "lateral": lateral, "hinge_offset": hinge, "tilt": scoop.tilt, "dip": scoop.low,
                       "insertion": scoop.insertion, "turn": scoop.turn },
-            "right": { "lateral": lateral_r, "floor": floor, "stop": stop },
+            "right": { "lateral": lat_r, "floor": floor_r, "stop": stop_r },
         }),
     })
 }
