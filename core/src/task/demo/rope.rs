@@ -1,8 +1,7 @@
 //! Rope: the right hand lifts the right rope (the one toward it, z 0.42) over the left one (z 0.58):
-//! its flat fingers slide in under the rope's middle, lift it, carry it over the left rope and lay it
-//! there. Then the left hand
-//! bends the left rope: its fingertips, lowered behind the rope's −x end, push that end toward −z.
-//! Plus the intended shape.
+//! its flat fingers slide in under the rope's middle, lift it, carry it over the left rope and hold it
+//! there, on top (the hand does not let go: see [`carry`]). The left hand bends the left rope: its
+//! fingertips, lowered behind the rope's −x end, push that end toward −z. Plus the intended shape.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
@@ -26,9 +25,10 @@ const TOP_Y: f32 = 0.101875;
 /// −x end of the ropes.
 const END_X: f32 = 0.15;
 
-/// Rope: the right hand's [`carry`] of the right rope's middle onto the left rope; the left hand's fingertips come down behind
-/// the left rope at x 0.2–0.26 and push 0.1–0.13 toward −z from step 100, and hold there.
-/// Random per index: the right hand's lateral offset, tilt, dip, insertion, lift, move and settling
+/// Rope: the right hand's [`carry`] of the right rope's middle onto the left rope; the left hand's
+/// fingertips come down behind the left rope at x 0.2–0.26 from step 100 (while the right hand lowers
+/// the rope; the paper has them one after the other, which the horizon leaves no room for) and push
+/// 0.1–0.13 toward −z, and hold there. Random per index: the right hand's lateral offset, tilt, dip, insertion, lift, move and settling
 /// height; where, how low and how far the left hand pushes.
 pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let spec = TaskKind::Rope.spec();
