@@ -28,9 +28,18 @@ pub struct Args {
     /// Particles per object for the optimisations (gradients through 250 steps cost time).
     #[arg(long, default_value_t = 2000)]
     pub opt_particles: usize,
-    /// Adam iterations of the baseline and of the refinement.
+    /// Adam iterations of the refinement.
     #[arg(long, default_value_t = 3)]
     pub iterations: usize,
+    /// Adam iterations of the TrajOpt baseline (as `scripts/eval-trajopt.sh` runs it).
+    #[arg(long, default_value_t = 20)]
+    pub baseline_iterations: usize,
+    /// Particles per object of the TrajOpt baseline's scene.
+    #[arg(long, default_value_t = 500)]
+    pub baseline_particles: usize,
+    /// Environment steps the TrajOpt baseline optimises from zero actions.
+    #[arg(long, default_value_t = 80)]
+    pub baseline_steps: usize,
 }
 
 /// Run the pipeline.
@@ -63,17 +72,20 @@ pub fn run(a: Args) -> Result<()> {
         dexdeform_core::task::demo::goal(kind, &a.variant, env.particles()).context("intended shape")?;
     let goal_path = dir.join("goal.ply");
     crate::util::write_atomic(&goal_path, &ply::write(&ply::PointCloud { points: goal, labels: vec![] }))?;
-    println!("[2/3] TrajOpt baseline from zero actions ({} iterations)", a.iterations);
+    println!(
+        "[2/3] TrajOpt baseline from zero actions ({} iterations, {} steps, {} particles)",
+        a.baseline_iterations, a.baseline_steps, a.baseline_particles
+    );
     let base = trajopt::Args {
         task: a.task.clone(),
         goal: goal_path.clone(),
         init: None,
-        steps: None,
-        iterations: a.iterations,
-        lr: 0.1,
+        steps: Some(a.baseline_steps),
+        iterations: a.baseline_iterations,
+        lr: 0.05,
         contact: 1.0,
         loss: "sinkhorn".into(),
-        particles: Some(a.opt_particles),
+        particles: Some(a.baseline_particles),
         seed: Some(0),
         output: dir.join("trajopt.npz"),
     };
@@ -86,8 +98,11 @@ pub fn run(a: Args) -> Result<()> {
     let refine = trajopt::Args {
         init: Some(demo.file.clone()),
         output: dir.join("refined.npz"),
+        steps: None,
+        iterations: a.iterations,
         lr: 0.002,
         contact: 0.0,
+        particles: Some(a.opt_particles),
         ..base
     };
     let refined = trajopt::optimise(&refine)?;
@@ -105,9 +120,11 @@ pub fn run(a: Args) -> Result<()> {
     println!("\nnormalized improvement against the intended shape:");
     println!("  scripted demonstration  {:.3}  ({})", demo.normalized_improvement, demo.file.display());
     println!(
-        "  TrajOpt baseline        {:.3}  ({})",
+        "  TrajOpt baseline        {:.3}  ({}; {} particles, {} steps from zero actions)",
         baseline.normalized_improvement,
-        dir.join("trajopt.npz").display()
+        dir.join("trajopt.npz").display(),
+        a.baseline_particles,
+        a.baseline_steps
     );
     println!(
         "  refined demonstration   {:.3}  ({}; unrefined, in the same {}-particle scene: {:.3})",
