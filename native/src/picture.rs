@@ -165,12 +165,7 @@ fn draw_text(img: &mut Image, text: &str, x: isize, y: isize, c: [u8; 3]) {
                     continue;
                 }
                 for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                    let px = x + i as isize * 8 + col as isize * 2 + dx;
-                    let py = y + row as isize * 2 + dy;
-                    if px >= 0 && py >= 0 && (px as usize) < img.width && (py as usize) < img.height {
-                        let k = (py as usize * img.width + px as usize) * 3;
-                        img.rgb[k..k + 3].copy_from_slice(&c);
-                    }
+                    put(img, x + i as isize * 8 + col as isize * 2 + dx, y + row as isize * 2 + dy, c);
                 }
             }
         }
@@ -183,12 +178,16 @@ fn draw_line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
         let u = s as f64 / steps as f64;
         let (x, y) = (a.0 + (b.0 - a.0) * u, a.1 + (b.1 - a.1) * u);
         for (dx, dy) in [(0, 0), (1, 0), (0, 1)] {
-            let (px, py) = (x.round() as isize + dx, y.round() as isize + dy);
-            if px >= 0 && py >= 0 && (px as usize) < img.width && (py as usize) < img.height {
-                let k = (py as usize * img.width + px as usize) * 3;
-                img.rgb[k..k + 3].copy_from_slice(&c);
-            }
+            put(img, x.round() as isize + dx, y.round() as isize + dy, c);
         }
+    }
+}
+
+/// Set pixel `(x, y)` to `c` where it lies inside the image.
+fn put(img: &mut Image, x: isize, y: isize, c: [u8; 3]) {
+    if x >= 0 && y >= 0 && (x as usize) < img.width && (y as usize) < img.height {
+        let k = (y as usize * img.width + x as usize) * 3;
+        img.rgb[k..k + 3].copy_from_slice(&c);
     }
 }
 

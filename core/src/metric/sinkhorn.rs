@@ -125,16 +125,23 @@ pub fn max_diameter(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
 /// `n` points drawn without replacement (partial Fisher–Yates on a PCG32 stream seeded by `seed`),
 /// in draw order. Returns the whole cloud, in its order, when `n >= points.len()`.
 pub fn subsample(points: &[[f32; 3]], n: usize, seed: u64) -> Vec<[f32; 3]> {
-    if n >= points.len() {
-        return points.to_vec();
+    subsample_indices(points.len(), n, seed).iter().map(|&i| points[i]).collect()
+}
+
+/// The indices [`subsample`] picks from a cloud of `len` points: `n` of `0..len` in draw order, or
+/// all of them in order when `n >= len`.
+pub fn subsample_indices(len: usize, n: usize, seed: u64) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..len).collect();
+    if n >= len {
+        return idx;
     }
-    let mut idx: Vec<u32> = (0..points.len() as u32).collect();
     let mut rng = Pcg32::new(seed, 0x5ca1_ab1e);
     for i in 0..n {
-        let j = i + rng.below((points.len() - i) as u32) as usize;
+        let j = i + rng.below((len - i) as u32) as usize;
         idx.swap(i, j);
     }
-    idx[..n].iter().map(|&i| points[i as usize]).collect()
+    idx.truncate(n);
+    idx
 }
 
 /// The score of `points` against `goal` as the project reports it: the Sinkhorn divergence between

@@ -12,7 +12,6 @@ use crate::hand::coupling::{self, CoupledError, HandEpisode};
 use crate::hand::{control::Rig, HandModel};
 use crate::metric::sinkhorn::{self, sinkhorn_with_gradient, SinkhornParams};
 use crate::mpm::State;
-use crate::rng::Pcg32;
 
 /// Settings of the optimiser. Defaults are PlasticineLab's TrajOpt (Adam, lr 0.1).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -125,7 +124,7 @@ pub fn optimise<const N: usize>(
         match params.objective {
             Objective::Shape => Ok(loss.eval(x)),
             Objective::Sinkhorn { points } => {
-                let idx = sample_indices(x.len(), points, 1);
+                let idx = sinkhorn::subsample_indices(x.len(), points, 1);
                 let sub: Vec<[f32; 3]> = idx.iter().map(|&i| x[i]).collect();
                 let (v, g) = sinkhorn_with_gradient(&sub, &goal_sub, &sp).map_err(EnvError::Score)?;
                 let mut full = vec![[0.0f64; 3]; x.len()];
@@ -195,21 +194,6 @@ pub fn optimise<const N: usize>(
 
 /// Objective, contact term, ∂objective/∂final particles, ∂contact/∂collider positions per boundary.
 type Losses = (f64, f64, Vec<[f64; 3]>, Vec<Vec<glam::Vec3>>);
-
-/// `n` of `0..len` drawn without replacement as [`sinkhorn::subsample`] draws them (seeded), or all.
-fn sample_indices(len: usize, n: usize, seed: u64) -> Vec<usize> {
-    if n >= len {
-        return (0..len).collect();
-    }
-    let mut idx: Vec<usize> = (0..len).collect();
-    let mut rng = Pcg32::new(seed, 0x5ca1_ab1e);
-    for i in 0..n {
-        let j = i + rng.below((len - i) as u32) as usize;
-        idx.swap(i, j);
-    }
-    idx.truncate(n);
-    idx
-}
 
 /// Indices (among all the rig's colliders) of the fingertip colliders: the distal capsules.
 pub fn fingertips(rig: &Rig) -> Vec<usize> {
