@@ -1,17 +1,16 @@
 //! Wrap (right hand, free base, 500 steps): grasp the ball, put it on the rope, wrap the rope's side
 //! over it. The hand, palm down, puts its palm on the ball with the knuckles over the ball's far side
 //! and closes (fist + thumb opposition): the curled fingers and the thumb cage the ball against the
-//! palm, which lifts it off the sticky table, carries it over the rope and sets it on the rope's middle;
-//! the hand opens and lifts. It then takes the rope's +x side (20–26 cm from the middle) with the same
-//! cage grasp, lifts it, carries it over the ball toward −x, lets go above the ball and presses the
-//! flap down onto the ball with the flat hand. Deviation from the paper's pinch (thumb and index): the
-//! rope's side is caged by the whole hand, which holds the soft bar through the lift where a two-finger
-//! pinch of the kinematic hand would cut through it. Random per index: where the palm meets the ball
-//! and how hard, where on the rope the ball goes, where the rope's side is taken and let go, how far the
-//! flap is pressed.
-//! Known limit: it does the task at reduced particle counts (2000 per object: normalized improvement
-//! 0.47–0.81, mean 0.68 over 10), not yet at the task's counts (10,000 + 3,333), where the denser rope's lifted
-//! side peels the rope from under the ball and carries the ball off toward −x (mean 0.09 over 10).
+//! palm, which lifts it off the sticky table, carries it over the rope and sets it on the rope a little
+//! +x of its middle; the hand opens and lifts. It then takes the rope's +x end (27–30 cm from the
+//! middle) with the same cage grasp, turns it up on an arc about the hinge line at the ball's +x side
+//! (at the radius it was taken, so the rope is not stretched) until it stands, carries it over the
+//! ball, presses it down and holds it there to the horizon. Deviations from the paper's pinch (thumb
+//! and index): the rope's side is caged by the whole hand, which holds the soft bar through the lift
+//! where a two-finger pinch of the kinematic hand would cut through it; and the hand does not let go,
+//! because opening the fist drags the flap, and with it the rope under the ball, along with the
+//! fingers. Random per index: where the palm meets the ball and how hard, where on the rope the ball
+//! goes, where the rope's end is taken, where over the ball it is held and how hard it is pressed.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
@@ -60,10 +59,12 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         synergy_posture(&model, &open, &Synergies { closure: 1.0, opposition: 1.0, ..Synergies::default() });
     let reach = rng.range_f32(-0.055, -0.045); // palm centre ahead of the ball centre
     let squeeze = rng.range_f32(0.025, 0.035); // palm pressed into the top
-    let ball_dx = rng.range_f32(-0.02, 0.02); // where on the rope the ball goes (x offset)
-    let pinch_x = rng.range_f32(0.72, 0.76); // where the rope's side is grasped
-    let fold_x = rng.range_f32(0.44, 0.48); // where the grasped side is let go over the ball
-    let press_depth = rng.range_f32(0.015, 0.03); // how far the flat hand presses the flap down
+                                               // Where on the rope the ball goes (x offset): +x of the middle, because turning the rope's side
+                                               // over it rolls it ~0.1 toward −x at the task's particle counts.
+    let ball_dx = rng.range_f32(0.04, 0.07);
+    let pinch_x = rng.range_f32(0.77, 0.80); // where the rope's side is grasped
+    let fold_back = rng.range_f32(0.0, 0.03); // where, from the ball's centre, the side is held
+    let press_depth = rng.range_f32(0.03, 0.045); // how far the held side is pressed down
     let top = BALL + Vec3::new(0.0, BALL_RADIUS - squeeze, reach);
     let rope_top = ROPE.y + ROPE_HALF.y;
     // The ball sits in the closed hand where it was under the palm, pushed toward the wrist and the
@@ -77,12 +78,13 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let rope_far = ROPE.z + ROPE_HALF.z;
     let pinch = Vec3::new(pinch_x, rope_top - squeeze, rope_far - (BALL.z + BALL_RADIUS - top.z));
     let ball_top = rope_top + 2.0 * BALL_RADIUS;
-    let carry_y = ball_top + 0.12;
-    let fold = Vec3::new(fold_x, ball_top + 2.0 * ROPE_HALF.y + 0.005, pinch.z);
-    // Flat hand (thumb beside the palm) that presses the flap down onto the ball.
-    let flat = [0.0f32; NUM_JOINTS];
-    let press = Vec3::new(ROPE.x + ball_dx, ball_top + 2.0 * ROPE_HALF.y - press_depth, pinch.z);
-    let targets = [
+    // The grasped side turns over the ball on an arc about the hinge line (along z at the ball's +x
+    // side, at the rope's top), at the radius it was grasped at, so the rope between hinge and hand is
+    // never stretched: a straight lift pulls the rope from under the ball at the task's particle counts.
+    let hinge = Vec3::new(ROPE.x + ball_dx + BALL_RADIUS + 0.01, rope_top, pinch.z);
+    let arm = pinch - hinge;
+    let arc = |deg: f32| hinge + Quat::from_rotation_z(deg.to_radians()) * arm;
+    let mut targets = alloc::vec![
         PalmTarget { step: 35.0, palm: top + Vec3::Y * 0.05, qpos: open },
         PalmTarget { step: 45.0, palm: top, qpos: open },
         PalmTarget { step: 100.0, palm: top, qpos: closed },
@@ -94,16 +96,25 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         PalmTarget { step: 265.0, palm: pinch + Vec3::Y * 0.06, qpos: open },
         PalmTarget { step: 275.0, palm: pinch, qpos: open },
         PalmTarget { step: 330.0, palm: pinch, qpos: closed },
-        PalmTarget { step: 350.0, palm: Vec3::new(pinch.x, carry_y, pinch.z), qpos: closed },
-        PalmTarget { step: 380.0, palm: Vec3::new(fold.x, carry_y, fold.z), qpos: closed },
-        PalmTarget { step: 395.0, palm: fold, qpos: closed },
-        PalmTarget { step: 435.0, palm: fold + Vec3::Y * 0.03, qpos: open },
-        PalmTarget { step: 450.0, palm: press + Vec3::Y * 0.08, qpos: flat },
-        PalmTarget { step: 475.0, palm: press, qpos: flat },
-        PalmTarget { step: 500.0, palm: press + Vec3::Y * 0.04, qpos: flat },
     ];
+    // Up to vertical on the arc, then over the ball at a height that clears it (the rope stretches
+    // a little there: the arc at the grasp radius would pass through the ball).
+    let arcs = 4;
+    for k in 1..=arcs {
+        let deg = 90.0 * k as f32 / arcs as f32;
+        targets.push(PalmTarget { step: 330.0 + 12.0 * k as f32, palm: arc(deg), qpos: closed });
+    }
+    let over = Vec3::new(ROPE.x + ball_dx - fold_back, ball_top + 0.06, pinch.z);
+    targets.push(PalmTarget { step: 400.0, palm: over, qpos: closed });
+    // Set the flap down on the ball and hold it there to the horizon: opening the hand drags the
+    // flap (and the rope under the ball) with the fingers at the task's particle counts.
+    let down = over - Vec3::Y * press_depth;
+    targets.extend([
+        PalmTarget { step: 430.0, palm: down, qpos: closed },
+        PalmTarget { step: 500.0, palm: down, qpos: closed },
+    ]);
     let parameters = serde_json::json!({
-        "reach": reach, "squeeze": squeeze, "ball_dx": ball_dx, "pinch_x": pinch_x, "fold_x": fold_x,
+        "reach": reach, "squeeze": squeeze, "ball_dx": ball_dx, "pinch_x": pinch_x, "fold_back": fold_back,
         "press_depth": press_depth,
     });
     let wps = targets
