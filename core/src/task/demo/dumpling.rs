@@ -209,28 +209,13 @@ pub const GOAL_BASE: f32 = 0.04;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
-    use crate::task::demo::{goal as task_goal, run};
-    use crate::task::{Env, EnvParams};
+    use crate::task::demo::testing::run_demo;
 
     #[test]
     fn a_dumpling_demo_closes_the_wrapper_toward_its_goal_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(600), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Dumpling, params).unwrap();
-        let a = Script::new(TaskKind::Dumpling, "default", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Dumpling, "default", env.hands(), 1).unwrap();
-        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
-        assert_ne!(a.parameters, b.parameters);
-        assert!(a.steps() <= env.horizon());
-        let target = task_goal(TaskKind::Dumpling, "default", env.particles()).unwrap();
-        // The goal keeps the particle count and lifts the rims: the highest point is well above the flat wrapper.
-        assert_eq!(target.len(), env.particles().len());
-        assert!(target.iter().map(|p| p[1]).fold(0.0, f32::max) > 0.15);
-        let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        run(&mut env, &a, |_, _| {}).unwrap();
-        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        let ni = (d0 - d1) / d0;
-        assert!(ni > 0.4, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
+        let r = run_demo(TaskKind::Dumpling, "default", 600, |_, _| {});
+        // The goal lifts the rims: its highest point is well above the flat wrapper.
+        assert!(r.target.iter().map(|p| p[1]).fold(0.0, f32::max) > 0.15);
+        assert!(r.ni > 0.4, "normalized improvement {:.3}", r.ni);
     }
 }

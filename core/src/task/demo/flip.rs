@@ -118,36 +118,18 @@ fn palm_top() -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
-    use crate::task::demo::run;
-    use crate::task::{Env, EnvParams};
+    use crate::task::demo::testing::run_demo;
 
     #[test]
     fn a_flip_demo_turns_the_wrapper_over_onto_the_palm_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(800), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Flip, params).unwrap();
-        assert_eq!(env.action_dim(), 20);
-        let a = Script::new(TaskKind::Flip, "default", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Flip, "default", env.hands(), 1).unwrap();
-        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
-        assert_ne!(a.parameters, b.parameters);
-        assert!(a.steps() <= env.horizon());
-        let start: Vec<[f32; 3]> = env.particles().to_vec();
-        let target = super::super::goal(TaskKind::Flip, "default", &start).unwrap();
-        let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(&start, &target, &sp).unwrap();
-        run(&mut env, &a, |e, act| {
+        let r = run_demo(TaskKind::Flip, "default", 800, |e, act| {
             assert_eq!(act.len(), 20);
             assert_eq!(e.hands()[0].base, start_base(), "the base stays fixed");
-        })
-        .unwrap();
-        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        let ni = (d0 - d1) / d0;
+        });
         // turned over: z order reversed (the far edge is now nearest the wrist)
-        let corr = correlation(start.iter().map(|p| p[2]), env.particles().iter().map(|p| p[2]));
+        let corr = correlation(r.start.iter().map(|p| p[2]), r.env.particles().iter().map(|p| p[2]));
         assert!(corr < -0.8, "z correlation of initial and final particles {corr:.3}");
-        assert!(ni > 0.6, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
-        std::println!("flip demo 0: normalized improvement {ni:.3}, z correlation {corr:.3}");
+        assert!(r.ni > 0.6, "normalized improvement {:.3}", r.ni);
     }
 
     fn start_base() -> crate::geom::Pose {

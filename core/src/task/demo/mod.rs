@@ -335,29 +335,64 @@ pub fn run<const N: usize>(
     Ok(())
 }
 
+/// Support shared by the demonstrators' tests.
 #[cfg(test)]
-mod tests {
+pub(crate) mod testing {
     use super::*;
     use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
     use crate::task::EnvParams;
 
-    #[test]
-    fn a_folding_demo_folds_toward_its_goal_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(600), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Folding, params).unwrap();
-        let a = Script::new(TaskKind::Folding, "front", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Folding, "front", env.hands(), 1).unwrap();
+    /// What [`run_demo`] leaves: the environment after the demonstration, the initial particles, the
+    /// intended shape and the normalized improvement toward it.
+    pub(crate) struct DemoRun {
+        pub env: Env<64>,
+        pub start: Vec<[f32; 3]>,
+        pub target: Vec<[f32; 3]>,
+        pub ni: f64,
+    }
+
+    /// Checks that demonstrations 0 and 1 of `task`/`variant` differ (waypoints and parameters) and fit
+    /// the horizon, then runs demonstration 0 at `particles` per object, calling `each` after every
+    /// step, and scores it against the intended shape (full clouds, default Sinkhorn).
+    pub(crate) fn run_demo(
+        task: TaskKind,
+        variant: &str,
+        particles: usize,
+        each: impl FnMut(&Env<64>, &[f32]),
+    ) -> DemoRun {
+        let params = EnvParams { particles_per_object: Some(particles), ..EnvParams::default() };
+        let mut env: Env<64> = Env::new(task, params).unwrap();
+        let a = Script::new(task, variant, env.hands(), 0).unwrap();
+        let b = Script::new(task, variant, env.hands(), 1).unwrap();
         assert_ne!(a.hands, b.hands, "two indices give different waypoints");
         assert_ne!(a.parameters, b.parameters);
         assert!(a.steps() <= env.horizon());
-        let target = goal(TaskKind::Folding, "front", env.particles()).unwrap();
+        let start = env.particles().to_vec();
+        let target = goal(task, variant, &start).unwrap();
+        assert_eq!(target.len(), start.len(), "the intended shape keeps every particle");
         let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        run(&mut env, &a, |_, _| {}).unwrap();
+        let d0 = sinkhorn_divergence(&start, &target, &sp).unwrap();
+        run(&mut env, &a, each).unwrap();
         let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
         let ni = (d0 - d1) / d0;
-        assert!(ni > 0.4, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
-        assert!(goal(TaskKind::Folding, "sideways", env.particles()).is_none());
-        assert!(goal(TaskKind::Bun, "front", env.particles()).is_none());
+        std::println!(
+            "{} {variant} demo 0: normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})",
+            task.name()
+        );
+        DemoRun { env, start, target, ni }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testing::run_demo;
+    use super::*;
+
+    #[test]
+    fn a_folding_demo_folds_toward_its_goal_and_indices_differ() {
+        let r = run_demo(TaskKind::Folding, "front", 600, |_, _| {});
+        assert!(r.ni > 0.4, "normalized improvement {:.3}", r.ni);
+        assert!(goal(TaskKind::Folding, "sideways", r.env.particles()).is_none());
+        assert!(goal(TaskKind::Bun, "front", r.env.particles()).is_none());
     }
 }

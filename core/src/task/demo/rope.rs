@@ -198,25 +198,11 @@ pub const GOAL_BEND: f32 = 0.08;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
-    use crate::task::demo::{goal as task_goal, run};
-    use crate::task::{Env, EnvParams};
+    use crate::task::demo::testing::run_demo;
 
     #[test]
     fn a_rope_demo_lays_the_right_rope_over_the_left_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(600), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Rope, params).unwrap();
-        let a = Script::new(TaskKind::Rope, "default", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Rope, "default", env.hands(), 1).unwrap();
-        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
-        assert_ne!(a.parameters, b.parameters);
-        assert!(a.steps() <= env.horizon());
-        let target = task_goal(TaskKind::Rope, "default", env.particles()).unwrap();
-        let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        run(&mut env, &a, |_, _| {}).unwrap();
-        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        let ni = (d0 - d1) / d0;
-        assert!(ni > 0.3, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
+        let r = run_demo(TaskKind::Rope, "default", 600, |_, _| {});
+        assert!(r.ni > 0.3, "normalized improvement {:.3}", r.ni);
     }
 }

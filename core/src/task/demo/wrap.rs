@@ -164,10 +164,8 @@ pub fn goal(initial: &[[f32; 3]]) -> Vec<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
     use crate::sampling::Solid;
-    use crate::task::demo::run;
-    use crate::task::{Env, EnvParams};
+    use crate::task::demo::testing::run_demo;
 
     #[test]
     fn scene_constants_match_the_task() {
@@ -181,25 +179,12 @@ mod tests {
 
     #[test]
     fn a_wrap_demo_puts_the_ball_on_the_rope_and_wraps_it_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(300), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Wrap, params).unwrap();
-        let a = Script::new(TaskKind::Wrap, "default", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Wrap, "default", env.hands(), 1).unwrap();
-        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
-        assert_ne!(a.parameters, b.parameters);
-        assert!(a.steps() <= env.horizon());
-        let target = super::super::goal(TaskKind::Wrap, "default", env.particles()).unwrap();
-        let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        run(&mut env, &a, |_, _| {}).unwrap();
-        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        let ni = (d0 - d1) / d0;
+        let r = run_demo(TaskKind::Wrap, "default", 300, |_, _| {});
         // the ball (object 1) ends on the rope's top near its middle
-        let ball: Vec<Vec3> = env.particles()[300..].iter().map(|p| Vec3::from(*p)).collect();
+        let ball: Vec<Vec3> = r.env.particles()[300..].iter().map(|p| Vec3::from(*p)).collect();
         let c = ball.iter().copied().sum::<Vec3>() / ball.len() as f32;
         assert!((c.z - ROPE.z).abs() < 0.06 && c.y > ROPE.y, "ball centre {c}");
-        assert!(ni > BAR, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
-        std::println!("wrap demo 0: normalized improvement {ni:.3}, ball centre {c}");
+        assert!(r.ni > BAR, "normalized improvement {:.3}", r.ni);
     }
 
     /// Normalized improvement a demonstration must reach in the reduced test scene.
