@@ -99,7 +99,15 @@ pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
             let d_final = sinkhorn::score_against(&t.final_state.x, &goal, a.score_points, &sp)?;
             let ni = NormalizedImprovement::new(d0, d_final).value();
             let gif = if a.render {
-                Some(traj::save_renders(&t, &file.with_extension(""), 320, 240, 6)?)
+                Some(traj::save_renders(
+                    &t,
+                    &file.with_extension(""),
+                    320,
+                    240,
+                    6,
+                    true,
+                    &traj::camera_for(&t.meta.task),
+                )?)
             } else {
                 None
             };

@@ -22,13 +22,40 @@ pub struct Args {
     /// Image height in pixels.
     #[arg(long, default_value_t = 360)]
     pub height: usize,
+    /// Leave the hands out of a trajectory's pictures, to see the dough they hold.
+    #[arg(long)]
+    pub dough_only: bool,
+    /// Camera position `x,y,z` (sim units; default: the task's camera, or the table camera for a cloud).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub eye: Option<Vec<f32>>,
+    /// Point the camera looks at, `x,y,z` (default: that of the camera `--eye` replaces).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub target: Option<Vec<f32>>,
+}
+
+/// `base` with the `--eye` and `--target` of `a` put in.
+fn camera(a: &Args, base: Camera) -> Result<Camera> {
+    let v = |c: &Option<Vec<f32>>, d: Vec3, name: &str| match c.as_deref() {
+        None => Ok(d),
+        Some(&[x, y, z]) => Ok(Vec3::new(x, y, z)),
+        Some(c) => anyhow::bail!("--{name} takes three numbers x,y,z, got {}", c.len()),
+    };
+    Ok(Camera { eye: v(&a.eye, base.eye, "eye")?, target: v(&a.target, base.target, "target")?, ..base })
 }
 
 /// Render the input to the output picture.
 pub fn run(a: Args) -> Result<()> {
     if a.input.extension().is_some_and(|e| e == "npz") {
         let t = super::traj::read(&a.input)?;
-        let gif = super::traj::save_renders(&t, &a.output.with_extension(""), a.width, a.height, 6)?;
+        let gif = super::traj::save_renders(
+            &t,
+            &a.output.with_extension(""),
+            a.width,
+            a.height,
+            6,
+            !a.dough_only,
+            &camera(&a, super::traj::camera_for(&t.meta.task))?,
+        )?;
         println!("wrote {} ({} frames) and 6 key frames", gif.display(), t.frames.len());
         return Ok(());
     }
@@ -36,7 +63,7 @@ pub fn run(a: Args) -> Result<()> {
     let cloud = ply::read(&bytes).with_context(|| format!("reading {}", a.input.display()))?;
     let points: Vec<Vec3> = cloud.points.iter().map(|p| Vec3::from(*p)).collect();
     let scene = Scene { points: &points, objects: &cloud.labels, point_radius: 0.004, colliders: &[] };
-    let img = render::render(&scene, &Camera::default(), a.width, a.height);
+    let img = render::render(&scene, &camera(&a, Camera::default())?, a.width, a.height);
     crate::picture::save_png(&img, &a.output)?;
     println!("wrote {}", a.output.display());
     Ok(())

@@ -33,17 +33,25 @@ pub fn side_camera() -> Camera {
 
 /// The camera of a task's renders: [`side_camera`], raised for Flip, whose wrapper is tossed above the
 /// hand at y 0.3–0.6 (the table camera's view ends near y 0.45 there), and for Wrap from beyond the
-/// rope's far side, so the rope runs across the picture and the hand does not hide the ball.
+/// rope's far side, so the rope runs across the picture and the hand does not hide the ball, and for
+/// Bun from above the front, between the two hands that hold the dough from the ±x sides.
 pub fn camera_for(task: &str) -> Camera {
     match task {
+        "bun" => Camera { eye: Vec3::new(0.5, 0.85, 0.25), target: Vec3::new(0.5, 0.08, 0.6), fov_y: 0.5 },
         "flip" => Camera { eye: Vec3::new(1.25, 0.8, 0.25), target: Vec3::new(0.5, 0.38, 0.55), fov_y: 0.75 },
         "wrap" => Camera { eye: Vec3::new(0.85, 0.6, 1.25), target: Vec3::new(0.5, 0.1, 0.5), fov_y: 0.75 },
         _ => side_camera(),
     }
 }
 
-/// Render every frame of a trajectory (particles and the hand colliders at that step).
-pub fn render_frames(t: &Trajectory, camera: &Camera, width: usize, height: usize) -> Result<Vec<Image>> {
+/// Render every frame of a trajectory (particles and, with `hands`, the hand colliders at that step).
+pub fn render_frames(
+    t: &Trajectory,
+    camera: &Camera,
+    width: usize,
+    height: usize,
+    hands: bool,
+) -> Result<Vec<Image>> {
     let task = HandTask::by_name(&t.meta.task).with_context(|| format!("task {:?}", t.meta.task))?;
     let shapes = Rig::for_task(task, CapsuleConvention::Original).shapes();
     let frames = t
@@ -54,6 +62,7 @@ pub fn render_frames(t: &Trajectory, camera: &Camera, width: usize, height: usiz
             let points: Vec<Vec3> = f.iter().map(|p| Vec3::from(*p)).collect();
             let colliders: Vec<_> = shapes
                 .iter()
+                .take(if hands { shapes.len() } else { 0 })
                 .zip(&t.collider_poses[step])
                 .map(|(s, p)| {
                     (*s, Pose::new(Vec3::new(p[0], p[1], p[2]), Quat::from_xyzw(p[3], p[4], p[5], p[6])))
@@ -67,15 +76,18 @@ pub fn render_frames(t: &Trajectory, camera: &Camera, width: usize, height: usiz
     Ok(frames)
 }
 
-/// Write `stem.gif` (all frames) and a strip of `stem_XX.png` key frames; returns the GIF's path.
+/// Write `stem.gif` (all frames) and a strip of `stem_XX.png` key frames from `camera`, with or
+/// without the `hands`; returns the GIF's path.
 pub fn save_renders(
     t: &Trajectory,
     stem: &Path,
     width: usize,
     height: usize,
     key_frames: usize,
+    hands: bool,
+    camera: &Camera,
 ) -> Result<PathBuf> {
-    let frames = render_frames(t, &camera_for(&t.meta.task), width, height)?;
+    let frames = render_frames(t, camera, width, height, hands)?;
     let gif = stem.with_extension("gif");
     crate::picture::save_gif(&frames, 8, &gif)?;
     if key_frames > 0 && !frames.is_empty() {
