@@ -218,32 +218,18 @@ pub const GOAL_RADIUS: f32 = 0.1;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metric::sinkhorn::{sinkhorn_divergence, SinkhornParams};
-    use crate::task::demo::{goal as task_goal, run};
-    use crate::task::{Env, EnvParams};
+    use crate::task::demo::testing::run_demo;
 
     #[test]
     fn a_bun_demo_gathers_the_wrapper_into_a_mound_and_indices_differ() {
-        let params = EnvParams { particles_per_object: Some(600), ..EnvParams::default() };
-        let mut env: Env<64> = Env::new(TaskKind::Bun, params).unwrap();
-        let a = Script::new(TaskKind::Bun, "default", env.hands(), 0).unwrap();
-        let b = Script::new(TaskKind::Bun, "default", env.hands(), 1).unwrap();
-        assert_ne!(a.hands, b.hands, "two indices give different waypoints");
-        assert_ne!(a.parameters, b.parameters);
-        assert!(a.steps() <= env.horizon());
-        let target = task_goal(TaskKind::Bun, "default", env.particles()).unwrap();
+        let r = run_demo(TaskKind::Bun, "default", 600, |_, _| {});
         // The dome is narrower and taller than the wrapper.
-        let reach = target.iter().map(|p| (p[0] - 0.5).hypot(p[2] - 0.6)).fold(0.0, f32::max);
-        assert!(reach <= GOAL_RADIUS + 1e-4 && target.iter().map(|p| p[1]).fold(0.0, f32::max) > 0.12);
-        let sp = SinkhornParams::default();
-        let d0 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        run(&mut env, &a, |_, _| {}).unwrap();
-        let d1 = sinkhorn_divergence(env.particles(), &target, &sp).unwrap();
-        let ni = (d0 - d1) / d0;
+        let reach = r.target.iter().map(|p| (p[0] - 0.5).hypot(p[2] - 0.6)).fold(0.0, f32::max);
+        assert!(reach <= GOAL_RADIUS + 1e-4 && r.target.iter().map(|p| p[1]).fold(0.0, f32::max) > 0.12);
         // 0.585 and 0.604 measured for indices 0 and 1 at this count (0.71–0.80 at 2000 particles).
-        assert!(ni > 0.45, "normalized improvement {ni:.3} (d0 {d0:.4}, dT {d1:.4})");
+        assert!(r.ni > 0.45, "normalized improvement {:.3}", r.ni);
         // A mound: three quarters of the dough within 0.1 of the centre, its top well above the wrapper.
-        let p = env.particles();
+        let p = r.env.particles();
         let near = p.iter().filter(|q| (q[0] - 0.5).hypot(q[2] - 0.6) < 0.1).count();
         assert!(near * 4 > p.len() * 3, "{near} of {} particles within 0.1 of the centre", p.len());
         let top = p.iter().map(|q| q[1]).fold(0.0, f32::max);
