@@ -58,7 +58,7 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let closed =
         synergy_posture(&model, &open, &Synergies { closure: 1.0, opposition: 1.0, ..Synergies::default() });
     let reach = rng.range_f32(-0.055, -0.045); // palm centre ahead of the ball centre
-    let squeeze = rng.range_f32(0.025, 0.035); // palm pressed into the top
+    let squeeze = rng.range_f32(0.031, 0.037); // palm pressed into the top
                                                // Where on the rope the ball goes (x offset): +x of the middle, because turning the rope's side
                                                // over it rolls it ~0.1 toward −x at the task's particle counts.
     let ball_dx = rng.range_f32(0.04, 0.07);
@@ -89,10 +89,10 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         PalmTarget { step: 45.0, palm: top, qpos: open },
         PalmTarget { step: 100.0, palm: top, qpos: closed },
         PalmTarget { step: 120.0, palm: Vec3::new(top.x, lift, top.z), qpos: closed },
-        PalmTarget { step: 155.0, palm: over_rope, qpos: closed },
-        PalmTarget { step: 170.0, palm: place, qpos: closed },
-        PalmTarget { step: 220.0, palm: place + Vec3::Y * 0.01, qpos: open },
-        PalmTarget { step: 235.0, palm: place + Vec3::new(0.0, 0.1, 0.03), qpos: open },
+        PalmTarget { step: 168.0, palm: over_rope, qpos: closed },
+        PalmTarget { step: 182.0, palm: place, qpos: closed },
+        PalmTarget { step: 228.0, palm: place + Vec3::Y * 0.01, qpos: open },
+        PalmTarget { step: 242.0, palm: place + Vec3::new(0.0, 0.1, 0.03), qpos: open },
         PalmTarget { step: 265.0, palm: pinch + Vec3::Y * 0.06, qpos: open },
         PalmTarget { step: 275.0, palm: pinch, qpos: open },
         PalmTarget { step: 330.0, palm: pinch, qpos: closed },
