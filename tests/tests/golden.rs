@@ -52,7 +52,7 @@ portable_test! {
     }
 }
 
-const GOLDEN_MPM_PRESS: u64 = 0x789ed1c1dd8926c5;
+const GOLDEN_MPM_PRESS: u64 = 0x53a417c6d8e4de39;
 
 portable_test! {
     /// The Sinkhorn score of two seeded 700-point clouds is the same f64 bits natively (AVX-512 or

@@ -4,7 +4,9 @@
 //!
 //! Since `F − R = U(Σ − I)Vᵀ`, the stress is `U diag(2μ(σᵢ − 1)σᵢ + λJ(J − 1)) Uᵀ`: computed that way
 //! (equal in exact arithmetic to the original's expression, symmetric by construction). All of it
-//! runs in `f64` whatever the state's scalar type, as the original's SVD does.
+//! runs in the state's scalar type: `f32` for the simulator, `f64` for the gradient checks.
+//! Deviation (REFERENCE.md: the original's SVD runs in f64): f32 here, for SIMD width (the material
+//! pass took 1.6 → 0.9 ms per Folding substep); its tested error is ≤ 4e-6·(1 + ‖F‖).
 
 use super::real::{Real, M3, V3};
 use super::svd::{svd3, svd3_backward, Svd};
@@ -32,47 +34,67 @@ impl Lame {
     }
 }
 
+/// [`Lame`] in the kernels' scalar type, with the derived constants they use.
+#[derive(Clone, Copy, Debug)]
+struct LameT<T> {
+    two_mu: T,
+    lambda: T,
+    /// The yield strain `τ_Y / 2μ`.
+    cy: T,
+}
+
+impl<T: Real> LameT<T> {
+    #[inline(always)]
+    fn new(m: &Lame) -> Self {
+        Self {
+            two_mu: T::from_f64(2.0 * m.mu),
+            lambda: T::from_f64(m.lambda),
+            cy: T::from_f64(m.yield_stress / (2.0 * m.mu)),
+        }
+    }
+}
+
 /// Everything the forward pass computed that the adjoint needs again.
 #[derive(Clone, Copy, Debug)]
-pub struct MaterialPoint {
+pub struct MaterialPoint<T = f64> {
     /// SVD of the trial `F*`.
-    pub svd: Svd,
+    pub svd: Svd<T>,
     /// Whether the return mapping projected (Δγ > 0).
     pub yielded: bool,
     /// Singular values after the return mapping.
-    pub sigma_new: V3<f64>,
+    pub sigma_new: V3<T>,
     /// Diagonal of the stress in the `U` basis.
-    pub k: V3<f64>,
+    pub k: V3<T>,
     /// Deformation gradient after plasticity.
-    pub f_new: M3<f64>,
+    pub f_new: M3<T>,
     /// Kirchhoff stress `2μ(F − R)Fᵀ + λJ(J − 1)I`.
-    pub stress: M3<f64>,
+    pub stress: M3<T>,
     /// Deviatoric Hencky strain of the trial state.
-    pub eps_hat: V3<f64>,
+    pub eps_hat: V3<T>,
     /// Its regularised norm `sqrt(‖ε̂‖² + 1e-8)`.
-    pub eps_hat_norm: f64,
+    pub eps_hat_norm: T,
 }
 
-/// What the adjoint of one material point needs from its forward pass: the tape's record (232 B;
-/// the stress diagonal is recomputed from `sigma_new`, `F_new` and the stress are not needed).
+/// What the adjoint of one material point needs from its forward pass: the tape's record (116 B in
+/// `f32`; the stress diagonal is recomputed from `sigma_new`, `F_new` and the stress are not needed).
 #[derive(Clone, Copy, Debug)]
-pub struct MaterialRecord {
+pub struct MaterialRecord<T = f64> {
     /// SVD of the trial `F*`.
-    pub svd: Svd,
+    pub svd: Svd<T>,
     /// Whether the return mapping projected (Δγ > 0).
     pub yielded: bool,
     /// Singular values after the return mapping.
-    pub sigma_new: V3<f64>,
+    pub sigma_new: V3<T>,
     /// Deviatoric Hencky strain of the trial state.
-    pub eps_hat: V3<f64>,
+    pub eps_hat: V3<T>,
     /// Its regularised norm `sqrt(‖ε̂‖² + 1e-8)`.
-    pub eps_hat_norm: f64,
+    pub eps_hat_norm: T,
 }
 
-impl MaterialPoint {
+impl<T: Real> MaterialPoint<T> {
     /// The part of the material point its adjoint needs.
     #[inline(always)]
-    pub fn record(&self) -> MaterialRecord {
+    pub fn record(&self) -> MaterialRecord<T> {
         MaterialRecord {
             svd: self.svd,
             yielded: self.yielded,
@@ -84,57 +106,56 @@ impl MaterialPoint {
 }
 
 #[inline(always)]
-fn log_strain(sigma: V3<f64>) -> (V3<f64>, V3<f64>, f64) {
+fn log_strain<T: Real>(sigma: V3<T>) -> (V3<T>, V3<T>, T) {
     let s = sigma.0;
-    let eps = V3([
-        libm::log(s[0].max(SIGMA_CLIP)),
-        libm::log(s[1].max(SIGMA_CLIP)),
-        libm::log(s[2].max(SIGMA_CLIP)),
-    ]);
-    let mean = (eps.0[0] + eps.0[1] + eps.0[2]) / 3.0;
+    let clip = T::from_f64(SIGMA_CLIP);
+    let eps = V3([s[0].max(clip).ln(), s[1].max(clip).ln(), s[2].max(clip).ln()]);
+    let mean = (eps.0[0] + eps.0[1] + eps.0[2]) / T::from_f64(3.0);
     let hat = eps - V3::splat(mean);
-    let n = libm::sqrt(hat.norm2() + NORM_EPS);
+    let n = (hat.norm2() + T::from_f64(NORM_EPS)).sqrt();
     (eps, hat, n)
 }
 
 #[inline(always)]
-fn stress_diag(m: &Lame, sn: V3<f64>) -> (V3<f64>, f64) {
+fn stress_diag<T: Real>(m: &LameT<T>, sn: V3<T>) -> (V3<T>, T) {
+    let one = T::ONE;
     let j = sn.0[0] * sn.0[1] * sn.0[2];
-    let vol = m.lambda * j * (j - 1.0);
+    let vol = m.lambda * j * (j - one);
     let k = V3([
-        2.0 * m.mu * (sn.0[0] - 1.0) * sn.0[0] + vol,
-        2.0 * m.mu * (sn.0[1] - 1.0) * sn.0[1] + vol,
-        2.0 * m.mu * (sn.0[2] - 1.0) * sn.0[2] + vol,
+        m.two_mu * (sn.0[0] - one) * sn.0[0] + vol,
+        m.two_mu * (sn.0[1] - one) * sn.0[1] + vol,
+        m.two_mu * (sn.0[2] - one) * sn.0[2] + vol,
     ]);
     (k, j)
 }
 
-/// The trial deformation gradient `F* = (I + dt·C)F`, in f64.
+/// The trial deformation gradient `F* = (I + dt·C)F`.
 #[inline(always)]
-pub fn trial<T: Real>(f: M3<T>, c: M3<T>, dt: f64) -> M3<f64> {
-    (M3::identity() + c.cast::<f64>().scale(dt)).mul(f.cast::<f64>())
+pub fn trial<T: Real>(f: M3<T>, c: M3<T>, dt: T) -> M3<T> {
+    (M3::identity() + c.scale(dt)).mul(f)
 }
 
 /// Forward: trial `F* = (I + dt·C)F`, return mapping and stress.
 #[inline]
-pub fn material_point<T: Real>(f: M3<T>, c: M3<T>, dt: f64, m: &Lame) -> MaterialPoint {
+pub fn material_point<T: Real>(f: M3<T>, c: M3<T>, dt: T, m: &Lame) -> MaterialPoint<T> {
     let f_trial = trial(f, c, dt);
     material_point_from_svd(f_trial, svd3(f_trial), m)
 }
 
 /// Return mapping and stress given the trial `F*` and its SVD (so SVDs can be batched).
 #[inline]
-pub fn material_point_from_svd(f_trial: M3<f64>, svd: Svd, m: &Lame) -> MaterialPoint {
+pub fn material_point_from_svd<T: Real>(f_trial: M3<T>, svd: Svd<T>, m: &Lame) -> MaterialPoint<T> {
+    let mt = LameT::<T>::new(m);
     let (eps, hat, n) = log_strain(svd.sigma);
-    let delta_gamma = n - m.yield_stress / (2.0 * m.mu);
-    let (yielded, sigma_new, f_new) = if delta_gamma > 0.0 {
+    let delta_gamma = n - mt.cy;
+    let (yielded, sigma_new, f_new) = if delta_gamma > T::ZERO {
         let en = eps - hat.scale(delta_gamma / n);
-        let sn = V3([libm::exp(en.0[0]), libm::exp(en.0[1]), libm::exp(en.0[2])]);
+        let sn = V3([en.0[0].exp(), en.0[1].exp(), en.0[2].exp()]);
         (true, sn, svd.u.mul(M3::diag(sn)).mul(svd.v.t()))
     } else {
         (false, svd.sigma, f_trial)
     };
-    let (k, _) = stress_diag(m, sigma_new);
+    let (k, _) = stress_diag(&mt, sigma_new);
     let stress = svd.u.mul(M3::diag(k)).mul(svd.u.t());
     MaterialPoint { svd, yielded, sigma_new, k, f_new, stress, eps_hat: hat, eps_hat_norm: n }
 }
@@ -144,27 +165,27 @@ pub fn material_point_from_svd(f_trial: M3<f64>, svd: Svd, m: &Lame) -> Material
 pub fn material_point_backward<T: Real>(
     f: M3<T>,
     c: M3<T>,
-    dt: f64,
+    dt: T,
     m: &Lame,
-    mp: &MaterialRecord,
-    g_f_new: M3<f64>,
-    g_stress: M3<f64>,
-) -> (M3<f64>, M3<f64>) {
-    let f = f.cast::<f64>();
-    let c = c.cast::<f64>();
+    mp: &MaterialRecord<T>,
+    g_f_new: M3<T>,
+    g_stress: M3<T>,
+) -> (M3<T>, M3<T>) {
+    let mt = LameT::<T>::new(m);
+    let (one, two) = (T::ONE, T::from_f64(2.0));
     let (u, v) = (mp.svd.u, mp.svd.v);
     let sn = mp.sigma_new;
-    let (k, _) = stress_diag(m, sn);
+    let (k, _) = stress_diag(&mt, sn);
     // stress = U diag(k) Uᵀ.
     let g_k = u.t().mul(g_stress).mul(u).diagonal();
     let mut g_u = (g_stress + g_stress.t()).mul(u).mul(M3::diag(k));
     let j = sn.0[0] * sn.0[1] * sn.0[2];
     let dj = V3([sn.0[1] * sn.0[2], sn.0[0] * sn.0[2], sn.0[0] * sn.0[1]]);
-    let g_vol = (g_k.0[0] + g_k.0[1] + g_k.0[2]) * m.lambda * (2.0 * j - 1.0);
+    let g_vol = (g_k.0[0] + g_k.0[1] + g_k.0[2]) * mt.lambda * (two * j - one);
     let mut g_sn = V3([
-        g_k.0[0] * 2.0 * m.mu * (2.0 * sn.0[0] - 1.0) + g_vol * dj.0[0],
-        g_k.0[1] * 2.0 * m.mu * (2.0 * sn.0[1] - 1.0) + g_vol * dj.0[1],
-        g_k.0[2] * 2.0 * m.mu * (2.0 * sn.0[2] - 1.0) + g_vol * dj.0[2],
+        g_k.0[0] * mt.two_mu * (two * sn.0[0] - one) + g_vol * dj.0[0],
+        g_k.0[1] * mt.two_mu * (two * sn.0[1] - one) + g_vol * dj.0[1],
+        g_k.0[2] * mt.two_mu * (two * sn.0[2] - one) + g_vol * dj.0[2],
     ]);
     let mut g_v = M3::zero();
     let mut g_trial = M3::zero();
@@ -176,17 +197,18 @@ pub fn material_point_backward<T: Real>(
         // σn = exp(ε − (1 − c/n) ε̂), c = τ_Y / 2μ.
         let sigma = mp.svd.sigma;
         let (hat, n) = (mp.eps_hat, mp.eps_hat_norm);
-        let cy = m.yield_stress / (2.0 * m.mu);
+        let cy = mt.cy;
         let g_en = g_sn.cmul(sn);
         let mut g_eps = g_en;
-        let mut g_hat = g_en.scale(cy / n - 1.0);
+        let mut g_hat = g_en.scale(cy / n - one);
         let g_n = -cy / (n * n) * hat.dot(g_en);
         g_hat += hat.scale(g_n / n);
-        let mean = (g_hat.0[0] + g_hat.0[1] + g_hat.0[2]) / 3.0;
+        let mean = (g_hat.0[0] + g_hat.0[1] + g_hat.0[2]) / T::from_f64(3.0);
         g_eps += g_hat - V3::splat(mean);
         let mut gs = V3::zero();
+        let clip = T::from_f64(SIGMA_CLIP);
         for i in 0..3 {
-            if sigma.0[i] >= SIGMA_CLIP {
+            if sigma.0[i] >= clip {
                 gs.0[i] = g_eps.0[i] / sigma.0[i];
             }
         }

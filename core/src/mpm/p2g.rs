@@ -30,19 +30,19 @@ pub(crate) struct ScatterAdj<T> {
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
-    /// SVDs run eight particles at a time in SIMD lanes ([`svd3_lanes`]).
+    /// SVDs run [`LANES`] particles at a time in SIMD lanes ([`svd3_lanes`]).
     pub(crate) fn material_pass(&mut self, state: &State<T>, cache: bool) {
         let n = state.len();
-        let dt = self.k.dt.to_f64();
+        let dt = self.k.dt;
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
         let (lame, objects) = (&self.lame, &self.objects);
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
         let run =
-            |first: usize, fo: &mut [M3<T>], ao: &mut [M3<T>], mut keep: Option<&mut [MaterialRecord]>| {
+            |first: usize, fo: &mut [M3<T>], ao: &mut [M3<T>], mut keep: Option<&mut [MaterialRecord<T>]>| {
                 let mut g = 0;
                 while g < fo.len() {
                     let w = (fo.len() - g).min(LANES);
-                    let mut trials = [M3::<f64>::identity(); LANES];
+                    let mut trials = [M3::<T>::identity(); LANES];
                     for l in 0..w {
                         let p = first + g + l;
                         trials[l] = trial(M3::from_array(state.f[p]), M3::from_array(state.c[p]), dt);
@@ -52,8 +52,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                         let p = first + g + l;
                         let mp = material_point_from_svd(trials[l], svds[l], &lame[objects[p] as usize]);
                         let c = M3::from_array(state.c[p]);
-                        fo[g + l] = mp.f_new.cast::<T>();
-                        ao[g + l] = mp.stress.cast::<T>().scale(ss) + c.scale(mass);
+                        fo[g + l] = mp.f_new;
+                        ao[g + l] = mp.stress.scale(ss) + c.scale(mass);
                         if let Some(k) = keep.as_deref_mut() {
                             k[g + l] = mp.record();
                         }
@@ -65,7 +65,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.affine.resize(n, M3::zero());
         if cache {
             if self.mp.len() != n {
-                let filler = material_point(M3::<f64>::identity(), M3::zero(), 0.0, &lame[0]).record();
+                let filler = material_point(M3::<T>::identity(), M3::zero(), T::ZERO, &lame[0]).record();
                 self.mp.resize(n, filler);
             }
             for_chunks3(
@@ -134,7 +134,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (affine, mps, gn, gp) = (&self.affine, &self.mp, &self.g_nodes, &self.g_particles);
         let (lame, objects) = (&self.lame, &self.objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
-        let dt = self.k.dt.to_f64();
+        let dt = self.k.dt;
         // Grid side, in block order, reading each particle block's window of node adjoints.
         self.scatter_adj.resize(state.len(), ScatterAdj::default());
         for_chunks(&mut self.scatter_adj, PARTICLE_CHUNK, |ci, out| {
@@ -206,14 +206,14 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let ScatterAdj { g_x, g_v, g_a } = sa[rank[p] as usize];
                 let f = M3::from_array(state.f[p]);
                 let c = M3::from_array(state.c[p]);
-                let g_stress = g_a.scale(ss).cast::<f64>();
-                let g_fnew = M3::from_array(gf[i]).cast::<f64>();
+                let g_stress = g_a.scale(ss);
+                let g_fnew = M3::from_array(gf[i]);
                 let (g_f, g_c) =
                     material_point_backward(f, c, dt, &lame[objects[p] as usize], &mps[p], g_fnew, g_stress);
                 gx[i] = g_x.0;
                 gv[i] = g_v.0;
-                gf[i] = g_f.cast::<T>().to_array();
-                gc[i] = (g_a.scale(mass) + g_c.cast::<T>()).to_array();
+                gf[i] = g_f.to_array();
+                gc[i] = (g_a.scale(mass) + g_c).to_array();
             }
             None::<Issue>
         });

@@ -89,7 +89,7 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// Material pass: APIC affine term `−dt·V·4/dx²·stress + m·C`.
     pub(crate) affine: Vec<M3<T>>,
     /// Material pass: what the adjoint needs (filled only when taping).
-    pub(crate) mp: Vec<MaterialRecord>,
+    pub(crate) mp: Vec<MaterialRecord<T>>,
     pub(crate) local: Vec<[T; 4]>,
     pub(crate) nodes: Vec<Node<T>>,
     pub(crate) cur: Vec<RigidPose<T>>,
@@ -108,7 +108,7 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
     /// the affine terms and the adjoint records (`F_new` is not needed backwards).
     pub(crate) tape_affine: Vec<Vec<M3<T>>>,
-    pub(crate) tape_mp: Vec<Vec<MaterialRecord>>,
+    pub(crate) tape_mp: Vec<Vec<MaterialRecord<T>>>,
     /// The grid after the update (P2G, contact, boundaries) of every taped substep, and its binning
     /// (so the adjoint neither re-bins nor redoes P2G and the grid update).
     pub(crate) tape_nodes: Vec<Vec<Node<T>>>,
@@ -482,7 +482,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             + self
                 .tape_mp
                 .iter()
-                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialRecord>()))
+                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialRecord<T>>()))
                 .sum::<usize>()
             + self
                 .tape_nodes

@@ -1,53 +1,53 @@
-//! 3×3 singular value decomposition in `f64`, in the structure of the original's (McAdams et al. 2011,
+//! 3×3 singular value decomposition, in the structure of the original's (McAdams et al. 2011,
 //! "Computing the singular value decomposition of 3×3 matrices with minimal branching and elementary
 //! floating point operations"): Jacobi eigenanalysis of `FᵀF`, sorting, then a Givens QR of `F V`.
 //! `U` and `V` are rotations (det +1); an inverted `F` shows up as a negative last singular value
-//! ("signed SVD", what MPM wants).
+//! ("signed SVD", what MPM wants). Generic over the scalar: the `f32` simulator decomposes in `f32`
+//! (a deviation from the original's f64 SVD, for twice the SIMD lanes; see `constitutive`), `f64`
+//! serves the gradient checks.
 //!
 //! Deviation, for speed on a CPU: the original's approximate Givens quaternions (designed for SIMD
 //! lanes without branches) converge slowly when singular values are nearly equal — the common case
 //! for dough near rest — so it runs 8 fixed sweeps. We use exact Jacobi rotations (quadratic
-//! convergence whatever the spectrum) for a fixed 4 sweeps, branch-free and eight matrices at a time
-//! in SIMD lanes. The decomposition is the same to f64 precision.
+//! convergence whatever the spectrum) for a fixed 4 sweeps, branch-free and [`LANES`] matrices at a
+//! time in SIMD lanes. The decomposition is the same to the scalar's precision.
 //!
 //! The adjoint is the standard one (Townsend 2016, as in the original's `compute_svd_grad`), with the
 //! `1/(σⱼ² − σᵢ²)` factors clamped away from zero at `1e-6` so that repeated singular values stay
 //! finite.
 
-use super::real::{M3, V3};
+use super::real::{Real, M3, V3};
 
 /// Pivot threshold of the QR Givens rotations (McAdams' ε).
 const QR_EPS: f64 = 1e-6;
 /// Off-diagonal entries of `FᵀF` below this are left alone by the Jacobi sweeps: their rotation would
 /// move the diagonal by less than `a_pq²/|d|` (nothing next to `O(1)` entries), and squaring them
-/// would underflow (`2r(|d| + r)` → 0 when `d = 0`).
-const JACOBI_TINY: f64 = 1e-150;
+/// would underflow (`2r(|d| + r)` → 0 when `d = 0`). `f64`: 1e-150; `f32` (smallest normal 1.2e-38,
+/// so squares stay normal above 1.1e-19): 1e-18.
+#[inline(always)]
+fn jacobi_tiny<T: Real>() -> T {
+    T::from_f64(if core::mem::size_of::<T>() == 4 { 1e-18 } else { 1e-150 })
+}
+/// In `f32`, off-diagonal entries below this fraction of `trace(FᵀF) = ‖F‖²` are also left alone and
+/// set to zero: they perturb the decomposition by far less than f32 round-off (6e-8), and carrying
+/// them makes later sweeps square them into subnormals, which the CPU handles ~100× slower (measured:
+/// the f32 SVD ran no faster than the f64 one until this). `f64` keeps every bit (0: off).
+#[inline(always)]
+fn jacobi_relative<T: Real>() -> T {
+    T::from_f64(if core::mem::size_of::<T>() == 4 { 1e-10 } else { 0.0 })
+}
 /// Clamp of the `σⱼ² − σᵢ²` differences in the adjoint (the original's value).
 const GRAD_CLAMP: f64 = 1e-6;
 
 /// The decomposition `F = U diag(σ) Vᵀ`.
 #[derive(Clone, Copy, Debug)]
-pub struct Svd {
+pub struct Svd<T = f64> {
     /// Left rotation.
-    pub u: M3<f64>,
+    pub u: M3<T>,
     /// Singular values, sorted by decreasing magnitude; the last may be negative.
-    pub sigma: V3<f64>,
+    pub sigma: V3<T>,
     /// Right rotation.
-    pub v: M3<f64>,
-}
-
-/// Square root, correctly rounded (the hardware instruction; std's form vectorises across lanes,
-/// libm's is opaque inline assembly; both give the same bits).
-#[inline(always)]
-fn sqrt(x: f64) -> f64 {
-    #[cfg(feature = "std")]
-    {
-        x.sqrt()
-    }
-    #[cfg(not(feature = "std"))]
-    {
-        libm::sqrt(x)
-    }
+    pub v: M3<T>,
 }
 
 /// Jacobi sweeps (each three exact rotations). Exact rotations converge quadratically: after four
@@ -55,14 +55,15 @@ fn sqrt(x: f64) -> f64 {
 /// of `I ± 0.8` (three leave 1e-5), so four is f64 round-off; the tests check reconstruction to 1e-9.
 pub const SWEEPS: usize = 4;
 
-/// Number of matrices decomposed together by [`svd3_lanes`] (two AVX-512 registers of f64, so two
-/// independent dependency chains keep the divider and square-root units busy).
-pub const LANES: usize = 16;
+/// Number of matrices decomposed together by [`svd3_lanes`] (two AVX-512 registers of f32, four of
+/// f64: independent chains that keep the divider and square-root units busy; 16 f32 lanes, a single
+/// chain, ran no faster than 16 f64 lanes).
+pub const LANES: usize = 32;
 
 /// `W` decompositions side by side, in structure-of-arrays form so that every operation is a
 /// W-wide loop the compiler turns into SIMD instructions. Branch-free (selects), a fixed number of
 /// sweeps: each lane gets exactly the bits the scalar [`svd3`] gives it.
-pub fn svd3_lanes<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+pub fn svd3_lanes<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     // Same code compiled for wider registers when the CPU has them: IEEE add, mul, div and sqrt
     // give the same bits at any width, and nothing is fused, so results do not depend on the path.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -81,25 +82,31 @@ pub fn svd3_lanes<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 #[target_feature(enable = "avx512f")]
-unsafe fn svd3_lanes_avx512<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+unsafe fn svd3_lanes_avx512<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     svd3_lanes_impl(a)
 }
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 #[target_feature(enable = "avx2")]
-unsafe fn svd3_lanes_avx2<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
+unsafe fn svd3_lanes_avx2<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     svd3_lanes_impl(a)
 }
 
 #[inline(always)]
-fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
-    type L<const W: usize> = [f64; W];
+fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
+    type L<T, const W: usize> = [T; W];
     #[inline(always)]
-    fn map<const W: usize>(f: impl Fn(usize) -> f64) -> L<W> {
+    fn map<T: Real, const W: usize>(f: impl Fn(usize) -> T) -> L<T, W> {
         core::array::from_fn(f)
     }
+    let (zero, one) = (T::ZERO, T::ONE);
+    let two = T::from_f64(2.0);
+    let half = T::from_f64(0.5);
+    let (four, eight) = (T::from_f64(4.0), T::from_f64(8.0));
+    let tiny = jacobi_tiny::<T>();
+    let qr_eps = T::from_f64(QR_EPS);
     // s[i][j] = (AᵀA)ᵢⱼ, v = I.
-    let mut s: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    let mut s: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
             s[i][j] = map(|l| {
@@ -107,10 +114,20 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
             });
         }
     }
-    let mut v: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    let mut v: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
-        v[i][i] = [1.0; W];
+        v[i][i] = [one; W];
     }
+    let rel = jacobi_relative::<T>();
+    let flush = rel > zero;
+    let thr: L<T, W> = map(|l| {
+        let t = rel * (s[0][0][l] + s[1][1][l] + s[2][2][l]);
+        if t > tiny {
+            t
+        } else {
+            tiny
+        }
+    });
     for _ in 0..SWEEPS {
         for (p, q) in [(0usize, 1usize), (1, 2), (0, 2)] {
             let r = 3 - p - q;
@@ -120,23 +137,23 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
             // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
             // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
             // roots and one division per rotation. A negligible a_pq gives the identity (selected).
-            let mut c: L<W> = [1.0; W];
-            let mut sn: L<W> = [0.0; W];
-            let mut shift: L<W> = [0.0; W];
+            let mut c: L<T, W> = [one; W];
+            let mut sn: L<T, W> = [zero; W];
+            let mut shift: L<T, W> = [zero; W];
             for l in 0..W {
                 let d = s[q][q][l] - s[p][p][l];
-                let a2 = 2.0 * apq[l];
-                let rr = sqrt(d * d + a2 * a2);
+                let a2 = two * apq[l];
+                let rr = (d * d + a2 * a2).sqrt();
                 let den = d.abs() + rr;
-                let g = 1.0 / sqrt(2.0 * rr * den);
-                let sgn = if (d >= 0.0) == (apq[l] >= 0.0) { 1.0 } else { -1.0 };
-                let zero = apq[l].abs() < JACOBI_TINY;
-                c[l] = if zero { 1.0 } else { den * g };
-                sn[l] = if zero { 0.0 } else { sgn * a2.abs() * g };
-                let h = 0.5 * (rr - d.abs());
-                shift[l] = if zero {
-                    0.0
-                } else if d >= 0.0 {
+                let g = one / (two * rr * den).sqrt();
+                let sgn = if (d >= zero) == (apq[l] >= zero) { one } else { -one };
+                let small = apq[l].abs() < thr[l];
+                c[l] = if small { one } else { den * g };
+                sn[l] = if small { zero } else { sgn * a2.abs() * g };
+                let h = half * (rr - d.abs());
+                shift[l] = if small {
+                    zero
+                } else if d >= zero {
                     h
                 } else {
                     -h
@@ -145,11 +162,17 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
             let (arp, arq) = (s[r][p], s[r][q]);
             s[p][p] = map(|l| s[p][p][l] - shift[l]);
             s[q][q] = map(|l| s[q][q][l] + shift[l]);
-            s[p][q] = [0.0; W];
-            s[q][p] = [0.0; W];
+            s[p][q] = [zero; W];
+            s[q][p] = [zero; W];
             s[r][p] = map(|l| c[l] * arp[l] - sn[l] * arq[l]);
-            s[p][r] = s[r][p];
             s[r][q] = map(|l| sn[l] * arp[l] + c[l] * arq[l]);
+            if flush {
+                for e in [r * 3 + p, r * 3 + q] {
+                    let x = &mut s[e / 3][e % 3];
+                    *x = map(|l| if x[l].abs() < thr[l] { zero } else { x[l] });
+                }
+            }
+            s[p][r] = s[r][p];
             s[q][r] = s[r][q];
             for row in v.iter_mut() {
                 let (vp, vq) = (row[p], row[q]);
@@ -159,7 +182,7 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
         }
     }
     // B = A V.
-    let mut b: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    let mut b: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
             b[i][j] =
@@ -167,7 +190,7 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
         }
     }
     // Sort columns by decreasing norm, negating the moved column to keep det V = +1.
-    let norm2 = |b: &[[L<W>; 3]; 3], j: usize| -> L<W> {
+    let norm2 = |b: &[[L<T, W>; 3]; 3], j: usize| -> L<T, W> {
         map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
     };
     let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
@@ -185,97 +208,95 @@ fn svd3_lanes_impl<const W: usize>(a: &[M3<f64>; W]) -> [Svd; W] {
         rho[j] = map(|l| if c[l] { x[l] } else { y[l] });
     }
     // QR of B by three Givens rotations (McAdams' listing).
-    let qr_givens = |a1: L<W>, a2: L<W>| -> (L<W>, L<W>) {
-        let mut ch = [0.0; W];
-        let mut sh = [0.0; W];
+    let qr_givens = |a1: L<T, W>, a2: L<T, W>| -> (L<T, W>, L<T, W>) {
+        let mut ch = [zero; W];
+        let mut sh = [zero; W];
         for l in 0..W {
             let rho2 = a1[l] * a1[l] + a2[l] * a2[l];
-            let rho = sqrt(rho2);
-            let big = rho > QR_EPS;
-            let s0 = if big { a2[l] } else { 0.0 };
-            let c0 = a1[l].abs() + if big { rho } else { QR_EPS };
-            let neg = a1[l] < 0.0;
+            let rho = rho2.sqrt();
+            let big = rho > qr_eps;
+            let s0 = if big { a2[l] } else { zero };
+            let c0 = a1[l].abs() + if big { rho } else { qr_eps };
+            let neg = a1[l] < zero;
             let (c1, s1) = if neg { (s0, c0) } else { (c0, s0) };
-            let w = 1.0 / sqrt(c1 * c1 + s1 * s1);
+            let w = one / (c1 * c1 + s1 * s1).sqrt();
             ch[l] = c1 * w;
             sh[l] = s1 * w;
         }
         (ch, sh)
     };
     let (ch1, sh1) = qr_givens(b[0][0], b[1][0]);
-    let a1: L<W> = map(|l| 1.0 - 2.0 * sh1[l] * sh1[l]);
-    let b1: L<W> = map(|l| 2.0 * ch1[l] * sh1[l]);
-    let mut r: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    let a1: L<T, W> = map(|l| one - two * sh1[l] * sh1[l]);
+    let b1: L<T, W> = map(|l| two * ch1[l] * sh1[l]);
+    let mut r: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for j in 0..3 {
         r[0][j] = map(|l| a1[l] * b[0][j][l] + b1[l] * b[1][j][l]);
         r[1][j] = map(|l| -b1[l] * b[0][j][l] + a1[l] * b[1][j][l]);
         r[2][j] = b[2][j];
     }
     let (ch2, sh2) = qr_givens(r[0][0], r[2][0]);
-    let a2: L<W> = map(|l| 1.0 - 2.0 * sh2[l] * sh2[l]);
-    let b2: L<W> = map(|l| 2.0 * ch2[l] * sh2[l]);
-    let mut r2: [[L<W>; 3]; 3] = [[[0.0; W]; 3]; 3];
+    let a2: L<T, W> = map(|l| one - two * sh2[l] * sh2[l]);
+    let b2: L<T, W> = map(|l| two * ch2[l] * sh2[l]);
+    let mut r2: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for j in 0..3 {
         r2[0][j] = map(|l| a2[l] * r[0][j][l] + b2[l] * r[2][j][l]);
         r2[1][j] = r[1][j];
         r2[2][j] = map(|l| -b2[l] * r[0][j][l] + a2[l] * r[2][j][l]);
     }
     let (ch3, sh3) = qr_givens(r2[1][1], r2[2][1]);
+    let m1 = -one;
     core::array::from_fn(|l| {
         let (ch1, sh1, ch2, sh2, ch3, sh3) = (ch1[l], sh1[l], ch2[l], sh2[l], ch3[l], sh3[l]);
-        let (a3, b3) = (1.0 - 2.0 * sh3 * sh3, 2.0 * ch3 * sh3);
+        let (a3, b3) = (one - two * sh3 * sh3, two * ch3 * sh3);
         let s11 = r2[0][0][l];
         let s22 = a3 * r2[1][1][l] + b3 * r2[2][1][l];
         let s33 = -b3 * r2[1][2][l] + a3 * r2[2][2][l];
         let (sh12, sh22, sh32) = (sh1 * sh1, sh2 * sh2, sh3 * sh3);
         let u = M3([
             [
-                (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh22),
-                4.0 * ch2 * ch3 * (-1.0 + 2.0 * sh12) * sh2 * sh3 + 2.0 * ch1 * sh1 * (-1.0 + 2.0 * sh32),
-                4.0 * ch1 * ch3 * sh1 * sh3 - 2.0 * ch2 * (-1.0 + 2.0 * sh12) * sh2 * (-1.0 + 2.0 * sh32),
+                (m1 + two * sh12) * (m1 + two * sh22),
+                four * ch2 * ch3 * (m1 + two * sh12) * sh2 * sh3 + two * ch1 * sh1 * (m1 + two * sh32),
+                four * ch1 * ch3 * sh1 * sh3 - two * ch2 * (m1 + two * sh12) * sh2 * (m1 + two * sh32),
             ],
             [
-                2.0 * ch1 * sh1 * (1.0 - 2.0 * sh22),
-                -8.0 * ch1 * ch2 * ch3 * sh1 * sh2 * sh3 + (-1.0 + 2.0 * sh12) * (-1.0 + 2.0 * sh32),
-                -2.0 * ch3 * sh3 + 4.0 * sh1 * (ch3 * sh1 * sh3 + ch1 * ch2 * sh2 * (-1.0 + 2.0 * sh32)),
+                two * ch1 * sh1 * (one - two * sh22),
+                -eight * ch1 * ch2 * ch3 * sh1 * sh2 * sh3 + (m1 + two * sh12) * (m1 + two * sh32),
+                -two * ch3 * sh3 + four * sh1 * (ch3 * sh1 * sh3 + ch1 * ch2 * sh2 * (m1 + two * sh32)),
             ],
-            [
-                2.0 * ch2 * sh2,
-                2.0 * ch3 * (1.0 - 2.0 * sh22) * sh3,
-                (-1.0 + 2.0 * sh22) * (-1.0 + 2.0 * sh32),
-            ],
+            [two * ch2 * sh2, two * ch3 * (one - two * sh22) * sh3, (m1 + two * sh22) * (m1 + two * sh32)],
         ]);
         let vm = M3(core::array::from_fn(|i| core::array::from_fn(|j| v[i][j][l])));
         Svd { u, sigma: V3([s11, s22, s33]), v: vm }
     })
 }
 
-/// Decompose `a` (in `f64`): one lane of [`svd3_lanes`], so scalar and batched paths agree bitwise.
-pub fn svd3(a: M3<f64>) -> Svd {
-    svd3_lanes::<1>(&[a])[0]
+/// Decompose `a`: one lane of [`svd3_lanes`], so scalar and batched paths agree bitwise.
+pub fn svd3<T: Real>(a: M3<T>) -> Svd<T> {
+    svd3_lanes::<T, 1>(&[a])[0]
 }
 
 #[inline(always)]
-fn clamp_away(a: f64) -> f64 {
-    if a >= 0.0 {
-        a.max(GRAD_CLAMP)
+fn clamp_away<T: Real>(a: T) -> T {
+    let c = T::from_f64(GRAD_CLAMP);
+    if a >= T::ZERO {
+        a.max(c)
     } else {
-        a.min(-GRAD_CLAMP)
+        a.min(-c)
     }
 }
 
 /// Adjoint of [`svd3`]: given `dL/dU`, `dL/dσ`, `dL/dV`, returns `dL/dF`.
-pub fn svd3_backward(s: &Svd, gu: M3<f64>, gsigma: V3<f64>, gv: M3<f64>) -> M3<f64> {
+pub fn svd3_backward<T: Real>(s: &Svd<T>, gu: M3<T>, gsigma: V3<T>, gv: M3<T>) -> M3<T> {
     let (u, v) = (s.u, s.v);
     let sig = s.sigma.0;
     let s2 = [sig[0] * sig[0], sig[1] * sig[1], sig[2] * sig[2]];
-    let mut ff = [[0.0f64; 3]; 3];
+    let mut ff = [[T::ZERO; 3]; 3];
     for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
         // ff[j][i] = 1/clamp(s2[i] − s2[j]) = −ff[i][j] exactly (IEEE negation), except for equal
         // values, where both differences are +0 and clamp to +1e-6: three divisions, not six.
         let d = s2[j] - s2[i];
-        ff[i][j] = 1.0 / clamp_away(d);
-        ff[j][i] = if d == 0.0 { ff[i][j] } else { -ff[i][j] };
+        ff[i][j] = T::ONE / clamp_away(d);
+        ff[j][i] = if d == T::ZERO { ff[i][j] } else { -ff[i][j] };
     }
     let ut = u.t();
     let vt = v.t();
@@ -388,6 +409,100 @@ mod tests {
                 assert_eq!(s.sigma.0[2] < 0.0, a.det() < 0.0, "inversion shows in the last value");
             }
         }
+    }
+
+    /// Largest |entry| of `U diag(σ) Vᵀ − F`, of `UᵀU − I` and of `VᵀV − I`, in f64.
+    fn errors_f32(a: M3<f32>, s: &Svd<f32>) -> (f64, f64, f64) {
+        let (u, v, sg) = (s.u.cast::<f64>(), s.v.cast::<f64>(), s.sigma.0.map(f64::from));
+        let rec = u.mul(M3::diag(V3(sg))).mul(v.t()) - a.cast::<f64>();
+        (max_abs(rec), max_abs(u.t().mul(u) - M3::identity()), max_abs(v.t().mul(v) - M3::identity()))
+    }
+
+    /// The f32 decomposition the simulator runs. Bound: ~40 rotations and products, each exact to
+    /// half an ulp (6e-8) relative to the O(‖F‖) entries it touches, give a worst case of a few
+    /// 1e-6·(1 + ‖F‖); we require 4e-6 (the worst of these cases measures 5.6e-7), for random, near-rest, repeated,
+    /// rank-deficient, tiny and inverted inputs, all finite, lanes bit-equal to the scalar path.
+    #[test]
+    fn f32_reconstructs_within_bound_including_degenerate_inputs_and_lanes_match_scalar_bits() {
+        let mut rng = Pcg32::new(21, 3);
+        let mut cases: alloc::vec::Vec<M3<f32>> = alloc::vec::Vec::new();
+        for k in 0..400 {
+            let scale = [0.8, 1e-2, 1e-4, 1e-7][k % 4];
+            let mut m = random_m(&mut rng, scale).cast::<f32>();
+            if k % 5 == 0 {
+                m.0[1] = [-m.0[1][0], -m.0[1][1], -m.0[1][2]]; // inverted
+            }
+            if k % 11 == 0 {
+                // Exactly repeated pair.
+                m = M3::diag(V3([1.0 + scale as f32, 1.0 + scale as f32, 0.5]));
+            }
+            cases.push(m);
+        }
+        let mut rank1 = M3::zero();
+        rank1.0[0] = [1.0f32, 2.0, 3.0];
+        let extra = [
+            M3::identity(),
+            M3::zero(),
+            M3::diag(V3([2.0f32, 2.0, 1e-9])),
+            M3::diag(V3([1.0f32, -1.0, 1.0])),
+            M3::diag(V3([1e-20f32, 1e-20, 1e-20])),
+            M3::from_array([1.0f32, 1e-30, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+            M3::from_array([1.0f32, 0.0, 0.0, 2.4e-11, 0.99999, -4.8e-11, 0.0, 0.0, 1.0]),
+            rank1,
+        ];
+        cases[..extra.len()].copy_from_slice(&extra);
+        let mut worst = 0.0f64;
+        for group in cases.chunks_exact(LANES) {
+            let lanes: [M3<f32>; LANES] = core::array::from_fn(|l| group[l]);
+            let out = svd3_lanes(&lanes);
+            for (a, s) in group.iter().zip(out.iter()) {
+                let one = svd3(*a);
+                assert_eq!(one.sigma.0.map(f32::to_bits), s.sigma.0.map(f32::to_bits));
+                assert_eq!(one.u.to_array().map(f32::to_bits), s.u.to_array().map(f32::to_bits));
+                assert_eq!(one.v.to_array().map(f32::to_bits), s.v.to_array().map(f32::to_bits));
+                assert!(s.sigma.is_finite() && s.u.is_finite() && s.v.is_finite(), "finite {a:?}");
+                let (rec, uo, vo) = errors_f32(*a, s);
+                let scale = 1.0 + max_abs(a.cast::<f64>());
+                worst = worst.max(rec / scale);
+                assert!(rec < 4e-6 * scale, "reconstruction {a:?}: {rec}");
+                assert!(uo < 4e-6 && vo < 4e-6, "orthonormality {a:?}: {uo} {vo}");
+                assert!((f64::from(s.u.det()) - 1.0).abs() < 4e-6);
+                assert!((f64::from(s.v.det()) - 1.0).abs() < 4e-6);
+                assert!(s.sigma.0[0] >= s.sigma.0[1].abs() - 1e-6);
+                assert!(s.sigma.0[1] >= s.sigma.0[2].abs() - 1e-6);
+                if f64::from(a.det()).abs() > 1e-3 {
+                    assert_eq!(s.sigma.0[2] < 0.0, a.det() < 0.0, "inversion shows in the last value");
+                }
+            }
+        }
+        assert!(worst > 0.0, "some rounding is seen, so the bound is exercised");
+        std::eprintln!("worst f32 SVD reconstruction error / (1 + max abs F): {worst:e}");
+    }
+
+    /// The f32 adjoint agrees with the f64 one (checked against central differences below) on the
+    /// same inputs to f32 precision amplified by the `1/(σᵢ² − σⱼ²)` factors (gap ≥ 0.05 here).
+    #[test]
+    fn f32_backward_matches_f64_backward() {
+        let mut rng = Pcg32::new(8, 6);
+        let mut tested = 0;
+        for _ in 0..40 {
+            let f = random_m(&mut rng, 0.5).cast::<f32>().cast::<f64>();
+            let s = svd3(f);
+            let sg = s.sigma.0;
+            let gap = (sg[0] - sg[1]).abs().min((sg[1] - sg[2]).abs()).min((sg[0] + sg[1]).abs());
+            if gap < 0.05 {
+                continue;
+            }
+            tested += 1;
+            let (ga, gc) = (random_m(&mut rng, 1.0), random_m(&mut rng, 1.0));
+            let gb = V3([rng.uniform_f64(), rng.uniform_f64(), rng.uniform_f64()]);
+            let g64 = svd3_backward(&s, ga, gb, gc);
+            let s32 = svd3(f.cast::<f32>());
+            let g32 = svd3_backward(&s32, ga.cast::<f32>(), V3(gb.0.map(|e| e as f32)), gc.cast::<f32>());
+            let err = max_abs(g32.cast::<f64>() - g64);
+            assert!(err < 2e-3 * (1.0 + max_abs(g64)), "{err} vs {}", max_abs(g64));
+        }
+        assert!(tested >= 10);
     }
 
     #[test]
