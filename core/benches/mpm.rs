@@ -1,6 +1,6 @@
-//! Criterion benches of the MLS-MPM kernels: the f64 SVD and its adjoint, one material point forward
-//! and backward, one collider contact per node, and whole substeps (forward; backward including the
-//! recompute) of the Folding scene at 64³. `cargo bench -p dexdeform-core --bench mpm`.
+//! Criterion benches of the MLS-MPM kernels: the SVD (f64, f32, f32 in SIMD lanes) and its adjoint,
+//! one material point forward and backward, one collider contact per node, and whole substeps
+//! (forward; backward including the recompute) of the Folding scene at 64³. `cargo bench -p dexdeform-core --bench mpm`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use dexdeform_core::mpm::constitutive::{material_point, material_point_backward, Lame};
@@ -8,13 +8,17 @@ use dexdeform_core::mpm::contact::{
     contact_backward, contact_forward, interpolate, ContactConsts, PoseGrads, ShapeT,
 };
 use dexdeform_core::mpm::real::{M3, V3};
-use dexdeform_core::mpm::svd::{svd3, svd3_backward};
+use dexdeform_core::mpm::svd::{svd3, svd3_backward, svd3_lanes, LANES};
 use dexdeform_core::mpm::{scenes, ColliderPose, Episode, Params, Simulator, State};
 use std::hint::black_box;
 
 fn kernels(c: &mut Criterion) {
     let f = M3([[1.02, 0.01, -0.03], [0.02, 0.97, 0.015], [-0.01, 0.02, 1.01]]);
     c.bench_function("svd3_f64", |b| b.iter(|| svd3(black_box(f))));
+    let f32m = f.cast::<f32>();
+    c.bench_function("svd3_f32", |b| b.iter(|| svd3(black_box(f32m))));
+    let lanes = [f32m; LANES];
+    c.bench_function("svd3_lanes_f32_x32", |b| b.iter(|| svd3_lanes(black_box(&lanes))));
     let s = svd3(f);
     c.bench_function("svd3_backward", |b| {
         b.iter(|| {
