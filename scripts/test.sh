@@ -14,9 +14,12 @@ cargo fmt --all -- --check
 step "cargo clippy (workspace, all targets, -D warnings)"
 cargo clippy --workspace --all-targets -- -D warnings
 cargo clippy -p dexdeform-web --target wasm32-unknown-unknown -- -D warnings
+# the planner/action-decoder parity test is behind dexdeform-tests' `learn` feature
+cargo clippy -p dexdeform-tests --features learn --all-targets -- -D warnings
 
 step "native tests"
 cargo test --workspace
+cargo test -p dexdeform-tests --features learn --test learn_parity
 
 step "no_std builds of core"
 cargo build -p dexdeform-core --no-default-features --target thumbv7em-none-eabihf
@@ -25,6 +28,8 @@ cargo build -p dexdeform-core --no-default-features --target wasm32-unknown-unkn
 step "wasm tests in headless Chromium (wasm-bindgen-test-runner + chromedriver)"
 export CHROMEDRIVER=/usr/bin/chromedriver
 cargo test -p dexdeform-tests --target wasm32-unknown-unknown
+# candle for wasm32 (only this test builds it): the planner and action decoder against the native fixture
+cargo test -p dexdeform-tests --features learn --test learn_parity --target wasm32-unknown-unknown
 cargo test -p dexdeform-web --target wasm32-unknown-unknown
 
 step "real-page test (playwright-core + Debian Chromium)"

@@ -81,22 +81,41 @@ fn io(path: &str) -> impl Fn(candle_core::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_string(), source }
 }
 
-/// Save the model's variables and `extra` tensors (e.g. [`Adam::state`]) to `path` atomically: a
-/// temporary file in the same folder, then a rename.
-pub fn save(path: &Path, vars: &VarMap, extra: &HashMap<String, Tensor>) -> Result<(), CheckpointError> {
-    let p = path.display().to_string();
+/// The model's variables and `extra` tensors (e.g. [`Adam::state`]) as the bytes of a
+/// `.safetensors` file (no file system: this is what the browser keeps or sends); `what` names the
+/// destination in errors. [`load_bytes`] reads them back.
+pub fn to_bytes(
+    vars: &VarMap,
+    extra: &HashMap<String, Tensor>,
+    what: &str,
+) -> Result<Vec<u8>, CheckpointError> {
     let mut all: HashMap<String, Tensor> = extra.clone();
     for (name, var) in vars.data().lock().expect("varmap lock").iter() {
         all.insert(name.clone(), var.as_tensor().clone());
     }
+    safetensors::tensor::serialize(&all, None)
+        .map_err(|e| CheckpointError::Io { path: what.to_string(), source: e.into() })
+}
+
+/// Save the model's variables and `extra` tensors (e.g. [`Adam::state`]) to `path` atomically: a
+/// temporary file in the same folder, then a rename.
+pub fn save(path: &Path, vars: &VarMap, extra: &HashMap<String, Tensor>) -> Result<(), CheckpointError> {
+    use std::io::Write;
+    let p = path.display().to_string();
+    let bytes = to_bytes(vars, extra, &p)?;
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let tmp = dir.join(alloc::format!(".{name}.tmp{}", std::process::id()));
-    candle_core::safetensors::save(&all, &tmp).map_err(io(&p))?;
-    std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Io { path: p.clone(), source: e.into() })?;
+    let fs = |e: std::io::Error| CheckpointError::Io { path: p.clone(), source: e.into() };
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(fs)?;
+        f.write_all(&bytes).map_err(fs)?;
+        f.sync_all().map_err(fs)?;
+    }
+    std::fs::rename(&tmp, path).map_err(fs)?;
     Ok(())
 }
 

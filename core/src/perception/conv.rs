@@ -68,7 +68,7 @@ impl Geometry {
 }
 
 /// The element types the operation runs on.
-trait Element: Copy + Default + core::ops::AddAssign + 'static {
+pub(crate) trait Element: Copy + Default + core::ops::AddAssign + 'static {
     const ONE: Self;
 }
 impl Element for f32 {
@@ -80,7 +80,7 @@ impl Element for f64 {
 
 /// `dst[m×n] (+)= lhs[m×k]·rhs[k×n]`, each given by (row stride, column stride); one thread.
 #[allow(clippy::too_many_arguments)]
-fn gemm<T: Element>(
+pub(crate) fn gemm<T: Element>(
     m: usize,
     n: usize,
     k: usize,

@@ -11,8 +11,11 @@
 use alloc::vec::Vec;
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::rnn::{LSTMConfig, LSTM, RNN};
 use candle_nn::VarBuilder;
+
+pub mod lstm;
+
+use lstm::LstmLayer;
 
 use crate::perception::ops::Affine;
 
@@ -130,7 +133,7 @@ impl Module for Mlp {
 
 #[derive(Clone, Debug)]
 enum EncoderBody {
-    Lstm(Vec<LSTM>),
+    Lstm(Vec<LstmLayer>),
     Mlp { act: Mlp, state: Mlp },
 }
 
@@ -152,12 +155,7 @@ impl SkillEncoder {
                 let (layers, h) = cfg.lstm;
                 let cells = (0..layers)
                     .map(|i| {
-                        candle_nn::rnn::lstm(
-                            if i == 0 { a + s } else { h },
-                            h,
-                            LSTMConfig::default(),
-                            vb.pp(alloc::format!("lstm{i}")),
-                        )
+                        LstmLayer::new(if i == 0 { a + s } else { h }, h, vb.pp(alloc::format!("lstm{i}")))
                     })
                     .collect::<Result<_>>()?;
                 (EncoderBody::Lstm(cells), h * k)
@@ -182,8 +180,7 @@ impl SkillEncoder {
             EncoderBody::Lstm(cells) => {
                 let mut x = Tensor::cat(&[actions, states], 2)?;
                 for cell in cells {
-                    let st = cell.seq(&x)?;
-                    x = cell.states_to_tensor(&st)?;
+                    x = cell.forward(&x)?;
                 }
                 x.reshape((b, ()))?
             }
