@@ -16,7 +16,7 @@
 //! machine), SIMD128 without FMA in wasm — so reductions round differently (~1e-7 relative per
 //! reduction), and five Adam steps through the dynamics, the VAE decoder and bilinear sampling
 //! carry that further. Measured in headless Chromium against this machine's native fixture: worst
-//! 1.3e-5 with a 1 % floor (decoded actions), ~1e-6 with the 10 % floor. 1e-4 keeps that margin
+//! 1.3e-5 with a 1 % floor (decoded actions), 1.5e-6 with the 10 % floor. 1e-4 keeps that margin
 //! yet is far below what a wrong weight, layer or gradient step produces (≥ 1e-2).
 use std::collections::HashMap;
 
