@@ -152,10 +152,11 @@ struct TipTarget {
 /// (0.015 rad a step), so the fingers point −x, along the centre line, the little-finger side of the
 /// tilted hand slides in from the far edge, the hand rolls 80–86° about the centre line and moves on a
 /// little less. Deviation from the real task: the part sliding in dips below the table plane (y = 3/64)
-/// — its lowest point at y 0.028–0.034 (fingertips) or 0.005–0.011 (side of the hand) — because the hand
-/// is thicker than the wrapper and a rounded edge at table height only pushes it (the hand is kinematic:
-/// nothing stops it at the floor). Random per index: lateral offset, tilt while sliding in, dip,
-/// insertion depth, turn angle, final move.
+/// — its lowest point at y 0.028–0.034 (fingertips) or −0.012…−0.004 (side of the hand; at the task's
+/// count a side nearer the table plane bulldozes the flap's edge instead of passing under it) — because
+/// the hand is thicker than the wrapper and a rounded edge at table height only pushes it (the hand is
+/// kinematic: nothing stops it at the floor). Random per index: lateral offset, tilt while sliding in,
+/// dip, insertion depth, turn angle, final move.
 fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let dir = folding_direction(variant)?;
     let spec = TaskKind::Folding.spec();
@@ -178,7 +179,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     // Tilt while sliding in (fingers down, or the leading side down), and the lowest point of the part
     // sliding in.
     let phi = rng.range_f32(0.08, 0.16);
-    let low = if sideways { rng.range_f32(0.005, 0.011) } else { rng.range_f32(0.028, 0.034) };
+    let low = if sideways { rng.range_f32(-0.012, -0.004) } else { rng.range_f32(0.028, 0.034) };
     let rho = rng.range_f32(0.13, 0.15); // insertion past the flap's edge
     let alpha = if sideways { rng.range_f32(1.4, 1.5) } else { rng.range_f32(1.5, 1.7) }; // turn
     let push = rng.range_f32(0.07, 0.09); // push of the standing flap toward `dir`
