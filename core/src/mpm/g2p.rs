@@ -4,7 +4,7 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
-use super::grid::{for_chunks, for_chunks4, gather_window, node_in_local, slot_of_rank, LOCAL_NODES};
+use super::grid::{for_chunks, for_chunks4, for_windowed, node_in_local, LOCAL_NODES};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, ParticleAdj, Simulator, PARTICLE_CHUNK};
@@ -81,24 +81,19 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let n = state.len();
         self.gathered.resize(n, Gathered::default());
         let xs = &state.x;
-        for_chunks(&mut self.gathered, PARTICLE_CHUNK, |ci, out| {
-            let first = ci * PARTICLE_CHUNK;
-            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
-            let mut slot = usize::MAX;
-            for (i, o) in out.iter_mut().enumerate() {
-                let j = first + i;
-                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
-                if s != slot {
-                    slot = s;
-                    gather_window(blocks, slot, |i| nodes[i].v.0, [T::ZERO; 3], &mut win);
-                }
-                let bc = blocks.coords(blocks.pblocks[slot]);
-                let st = Stencil::new(V3(xs[blocks.order[j] as usize]), k.inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                *o = gather_stencil(&st, &win, off, four_inv_dx);
-            }
-            None::<Issue>
-        });
+        let get = |i: usize| nodes[i].v.0;
+        for_windowed(
+            blocks,
+            xs,
+            k.inv_dx,
+            PARTICLE_CHUNK,
+            &mut self.gathered,
+            [T::ZERO; 3],
+            get,
+            |w, win, o| {
+                *o = gather_stencil(&w.st, win, w.off, four_inv_dx);
+            },
+        );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
@@ -148,22 +143,19 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.g_particles.resize(n, ParticleAdj::default());
         // In block order (`g_particles[j]` belongs to particle `order[j]`), reading node velocities
         // from each particle block's window.
-        for_chunks(&mut self.g_particles, PARTICLE_CHUNK, |ci, pa| {
-            let first = ci * PARTICLE_CHUNK;
-            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
-            let mut slot = usize::MAX;
-            for (i, out) in pa.iter_mut().enumerate() {
-                let j = first + i;
-                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
-                if s != slot {
-                    slot = s;
-                    gather_window(blocks, slot, |i| nodes[i].v.0, [T::ZERO; 3], &mut win);
-                }
-                let bc = blocks.coords(blocks.pblocks[slot]);
-                let p = blocks.order[j] as usize;
+        let get = |i: usize| nodes[i].v.0;
+        let xs = &state.x;
+        for_windowed(
+            blocks,
+            xs,
+            k.inv_dx,
+            PARTICLE_CHUNK,
+            &mut self.g_particles,
+            [T::ZERO; 3],
+            get,
+            |w, win, out| {
+                let (p, st, off) = (w.p, &w.st, w.off);
                 let x = V3(state.x[p]);
-                let st = Stencil::new(x, k.inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
                 let node = |ii: usize, jj: usize, kk: usize| {
                     V3(win[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])])
                 };
@@ -201,9 +193,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     }
                 }
                 *out = ParticleAdj { g_x, g_v, g_c };
-            }
-            None::<Issue>
-        });
+            },
+        );
         // Scatter dL/dvᵢ = wᵢ dL/dv + (4/dx) wᵢ dL/dC (i − fx).
         let gp = &self.g_particles;
         self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);

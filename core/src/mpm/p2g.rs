@@ -8,8 +8,7 @@ use super::constitutive::{
     material_point, material_point_backward, material_point_from_svd, trial, MaterialRecord,
 };
 use super::grid::{
-    for_chunks, for_chunks2, for_chunks3, for_chunks4, gather_window, node_in_local, slot_of_rank,
-    LOCAL_NODES,
+    for_chunks, for_chunks2, for_chunks3, for_chunks4, for_windowed, node_in_local, LOCAL_NODES,
 };
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
@@ -137,25 +136,21 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let dt = self.k.dt;
         // Grid side, in block order, reading each particle block's window of node adjoints.
         self.scatter_adj.resize(state.len(), ScatterAdj::default());
-        for_chunks(&mut self.scatter_adj, PARTICLE_CHUNK, |ci, out| {
-            let first = ci * PARTICLE_CHUNK;
-            let mut win = [[T::ZERO; 4]; LOCAL_NODES];
-            let mut slot = usize::MAX;
-            for (i, o) in out.iter_mut().enumerate() {
-                let j = first + i;
-                let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
-                if s != slot {
-                    slot = s;
-                    let get = |i: usize| {
-                        let n = &gn[i];
-                        [n.g_m, n.g_mv.0[0], n.g_mv.0[1], n.g_mv.0[2]]
-                    };
-                    gather_window(blocks, slot, get, [T::ZERO; 4], &mut win);
-                }
-                let bc = blocks.coords(blocks.pblocks[slot]);
-                let p = blocks.order[j] as usize;
-                let st = Stencil::new(V3(state.x[p]), inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+        let get = |i: usize| {
+            let n = &gn[i];
+            [n.g_m, n.g_mv.0[0], n.g_mv.0[1], n.g_mv.0[2]]
+        };
+        let xs = &state.x;
+        for_windowed(
+            blocks,
+            xs,
+            inv_dx,
+            PARTICLE_CHUNK,
+            &mut self.scatter_adj,
+            [T::ZERO; 4],
+            get,
+            |w, win, o| {
+                let (j, p, st, off) = (w.j, w.p, &w.st, w.off);
                 let mv = V3(state.v[p]).scale(mass);
                 let a = affine[p];
                 let mut g_x = gp[j].g_x;
@@ -194,9 +189,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     }
                 }
                 *o = ScatterAdj { g_x, g_v, g_a };
-            }
-            None::<Issue>
-        });
+            },
+        );
         // Material side, in particle order.
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
         let State { x: gx, v: gv, f: gf, c: gc } = g;
