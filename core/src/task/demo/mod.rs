@@ -135,6 +135,50 @@ pub(super) fn lowest_y(shape: &Shape, pose: &Pose) -> f32 {
     lowest_along(shape, pose, Vec3::Y)
 }
 
+/// Straight fingers held together pointing along the horizontal `fingers`, turning a flap over toward
+/// the horizontal `dir`: the base yaw (the wrist deviation joint WRJ1 takes what it can of it) and the
+/// axis the hand pitches about (horizontal, normal to `dir`). Shared by Folding and Wrap.
+pub(super) struct FingerFrame {
+    /// Yaw from +z to `fingers` about y.
+    pub yaw: f32,
+    /// The part of the yaw the wrist's deviation joint takes.
+    pub deviation: f32,
+    /// The rest, as the base's yaw.
+    pub yaw_q: Quat,
+    /// Pitch axis, `y × dir`.
+    pub axis: Vec3,
+}
+
+impl FingerFrame {
+    pub(super) fn new(fingers: Vec3, dir: Vec3) -> Self {
+        let yaw = libm::atan2f(fingers.x, fingers.z);
+        let deviation = yaw.clamp(-0.45, 0.12);
+        Self {
+            yaw,
+            deviation,
+            yaw_q: Quat::from_rotation_y(yaw - deviation),
+            axis: Vec3::Y.cross(dir).normalize(),
+        }
+    }
+
+    /// Base orientation at `pitch` (fingers up positive).
+    pub(super) fn rotation(&self, pitch: f32) -> Quat {
+        Quat::from_axis_angle(self.axis, -pitch) * self.yaw_q
+    }
+
+    /// Straight fingers, the wrist deviated by [`Self::deviation`].
+    pub(super) fn flat(&self) -> [f32; NUM_JOINTS] {
+        let mut q = [0.0f32; NUM_JOINTS];
+        q[0] = self.deviation;
+        q
+    }
+}
+
+/// Lowest point (world y) of the four fingertips' distal capsules.
+pub(super) fn fingertips_lowest(shapes: &[Shape], fk: &kinematics::Kinematics) -> f32 {
+    [5usize, 8, 11, 15].iter().map(|&c| lowest_y(&shapes[c], &fk.colliders[c])).fold(f32::INFINITY, f32::min)
+}
+
 /// A target of the fingertips: where the centre of the four fingertips should be, the base pitch
 /// (fingers up positive) and the finger posture.
 struct TipTarget {
@@ -166,12 +210,10 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     // Back: the fingers cannot turn to −z in time (π of yaw at 0.015 rad a step), so they point −x,
     // along the centre line, and the hand's little-finger side leads under the flap.
     let sideways = variant == "back";
-    let fingers = if sideways { -Vec3::X } else { dir };
-    let yaw = libm::atan2f(fingers.x, fingers.z);
-    let deviation = yaw.clamp(-0.45, 0.12);
-    let yaw_q = Quat::from_rotation_y(yaw - deviation);
-    let axis = Vec3::Y.cross(dir).normalize();
-    let rot = |pitch: f32| Quat::from_axis_angle(axis, -pitch) * yaw_q;
+    let frame = FingerFrame::new(if sideways { -Vec3::X } else { dir }, dir);
+    let (yaw, deviation) = (frame.yaw, frame.deviation);
+    let axis = frame.axis;
+    let rot = |pitch: f32| frame.rotation(pitch);
     let centre = FOLDING_CENTRE;
     let half = 0.16;
     // Random parameters of this demonstration.
@@ -185,8 +227,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     let push = rng.range_f32(0.07, 0.09); // push of the standing flap toward `dir`
     let flexion = if sideways { 0.0 } else { 0.45 }; // wrist flexion WRJ0 during the turn
     let side = dir.cross(Vec3::Y).normalize() * lateral;
-    let mut flat = [0.0f32; NUM_JOINTS];
-    flat[0] = deviation;
+    let flat = frame.flat();
     // Reference point of the hand in a base frame at the origin, and the lowest point of the part that
     // slides in: the fingertips' centre and the distal capsules, or (sideways) the middle of the hand
     // moved to its leading side along `dir`, and every collider but the thumb's.
@@ -202,11 +243,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
             let mid = (k[0] + tips) / 2.0;
             (mid + dir * (lead - mid.dot(dir)), lo)
         } else {
-            let lo = [5usize, 8, 11, 15]
-                .iter()
-                .map(|&c| lowest_y(&shapes[c], &fk.colliders[c]))
-                .fold(f32::INFINITY, f32::min);
-            (tips, lo)
+            (tips, fingertips_lowest(&shapes, &fk))
         }
     };
     // Tip target whose fingertips' lowest point is at height `y`.

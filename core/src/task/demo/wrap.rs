@@ -2,21 +2,25 @@
 //! over it. The hand, palm down, puts its palm on the ball with the knuckles over the ball's far side
 //! and closes (fist + thumb opposition): the curled fingers and the thumb cage the ball against the
 //! palm, which lifts it off the sticky table, carries it over the rope and sets it on the rope a little
-//! +x of its middle; the hand opens and lifts. It then takes the rope's +x end (27–30 cm from the
-//! middle) with the same cage grasp, turns it up on an arc about the hinge line at the ball's +x side
-//! (at the radius it was taken, so the rope is not stretched) until it stands, carries it over the
-//! ball, presses it down and holds it there to the horizon. Deviations from the paper's pinch (thumb
-//! and index): the rope's side is caged by the whole hand, which holds the soft bar through the lift
-//! where a two-finger pinch of the kinematic hand would cut through it; and the hand does not let go,
-//! because opening the fist drags the flap, and with it the rope under the ball, along with the
-//! fingers. Random per index: where the palm meets the ball and how hard, where on the rope the ball
-//! goes, where the rope's end is taken, where over the ball it is held and how hard it is pressed.
+//! +x of its middle; the hand opens and lifts. It then folds the rope's +x side over the ball the way
+//! Folding folds its flap (`super::folding`, variant left): fingers straight and together, pointing −x
+//! and tipped down, push in at the rope's +x end below its top, so the end rides up onto them; the hand
+//! turns rigidly (base pitch + wrist flexion) about the hinge line at the ball's +x side until the side
+//! stands upright against the ball, with the fingers on its outer face. Still upright, the hand rises
+//! until its fingertips are just above the ball, sweeps toward −x so the part of the side above the
+//! ball bends over onto its top, presses it down and holds it to the horizon. Deviation from the
+//! paper's pinch (thumb and index) of the rope's side: the flat fingers lift and fold it instead,
+//! because a two-finger pinch of the kinematic hand cuts through the soft bar, and a whole-hand grasp
+//! (tried) keeps the grasped end pointing +x through the fold — the base cannot turn 180° in the
+//! horizon — and its lift rolled the ball 0.1–0.15 toward −x. Random per index: where the palm meets
+//! the ball and how hard, where on the rope the ball goes, the fingers' lateral offset, tilt and depth
+//! going in, the turn, and the sweep over the ball.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
 use glam::{Quat, Vec3};
 
-use super::{lowest_y, Script, Waypoint};
+use super::{fingertips_lowest, lowest_y, FingerFrame, Script, Waypoint};
 use crate::geom::Pose;
 use crate::hand::teleop::{synergy_posture, Synergies};
 use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
@@ -59,32 +63,20 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         synergy_posture(&model, &open, &Synergies { closure: 1.0, opposition: 1.0, ..Synergies::default() });
     let reach = rng.range_f32(-0.055, -0.045); // palm centre ahead of the ball centre
     let squeeze = rng.range_f32(0.031, 0.037); // palm pressed into the top
-                                               // Where on the rope the ball goes (x offset): +x of the middle, because turning the rope's side
-                                               // over it rolls it ~0.1 toward −x at the task's particle counts.
+                                               // Where on the rope the ball goes (x offset): +x of the middle, because the sweep over it rolls it
+                                               // ~0.05 toward −x at the task's particle counts.
     let ball_dx = rng.range_f32(0.04, 0.07);
-    let pinch_x = rng.range_f32(0.77, 0.80); // where the rope's side is grasped
-    let fold_back = rng.range_f32(0.0, 0.03); // where, from the ball's centre, the side is held
-    let press_depth = rng.range_f32(0.03, 0.045); // how far the held side is pressed down
     let top = BALL + Vec3::new(0.0, BALL_RADIUS - squeeze, reach);
     let rope_top = ROPE.y + ROPE_HALF.y;
     // The ball sits in the closed hand where it was under the palm, pushed toward the wrist and the
     // little finger by the closing fingers and thumb (measured in simulation, ~0.045 and ~0.03).
     let held = BALL - top - Vec3::new(0.03, 0.0, 0.045);
-    let lift = rope_top + 0.03 - (held.y - BALL_RADIUS);
+    // Carried 6 cm clear of the rope: a ball that sags in the hand (2 in 10 at 3 cm) catches its near edge.
+    let lift = rope_top + 0.06 - (held.y - BALL_RADIUS);
     let drop_ball = Vec3::new(ROPE.x + ball_dx, rope_top + BALL_RADIUS - 0.02, ROPE.z);
     let place = drop_ball - held;
     let over_rope = Vec3::new(place.x, lift, place.z);
-    // The rope's side: the cage grasp again, knuckles at its far (+z) side, palm on it.
-    let rope_far = ROPE.z + ROPE_HALF.z;
-    let pinch = Vec3::new(pinch_x, rope_top - squeeze, rope_far - (BALL.z + BALL_RADIUS - top.z));
-    let ball_top = rope_top + 2.0 * BALL_RADIUS;
-    // The grasped side turns over the ball on an arc about the hinge line (along z at the ball's +x
-    // side, at the rope's top), at the radius it was grasped at, so the rope between hinge and hand is
-    // never stretched: a straight lift pulls the rope from under the ball at the task's particle counts.
-    let hinge = Vec3::new(ROPE.x + ball_dx + BALL_RADIUS + 0.01, rope_top, pinch.z);
-    let arm = pinch - hinge;
-    let arc = |deg: f32| hinge + Quat::from_rotation_z(deg.to_radians()) * arm;
-    let mut targets = alloc::vec![
+    let targets = [
         PalmTarget { step: 35.0, palm: top + Vec3::Y * 0.05, qpos: open },
         PalmTarget { step: 45.0, palm: top, qpos: open },
         PalmTarget { step: 100.0, palm: top, qpos: closed },
@@ -93,31 +85,8 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
         PalmTarget { step: 182.0, palm: place, qpos: closed },
         PalmTarget { step: 228.0, palm: place + Vec3::Y * 0.01, qpos: open },
         PalmTarget { step: 242.0, palm: place + Vec3::new(0.0, 0.1, 0.03), qpos: open },
-        PalmTarget { step: 265.0, palm: pinch + Vec3::Y * 0.06, qpos: open },
-        PalmTarget { step: 275.0, palm: pinch, qpos: open },
-        PalmTarget { step: 330.0, palm: pinch, qpos: closed },
     ];
-    // Up to vertical on the arc, then over the ball at a height that clears it (the rope stretches
-    // a little there: the arc at the grasp radius would pass through the ball).
-    let arcs = 4;
-    for k in 1..=arcs {
-        let deg = 90.0 * k as f32 / arcs as f32;
-        targets.push(PalmTarget { step: 330.0 + 12.0 * k as f32, palm: arc(deg), qpos: closed });
-    }
-    let over = Vec3::new(ROPE.x + ball_dx - fold_back, ball_top + 0.06, pinch.z);
-    targets.push(PalmTarget { step: 400.0, palm: over, qpos: closed });
-    // Set the flap down on the ball and hold it there to the horizon: opening the hand drags the
-    // flap (and the rope under the ball) with the fingers at the task's particle counts.
-    let down = over - Vec3::Y * press_depth;
-    targets.extend([
-        PalmTarget { step: 430.0, palm: down, qpos: closed },
-        PalmTarget { step: 500.0, palm: down, qpos: closed },
-    ]);
-    let parameters = serde_json::json!({
-        "reach": reach, "squeeze": squeeze, "ball_dx": ball_dx, "pinch_x": pinch_x, "fold_back": fold_back,
-        "press_depth": press_depth,
-    });
-    let wps = targets
+    let mut wps: Vec<Waypoint> = targets
         .iter()
         .map(|t| Waypoint {
             step: t.step as usize,
@@ -126,6 +95,87 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
             qpos: t.qpos,
         })
         .collect();
+    // Second part: the rope's +x side is folded over the ball the way Folding folds its flap toward
+    // −x (see `folding`): the fingers, straight and together, point −x, slide in under the rope from
+    // its +x end aiming for the hinge line at the ball's +x side (the end rides up onto them), turn
+    // rigidly about that line until the side stands, then bend its top over the ball (below).
+    let lateral = rng.range_f32(-0.01, 0.01);
+    let phi = rng.range_f32(0.08, 0.16); // fingers down while sliding in
+    let low = rng.range_f32(0.028, 0.034); // lowest point of the fingertips sliding in
+    let alpha = rng.range_f32(1.5, 1.7); // turn about the hinge
+    let over = rng.range_f32(0.13, 0.16); // sweep of the upright hand toward −x, from the hinge
+    let dir = -Vec3::X;
+    let frame = FingerFrame::new(dir, dir);
+    let (yaw, deviation, axis) = (frame.yaw, frame.deviation, frame.axis);
+    let turned = |pitch: f32| frame.rotation(pitch);
+    let flat = frame.flat();
+    // Fingertips' centre and the fingertips' lowest point for a base at the origin.
+    let tip_of = |q: &[f32; NUM_JOINTS], r: Quat| -> (Vec3, f32) {
+        let fk = kinematics::forward(&model, &Pose::new(Vec3::ZERO, r), q);
+        let k = kinematics::keypoints(&model, &fk);
+        ((k[8] + k[12] + k[16] + k[20]) / 4.0, fingertips_lowest(&shapes, &fk))
+    };
+    let at_height = |p: Vec3, y: f32, q: &[f32; NUM_JOINTS], pitch: f32| {
+        let (t, lo) = tip_of(q, turned(pitch));
+        Vec3::new(p.x, y + (t.y - lo), p.z)
+    };
+    let hinge_x = ROPE.x + ball_dx + BALL_RADIUS + 0.005;
+    let edge = Vec3::new(ROPE.x + ROPE_HALF.x, 0.0, ROPE.z + lateral);
+    let rho = edge.x - hinge_x - 0.02; // insertion past the rope's end
+    let approach = edge - dir * 0.04;
+    let (t0, _) = tip_of(&flat, turned(-phi));
+    let above = at_height(approach, low + 0.09, &flat, -phi);
+    let from = wps.last()?;
+    let travel = (above - (from.position + t0)).abs().max_element() / 0.01;
+    let s1 = from.step as f32 + travel.max((yaw - deviation).abs() / 0.015) + 4.0;
+    let s2 = s1 + 10.0;
+    let s3 = s2 + (rho + 0.04) / 0.01 * 1.4;
+    let under = at_height(edge + dir * rho, low, &flat, -phi);
+    let mut tips = alloc::vec![
+        (s1, above, -phi, flat),
+        (s2, at_height(approach, low, &flat, -phi), -phi, flat),
+        (s3, under, -phi, flat),
+    ];
+    let horizon_f = spec.horizon as f32;
+    let hinge = Vec3::new(hinge_x, ROPE.y, ROPE.z + lateral);
+    let flexion = 0.45;
+    let rate = 0.95;
+    let turn_steps = ((alpha - flexion) / 0.015 / rate).max(flexion / 0.0264 / rate);
+    let n = 8;
+    for k in 1..=n {
+        let u = k as f32 / n as f32;
+        let a = alpha * u;
+        let mut q = flat;
+        q[1] = flexion * u;
+        tips.push((
+            s3 + turn_steps * u,
+            hinge + Quat::from_axis_angle(axis, a) * (under - hinge),
+            -phi - a + flexion * u,
+            q,
+        ));
+    }
+    // Then the hand, still upright on the side's outer face, rises until its fingertips are just above
+    // the ball's top, sweeps toward −x so the part of the side above the ball bends over onto it, and
+    // presses it down; held there to the horizon.
+    let &(s4, tip, pitch, q) = tips.last()?;
+    let ball_top = rope_top + 2.0 * BALL_RADIUS;
+    let raised = Vec3::new(tip.x, ball_top + 0.02, tip.z);
+    let swept = Vec3::new(hinge_x - over, raised.y, tip.z);
+    let pressed = swept - Vec3::Y * 0.05;
+    let t_up = (raised.y - tip.y).abs() / 0.01 + 2.0;
+    let t_over = (raised.x - swept.x).abs() / 0.01 + 3.0;
+    tips.push((s4 + t_up, raised, pitch, q));
+    tips.push((s4 + t_up + t_over, swept, pitch, q));
+    tips.push((s4 + t_up + t_over + 8.0, pressed, pitch, q));
+    tips.push((horizon_f, pressed, pitch, q));
+    wps.extend(tips.iter().map(|&(step, tip, pitch, q)| {
+        let r = turned(pitch);
+        Waypoint { step: step.min(horizon_f) as usize, position: tip - tip_of(&q, r).0, rotation: r, qpos: q }
+    }));
+    let parameters = serde_json::json!({
+        "reach": reach, "squeeze": squeeze, "ball_dx": ball_dx, "lateral": lateral, "pitch": phi,
+        "dip": low, "turn": alpha, "over": over,
+    });
     Some(Script { task: TaskKind::Wrap, variant: "default".to_string(), hands: alloc::vec![wps], parameters })
 }
 
@@ -178,15 +228,28 @@ mod tests {
     }
 
     #[test]
-    fn a_wrap_demo_puts_the_ball_on_the_rope_and_wraps_it_and_indices_differ() {
-        let r = run_demo(TaskKind::Wrap, "default", 300, |_, _| {});
+    fn a_wrap_demo_puts_the_ball_on_the_rope_and_folds_the_ropes_end_over_it() {
+        // 1,500 per object: at a few hundred the rope is too sparse to hold together as it stands up.
+        let n = 1500;
+        let r = run_demo(TaskKind::Wrap, "default", n, |_, _| {});
+        let centre = |ps: &mut dyn Iterator<Item = Vec3>| {
+            let (sum, k) = ps.fold((Vec3::ZERO, 0), |(s, k), p| (s + p, k + 1));
+            sum / k as f32
+        };
+        let end = r.env.particles();
         // the ball (object 1) ends on the rope's top near its middle
-        let ball: Vec<Vec3> = r.env.particles()[300..].iter().map(|p| Vec3::from(*p)).collect();
-        let c = ball.iter().copied().sum::<Vec3>() / ball.len() as f32;
-        assert!((c.z - ROPE.z).abs() < 0.06 && c.y > ROPE.y, "ball centre {c}");
+        let ball = centre(&mut end[n..].iter().map(|p| Vec3::from(*p)));
+        assert!((ball.z - ROPE.z).abs() < 0.06 && ball.y > ROPE.y + ROPE_HALF.y, "ball centre {ball}");
+        assert!((ball.x - ROPE.x).abs() < 0.1, "ball centre {ball}");
+        // the rope's last 7 cm at +x ends on top of the ball, not beside it: a lift that keeps the
+        // end pointing +x leaves it 0.19 +x of the ball's centre
+        let tip = centre(
+            &mut r.start[..n].iter().zip(&end[..n]).filter(|(s, _)| s[0] > 0.78).map(|(_, p)| Vec3::from(*p)),
+        );
+        assert!(tip.x < ball.x + 0.5 * BALL_RADIUS && tip.y > ball.y + 0.05, "rope end {tip}, ball {ball}");
         assert!(r.ni > BAR, "normalized improvement {:.3}", r.ni);
     }
 
     /// Normalized improvement a demonstration must reach in the reduced test scene.
-    const BAR: f64 = 0.5;
+    const BAR: f64 = 0.65;
 }
