@@ -222,9 +222,12 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     // sliding in.
     let phi = rng.range_f32(0.08, 0.16);
     let low = if sideways { rng.range_f32(-0.012, -0.004) } else { rng.range_f32(0.028, 0.034) };
-    let rho = rng.range_f32(0.13, 0.15); // insertion past the flap's edge
-    let alpha = if sideways { rng.range_f32(1.4, 1.5) } else { rng.range_f32(1.5, 1.7) }; // turn
-    let push = rng.range_f32(0.07, 0.09); // push of the standing flap toward `dir`
+    // Insertion past the flap's edge, and the turn.
+    let rho = rng.range_f32(0.13, 0.15);
+    let alpha = if sideways { rng.range_f32(1.4, 1.5) } else { rng.range_f32(1.5, 1.7) };
+    // Push of the standing flap toward `dir`. Front/left/right: 4–5 cm; at the task's count a push of
+    // 7–9 cm (tuned at 2,000) carried the flap 5–9 cm past its place in 4 of 21 demos (NI 0–0.26).
+    let push = if sideways { 0.4 * rng.range_f32(0.07, 0.09) } else { rng.range_f32(0.04, 0.05) };
     let flexion = if sideways { 0.0 } else { 0.45 }; // wrist flexion WRJ0 during the turn
     let side = dir.cross(Vec3::Y).normalize() * lateral;
     let flat = frame.flat();
@@ -287,7 +290,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     // Push the standing flap over toward `dir`, then lift straight away.
     let last = targets.last()?;
     let (tip, pitch, q, s4) = (last.tip, last.pitch, last.qpos, last.step);
-    let pushed = tip + dir * if sideways { 0.4 * push } else { push };
+    let pushed = tip + dir * push;
     let k = if sideways { 0.8 } else { 1.0 };
     targets.push(TipTarget { step: s4 + 12.0 * k, tip: pushed, pitch, qpos: q });
     targets.push(TipTarget { step: s4 + 18.0 * k, tip: pushed + Vec3::Y * 0.06, pitch, qpos: q });
