@@ -111,10 +111,14 @@ pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
             } else {
                 None
             };
-            pb.println(format!(
-                "{}: d0 {d0:.4}  dT {d_final:.4}  normalized improvement {ni:.3}",
-                file.display()
-            ));
+            let line =
+                format!("{}: d0 {d0:.4}  dT {d_final:.4}  normalized improvement {ni:.3}", file.display());
+            // A hidden bar (stderr not a terminal: logs, CI) drops `println`; the line still goes out.
+            if pb.is_hidden() {
+                println!("{line}");
+            } else {
+                pb.println(line);
+            }
             out.push(DemoSummary {
                 file,
                 variant: variant.clone(),
