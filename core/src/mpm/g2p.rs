@@ -156,16 +156,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             |w, win, out| {
                 let (p, st, off) = (w.p, &w.st, w.off);
                 let x = V3(state.x[p]);
-                let node = |ii: usize, jj: usize, kk: usize| {
-                    V3(win[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])])
-                };
+                let w = &st.w;
+                // v exactly as the forward gathered it ([`gather_stencil`]'s order and rounding).
                 let mut v = V3::zero();
                 for ii in 0..3 {
+                    let mut sv = V3::zero();
                     for jj in 0..3 {
-                        for kk in 0..3 {
-                            v += node(ii, jj, kk).scale(st.weight(ii, jj, kk));
-                        }
+                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                        let (a, b, c) = (V3(win[row]), V3(win[row + 1]), V3(win[row + 2]));
+                        sv += (a.scale(w[2][0]) + b.scale(w[2][1]) + c.scale(w[2][2])).scale(w[1][jj]);
                     }
+                    v += sv.scale(w[0][ii]);
                 }
                 let moved = x + v.scale(k.dt);
                 let gx_out = V3(g.x[p]);
@@ -181,17 +182,31 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let gc4 = g_c.scale(four_inv_dx);
                 let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
                 let q0 = g_v - gc4.mulv(st.fx);
-                let mut g_x = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
+                let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
+                // Σ ∇wᵢ (vᵢ·qᵢ), separably: per row along k, per plane along j, then along i.
+                let dw = &st.dw;
+                let mut gs = [T::ZERO; 3];
                 for ii in 0..3 {
                     let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
+                    let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
                     for jj in 0..3 {
-                        let qij = qi + gcols[1].scale(T::from_i32(jj as i32));
-                        for kk in 0..3 {
-                            let q = qij + gcols[2].scale(T::from_i32(kk as i32));
-                            g_x += st.weight_grad(ii, jj, kk, k.inv_dx).scale(node(ii, jj, kk).dot(q));
-                        }
+                        let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
+                        let q1j = q0j + gcols[2];
+                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                        let s0 = V3(win[row]).dot(q0j);
+                        let s1 = V3(win[row + 1]).dot(q1j);
+                        let s2 = V3(win[row + 2]).dot(q1j + gcols[2]);
+                        let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
+                        let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
+                        p_ww += t_w * w[1][jj];
+                        p_dw += t_w * dw[1][jj];
+                        p_wd += t_d * w[1][jj];
                     }
+                    gs[0] += p_ww * dw[0][ii];
+                    gs[1] += p_dw * w[0][ii];
+                    gs[2] += p_wd * w[0][ii];
                 }
+                let g_x = g_x0 + V3(gs).scale(k.inv_dx);
                 *out = ParticleAdj { g_x, g_v, g_c };
             },
         );
@@ -205,13 +220,19 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             for (&p, &pa) in blocks.order[s..e].iter().zip(&gp[s..e]) {
                 let st = Stencil::new(V3(state.x[p as usize]), k.inv_dx);
                 let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                // wᵢ (dL/dv + gc4 (i − fx)) = wᵢ (q0 + gc4 (i, j, k)): built by adds.
                 let gc4 = pa.g_c.scale(four_inv_dx);
+                let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
+                let q0 = pa.g_v - gc4.mulv(st.fx);
                 for ii in 0..3 {
+                    let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
                     for jj in 0..3 {
+                        let qij = qi + gcols[1].scale(T::from_i32(jj as i32));
+                        let wij = st.w[0][ii] * st.w[1][jj];
+                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
                         for kk in 0..3 {
-                            let w = st.weight(ii, jj, kk);
-                            let val = (pa.g_v + gc4.mulv(st.offset(ii, jj, kk))).scale(w);
-                            let d = &mut buf[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])];
+                            let val = (qij + gcols[2].scale(T::from_i32(kk as i32))).scale(wij * st.w[2][kk]);
+                            let d = &mut buf[row + kk];
                             d[0] += val.0[0];
                             d[1] += val.0[1];
                             d[2] += val.0[2];

@@ -12,7 +12,7 @@ use super::grid::{
 };
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
-use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
+use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{svd3_lanes, LANES};
 use super::State;
 
@@ -134,6 +134,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (lame, objects) = (&self.lame, &self.objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
         let dt = self.k.dt;
+        let mut watch = Watch::start();
         // Grid side, in block order, reading each particle block's window of node adjoints.
         self.scatter_adj.resize(state.len(), ScatterAdj::default());
         let get = |i: usize| {
@@ -159,27 +160,54 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let adx = a.scale(dx);
                 let cols = [adx.col(0), adx.col(1), adx.col(2)];
                 let b0 = mv - adx.mulv(st.fx);
+                // Separable sums (per row along k, per plane along j, then along i), with
+                // sᵢ = m·gmᵢ + gmvᵢ·(mv + A dposᵢ): Σ wᵢ gmvᵢ (plain and (i, j, k)-weighted) and
+                // Σ ∇wᵢ sᵢ = (1/dx)(Σ dw₀w₁w₂ s, Σ w₀dw₁w₂ s, Σ w₀w₁dw₂ s).
+                let (w, dw) = (&st.w, &st.dw);
+                let two = T::from_f64(2.0);
                 let mut sum_wg = V3::zero();
                 let mut s_cols = [V3::zero(); 3];
+                // Σᵢ of (dw₀ w₁w₂ s, w₀ dw₁w₂ s, w₀ w₁dw₂ s).
+                let mut gs = [T::ZERO; 3];
                 for ii in 0..3 {
                     let bi = b0 + cols[0].scale(T::from_i32(ii as i32));
+                    // Plane sums over j of the row sums.
+                    let mut p = V3::zero();
+                    let mut pj = V3::zero();
+                    let mut pk = V3::zero();
+                    let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
                     for jj in 0..3 {
                         let bij = bi + cols[1].scale(T::from_i32(jj as i32));
-                        for kk in 0..3 {
-                            let node = win[node_in_local([off[0] + ii, off[1] + jj, off[2] + kk])];
-                            let w = st.weight(ii, jj, kk);
-                            let wgrad = st.weight_grad(ii, jj, kk, inv_dx);
-                            let gmv = V3([node[1], node[2], node[3]]);
-                            let val = bij + cols[2].scale(T::from_i32(kk as i32));
-                            let wgm = gmv.scale(w);
-                            sum_wg += wgm;
-                            s_cols[0] += wgm.scale(T::from_i32(ii as i32));
-                            s_cols[1] += wgm.scale(T::from_i32(jj as i32));
-                            s_cols[2] += wgm.scale(T::from_i32(kk as i32));
-                            g_x += wgrad.scale(mass * node[0] + gmv.dot(val));
-                        }
+                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                        let (n0, n1, n2) = (win[row], win[row + 1], win[row + 2]);
+                        let g0 = V3([n0[1], n0[2], n0[3]]);
+                        let g1 = V3([n1[1], n1[2], n1[3]]);
+                        let g2 = V3([n2[1], n2[2], n2[3]]);
+                        let v1 = bij + cols[2];
+                        let v2 = v1 + cols[2];
+                        let s0 = mass * n0[0] + g0.dot(bij);
+                        let s1 = mass * n1[0] + g1.dot(v1);
+                        let s2 = mass * n2[0] + g2.dot(v2);
+                        let r = g0.scale(w[2][0]) + g1.scale(w[2][1]) + g2.scale(w[2][2]);
+                        let rk = g1.scale(w[2][1]) + g2.scale(two * w[2][2]);
+                        let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
+                        let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
+                        p += r.scale(w[1][jj]);
+                        pj += r.scale(w[1][jj] * T::from_i32(jj as i32));
+                        pk += rk.scale(w[1][jj]);
+                        p_ww += t_w * w[1][jj];
+                        p_dw += t_w * dw[1][jj];
+                        p_wd += t_d * w[1][jj];
                     }
+                    sum_wg += p.scale(w[0][ii]);
+                    s_cols[0] += p.scale(w[0][ii] * T::from_i32(ii as i32));
+                    s_cols[1] += pj.scale(w[0][ii]);
+                    s_cols[2] += pk.scale(w[0][ii]);
+                    gs[0] += p_ww * dw[0][ii];
+                    gs[1] += p_dw * w[0][ii];
+                    gs[2] += p_wd * w[0][ii];
                 }
+                g_x += V3(gs).scale(inv_dx);
                 g_x -= a.tmulv(sum_wg);
                 let g_v = sum_wg.scale(mass);
                 let mut g_a = M3::zero();
@@ -191,6 +219,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 *o = ScatterAdj { g_x, g_v, g_a };
             },
         );
+        self.times.p2g_backward += watch.lap();
         // Material side, in particle order.
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
         let State { x: gx, v: gv, f: gf, c: gc } = g;
@@ -211,5 +240,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             }
             None::<Issue>
         });
+        self.times.material_backward += watch.lap();
     }
 }

@@ -144,8 +144,10 @@ pub struct StageTimes {
     pub g2p_backward: f64,
     /// Adjoint of the grid update and contact.
     pub grid_backward: f64,
-    /// Adjoint of P2G and of the material point (incl. the SVD's).
+    /// Adjoint of P2G's grid side (node adjoints to particle and affine-term adjoints).
     pub p2g_backward: f64,
+    /// Adjoint of the material point (return mapping, stress, the SVD's).
+    pub material_backward: f64,
 }
 
 /// A stopwatch that compiles to nothing without `std`.
@@ -527,7 +529,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         }
         self.times.grid_backward += w.lap();
         self.p2g_backward(state_in, g);
-        self.times.p2g_backward += w.lap();
     }
 }
 

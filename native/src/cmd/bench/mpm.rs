@@ -23,6 +23,11 @@ pub struct Args {
     /// Substeps per environment step (default: the scene's, 40).
     #[arg(long)]
     pub substeps: Option<usize>,
+    /// Time the forward and the backward this many times each and report the fastest run (and,
+    /// per stage, the fastest run of that stage): on a shared machine the minimum is the figure
+    /// least disturbed by other processes.
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
 }
 
 /// CPU time this process has used, in seconds (Linux `/proc/self/stat`; `None` elsewhere). Reported
@@ -39,6 +44,57 @@ fn cpu_seconds() -> Option<f64> {
 /// Environment steps of the episode whose checkpoint memory is reported (Folding's horizon).
 const HORIZON: usize = 250;
 
+/// One timed forward + backward run.
+struct Timed {
+    fwd: f64,
+    bwd: f64,
+    fwd_cpu: Option<f64>,
+    bwd_cpu: Option<f64>,
+    forward_stages: serde_json::Map<String, serde_json::Value>,
+    backward_stages: serde_json::Map<String, serde_json::Value>,
+    ep: Episode,
+    grads: dexdeform_core::mpm::EpisodeGrad,
+}
+
+impl Timed {
+    /// The faster of two runs (by forward and backward separately), with each stage's time the
+    /// smaller of the two.
+    fn min(self, o: Timed) -> Timed {
+        let minmap = |a: serde_json::Map<String, serde_json::Value>,
+                      b: &serde_json::Map<String, serde_json::Value>| {
+            a.into_iter()
+                .map(|(k, v)| {
+                    let x = v.as_f64().unwrap_or(f64::INFINITY);
+                    let y = b.get(&k).and_then(|v| v.as_f64()).unwrap_or(f64::INFINITY);
+                    (k, x.min(y).into())
+                })
+                .collect()
+        };
+        let omin = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        Timed {
+            fwd: self.fwd.min(o.fwd),
+            bwd: self.bwd.min(o.bwd),
+            fwd_cpu: omin(self.fwd_cpu, o.fwd_cpu),
+            bwd_cpu: omin(self.bwd_cpu, o.bwd_cpu),
+            forward_stages: minmap(self.forward_stages, &o.forward_stages),
+            backward_stages: minmap(self.backward_stages, &o.backward_stages),
+            ep: o.ep,
+            grads: o.grads,
+        }
+    }
+}
+
+/// Stage times as a JSON map (field name → seconds).
+fn stage_map(t: &dexdeform_core::mpm::StageTimes) -> Result<serde_json::Map<String, serde_json::Value>> {
+    match serde_json::to_value(t)? {
+        serde_json::Value::Object(m) => Ok(m),
+        other => anyhow::bail!("stage times serialised to {other}, not an object"),
+    }
+}
+
 fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
     let mut params = scene.params;
     if let Some(s) = a.substeps {
@@ -52,26 +108,54 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
     let mut warm = State::at_rest(scene.x.clone());
     sim.step(&mut warm, &scene.poses(0), &scene.poses(1), 0).context("warm-up step")?;
 
-    sim.reset_stage_times();
-    let mut ep = Episode::new_with_poses(State::at_rest(scene.x.clone()), scene.poses(0));
-    let t = Instant::now();
-    let c0 = cpu_seconds();
-    for k in 1..=a.steps {
-        ep.advance(&mut sim, &scene.poses(k)).with_context(|| format!("forward step {k}"))?;
-    }
-    let fwd = t.elapsed().as_secs_f64();
-    let c1 = cpu_seconds();
-    let forward_stages = sim.stage_times();
     let substeps = a.steps * params.substeps;
     let mut seed = State::zeros(n);
     for g in seed.x.iter_mut() {
         g[1] = 1.0 / n as f32;
     }
-    let t = Instant::now();
-    let grads = ep.backward(&mut sim, &[(a.steps, seed)]).context("backward")?;
-    let bwd = t.elapsed().as_secs_f64();
-    let c2 = cpu_seconds();
     let per = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| 1e3 * (b - a) / substeps as f64);
+    let mut best: Option<Timed> = None;
+    for _ in 0..a.repeat.max(1) {
+        sim.reset_stage_times();
+        let mut ep = Episode::new_with_poses(State::at_rest(scene.x.clone()), scene.poses(0));
+        let t = Instant::now();
+        let c0 = cpu_seconds();
+        for k in 1..=a.steps {
+            ep.advance(&mut sim, &scene.poses(k)).with_context(|| format!("forward step {k}"))?;
+        }
+        let fwd = t.elapsed().as_secs_f64();
+        let c1 = cpu_seconds();
+        let forward_stages = stage_map(&sim.stage_times())?;
+        sim.reset_stage_times();
+        let t = Instant::now();
+        let grads = ep.backward(&mut sim, &[(a.steps, seed.clone())]).context("backward")?;
+        let bwd = t.elapsed().as_secs_f64();
+        let c2 = cpu_seconds();
+        let run = Timed {
+            fwd,
+            bwd,
+            fwd_cpu: per(c0, c1),
+            bwd_cpu: per(c1, c2),
+            forward_stages,
+            backward_stages: stage_map(&sim.stage_times())?,
+            ep,
+            grads,
+        };
+        best = Some(match best {
+            None => run,
+            Some(b) => b.min(run),
+        });
+    }
+    let Timed { fwd, bwd, fwd_cpu, bwd_cpu, forward_stages, backward_stages, ep, grads } =
+        best.context("at least one timed run")?;
+    let stages: serde_json::Map<String, serde_json::Value> = forward_stages
+        .iter()
+        .map(|(k, v)| {
+            let sum =
+                v.as_f64().unwrap_or(0.0) + backward_stages.get(k).and_then(|b| b.as_f64()).unwrap_or(0.0);
+            (k.clone(), sum.into())
+        })
+        .collect();
     let pose_grad_norm: f64 = grads
         .poses
         .iter()
@@ -90,8 +174,9 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         "forward_ms_per_substep": 1e3 * fwd / substeps as f64,
         "backward_ms_per_substep": 1e3 * bwd / substeps as f64,
         "backward_over_forward": bwd / fwd,
-        "forward_cpu_ms_per_substep": per(c0, c1),
-        "backward_cpu_ms_per_substep": per(c1, c2),
+        "forward_cpu_ms_per_substep": fwd_cpu,
+        "backward_cpu_ms_per_substep": bwd_cpu,
+        "repeat": a.repeat.max(1),
         "active_nodes": sim.active_nodes(),
         "checkpoint_bytes": ep.checkpoint_bytes(),
         "checkpoint_bytes_per_env_step": state_bytes,
@@ -99,7 +184,8 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         "backward_scratch_bytes": (params.substeps + 1) * state_bytes + sim.tape_bytes(),
         "pose_grad_norm": pose_grad_norm.sqrt(),
         "forward_stage_seconds": forward_stages,
-        "stage_seconds": sim.stage_times(),
+        "backward_stage_seconds": backward_stages,
+        "stage_seconds": stages,
     }))
 }
 
