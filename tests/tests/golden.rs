@@ -52,7 +52,7 @@ portable_test! {
     }
 }
 
-const GOLDEN_MPM_PRESS: u64 = 0xc8d26da3f6b7a097;
+const GOLDEN_MPM_PRESS: u64 = 0x45af6596b2189ebe;
 
 portable_test! {
     /// The Sinkhorn score of two seeded 700-point clouds is the same f64 bits natively (AVX-512 or

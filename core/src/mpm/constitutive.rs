@@ -176,9 +176,10 @@ pub fn material_point_backward<T: Real>(
     let (u, v) = (mp.svd.u, mp.svd.v);
     let sn = mp.sigma_new;
     let (k, _) = stress_diag(&mt, sn);
-    // stress = U diag(k) Uᵀ.
-    let g_k = u.t().mul(g_stress).mul(u).diagonal();
-    let mut g_u = (g_stress + g_stress.t()).mul(u).mul(M3::diag(k));
+    // stress = U diag(k) Uᵀ: dL/dk = diag(Uᵀ G U), dL/dU = (G + Gᵀ) U diag(k).
+    let gsu = g_stress.mul(u);
+    let g_k = u.tmul_diagonal(gsu);
+    let mut g_u = (gsu + g_stress.t().mul(u)).mul_diag(k);
     let j = sn.0[0] * sn.0[1] * sn.0[2];
     let dj = V3([sn.0[1] * sn.0[2], sn.0[0] * sn.0[2], sn.0[0] * sn.0[1]]);
     let g_vol = (g_k.0[0] + g_k.0[1] + g_k.0[2]) * mt.lambda * (two * j - one);
@@ -191,9 +192,10 @@ pub fn material_point_backward<T: Real>(
     let mut g_trial = M3::zero();
     let g_sigma = if mp.yielded {
         // F_new = U diag(σn) Vᵀ.
-        g_u += g_f_new.mul(v).mul(M3::diag(sn));
-        g_v = g_f_new.t().mul(u).mul(M3::diag(sn));
-        g_sn += u.t().mul(g_f_new).mul(v).diagonal();
+        let gfv = g_f_new.mul(v);
+        g_u += gfv.mul_diag(sn);
+        g_v = g_f_new.t().mul(u).mul_diag(sn);
+        g_sn += u.tmul_diagonal(gfv);
         // σn = exp(ε − (1 − c/n) ε̂), c = τ_Y / 2μ.
         let sigma = mp.svd.sigma;
         let (hat, n) = (mp.eps_hat, mp.eps_hat_norm);

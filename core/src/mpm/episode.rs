@@ -141,7 +141,7 @@ impl<T: Real> Episode<T> {
             let (lo, hi) = g_poses.split_at_mut(k);
             let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);
             for s in (0..ns).rev() {
-                sim.substep_backward(&scratch[s], &mut g, start, end, s, g_start, g_end);
+                sim.substep_backward(&scratch[s], &scratch[s + 1], &mut g, start, end, s, g_start, g_end);
             }
         }
         if self.poses.is_empty() {

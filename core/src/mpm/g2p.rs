@@ -134,8 +134,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
 
     /// Adjoint of G2P: from `dL/d(state after)` in `g`, computes G2P's share of `dL/dx`, the
     /// `dL/dv_new`, `dL/dC_new` per particle, and scatters `dL/dvᵢ` into the particle blocks' local
-    /// buffers.
-    pub(crate) fn g2p_backward(&mut self, state: &State<T>, g: &State<T>) {
+    /// buffers. `v_out` is the velocity G2P gathered (the particles' velocity after the substep).
+    pub(crate) fn g2p_backward(&mut self, state: &State<T>, v_out: &[[T; 3]], g: &State<T>) {
         let n = state.len();
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
@@ -157,17 +157,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let (p, st, off) = (w.p, &w.st, w.off);
                 let x = V3(state.x[p]);
                 let w = &st.w;
-                // v exactly as the forward gathered it ([`gather_stencil`]'s order and rounding).
-                let mut v = V3::zero();
-                for ii in 0..3 {
-                    let mut sv = V3::zero();
-                    for jj in 0..3 {
-                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                        let (a, b, c) = (V3(win[row]), V3(win[row + 1]), V3(win[row + 2]));
-                        sv += (a.scale(w[2][0]) + b.scale(w[2][1]) + c.scale(w[2][2])).scale(w[1][jj]);
-                    }
-                    v += sv.scale(w[0][ii]);
-                }
+                let v = V3(v_out[p]);
                 let moved = x + v.scale(k.dt);
                 let gx_out = V3(g.x[p]);
                 let mut gxm = V3::zero();

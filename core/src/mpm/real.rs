@@ -332,6 +332,28 @@ impl<T: Real> M3<T> {
         }
         M3(r)
     }
+    /// `self · diag(d)`: column `j` scaled by `d[j]` (9 products instead of a full 27-product
+    /// matrix product).
+    #[inline(always)]
+    pub fn mul_diag(self, d: V3<T>) -> Self {
+        let mut r = self.0;
+        for row in r.iter_mut() {
+            for (e, s) in row.iter_mut().zip(d.0) {
+                *e *= s;
+            }
+        }
+        M3(r)
+    }
+    /// `diag(selfᵀ o)`: column-wise dot products (9 products instead of a full matrix product).
+    #[inline(always)]
+    pub fn tmul_diagonal(self, o: Self) -> V3<T> {
+        let (a, b) = (self.0, o.0);
+        V3([
+            a[0][0] * b[0][0] + a[1][0] * b[1][0] + a[2][0] * b[2][0],
+            a[0][1] * b[0][1] + a[1][1] * b[1][1] + a[2][1] * b[2][1],
+            a[0][2] * b[0][2] + a[1][2] * b[1][2] + a[2][2] * b[2][2],
+        ])
+    }
     /// Matrix–vector product.
     #[inline(always)]
     pub fn mulv(self, v: V3<T>) -> V3<T> {

@@ -494,12 +494,13 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             + self.tape_blocks.iter().map(Blocks::bytes).sum::<usize>()
     }
 
-    /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
-    /// before) on return; pose gradients are added to `g_start` / `g_end`. The substep's material
+    /// Reverse of one substep from `state_in` (which it turned into `state_out`): `g` holds
+    /// dL/d(state after the substep) on entry and dL/d(state before) on return; pose gradients are added to `g_start` / `g_end`. The substep's material
     /// points must have been recorded ([`Tape::Record`]) since the last adjoint of substep `s`.
     pub(crate) fn substep_backward(
         &mut self,
         state_in: &State<T>,
+        state_out: &State<T>,
         g: &mut State<T>,
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
@@ -509,7 +510,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     ) {
         self.prepare(state_in, start, end, s, Tape::Replay(s));
         let mut w = Watch::start();
-        self.g2p_backward(state_in, g);
+        self.g2p_backward(state_in, &state_out.v, g);
         self.times.g2p_backward += w.lap();
         let per_collider = self.grid_update_backward();
         let ns = T::from_f64(self.params.substeps as f64);

@@ -300,8 +300,11 @@ pub fn svd3_backward<T: Real>(s: &Svd<T>, gu: M3<T>, gsigma: V3<T>, gv: M3<T>) -
     }
     let ut = u.t();
     let vt = v.t();
-    let ku = ut.mul(gu) - gu.t().mul(u);
-    let kv = vt.mul(gv) - gv.t().mul(v);
+    // guᵀu = (uᵀgu)ᵀ bit for bit (the same products summed in the same order): one product each.
+    let au = ut.mul(gu);
+    let av = vt.mul(gv);
+    let ku = au - au.t();
+    let kv = av - av.t();
     let mut core = M3::diag(gsigma);
     for i in 0..3 {
         for j in 0..3 {
