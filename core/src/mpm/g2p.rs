@@ -4,10 +4,10 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
-use super::grid::{for_chunks, for_chunks4, for_windowed, node_in_local, LOCAL_NODES};
+use super::grid::{for_blocks, for_chunks4, for_windowed, gather_window, node_in_local, LOCAL_NODES};
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
-use super::sim::{Issue, ParticleAdj, Simulator, PARTICLE_CHUNK};
+use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
 
 /// Velocity and affine field a particle gathers from the grid.
@@ -132,31 +132,30 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         }
     }
 
-    /// Adjoint of G2P: from `dL/d(state after)` in `g`, computes G2P's share of `dL/dx`, the
-    /// `dL/dv_new`, `dL/dC_new` per particle, and scatters `dL/dvᵢ` into the particle blocks' local
-    /// buffers. `v_out` is the velocity G2P gathered (the particles' velocity after the substep).
+    /// Adjoint of G2P: from `dL/d(state after)` in `g`, computes G2P's share of `dL/dx` per particle
+    /// (in block order) and scatters `dL/dvᵢ` into the particle blocks' local buffers, one pass per
+    /// particle block. `v_out` is the velocity G2P gathered (the particles' velocity after the
+    /// substep).
     pub(crate) fn g2p_backward(&mut self, state: &State<T>, v_out: &[[T; 3]], g: &State<T>) {
         let n = state.len();
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let (blocks, nodes) = (&self.blocks, &self.nodes);
-        self.g_particles.resize(n, ParticleAdj::default());
-        // In block order (`g_particles[j]` belongs to particle `order[j]`), reading node velocities
-        // from each particle block's window.
+        self.g_particles.resize(n, V3::zero());
+        self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
         let get = |i: usize| nodes[i].v.0;
-        let xs = &state.x;
-        for_windowed(
-            blocks,
-            xs,
-            k.inv_dx,
-            PARTICLE_CHUNK,
-            &mut self.g_particles,
-            [T::ZERO; 3],
-            get,
-            |w, win, out| {
-                let (p, st, off) = (w.p, &w.st, w.off);
+        for_blocks(blocks, &mut self.g_local, &mut self.g_particles, &|slot, buf, gxs| {
+            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
+            gather_window(blocks, slot, get, [T::ZERO; 3], &mut win);
+            buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+            let bc = blocks.coords(blocks.pblocks[slot]);
+            let first = blocks.start[slot] as usize;
+            for (i, out) in gxs.iter_mut().enumerate() {
+                let p = blocks.order[first + i] as usize;
                 let x = V3(state.x[p]);
-                let w = &st.w;
+                let st = Stencil::new(x, k.inv_dx);
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                let (w, dw) = (&st.w, &st.dw);
                 let v = V3(v_out[p]);
                 let moved = x + v.scale(k.dt);
                 let gx_out = V3(g.x[p]);
@@ -168,13 +167,14 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 }
                 let g_v = V3(g.v[p]) + gxm.scale(k.dt);
                 let g_c = M3::from_array(g.c[p]);
-                // qᵢ = dL/dv + (4/dx) dL/dC (i − fx), built by adds; Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
+                // qᵢ = dL/dv + (4/dx) dL/dC (i − fx) = q0 + gc4 (i, j, k), built by adds; it is both
+                // what node i's velocity adjoint receives (times wᵢ) and what dL/dx sees through ∇wᵢ
+                // (Σ ∇wᵢ (vᵢ·qᵢ), summed separably: per row along k, per plane along j, then along
+                // i); Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
                 let gc4 = g_c.scale(four_inv_dx);
                 let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
                 let q0 = g_v - gc4.mulv(st.fx);
                 let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
-                // Σ ∇wᵢ (vᵢ·qᵢ), separably: per row along k, per plane along j, then along i.
-                let dw = &st.dw;
                 let mut gs = [T::ZERO; 3];
                 for ii in 0..3 {
                     let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
@@ -182,55 +182,33 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     for jj in 0..3 {
                         let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
                         let q1j = q0j + gcols[2];
+                        let q2j = q1j + gcols[2];
                         let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
                         let s0 = V3(win[row]).dot(q0j);
                         let s1 = V3(win[row + 1]).dot(q1j);
-                        let s2 = V3(win[row + 2]).dot(q1j + gcols[2]);
+                        let s2 = V3(win[row + 2]).dot(q2j);
                         let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
                         let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
                         p_ww += t_w * w[1][jj];
                         p_dw += t_w * dw[1][jj];
                         p_wd += t_d * w[1][jj];
-                    }
-                    gs[0] += p_ww * dw[0][ii];
-                    gs[1] += p_dw * w[0][ii];
-                    gs[2] += p_wd * w[0][ii];
-                }
-                let g_x = g_x0 + V3(gs).scale(k.inv_dx);
-                *out = ParticleAdj { g_x, g_v, g_c };
-            },
-        );
-        // Scatter dL/dvᵢ = wᵢ dL/dv + (4/dx) wᵢ dL/dC (i − fx).
-        let gp = &self.g_particles;
-        self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
-        for_chunks(&mut self.g_local, LOCAL_NODES, |slot, buf| {
-            buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
-            let bc = blocks.coords(blocks.pblocks[slot]);
-            let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
-            for (&p, &pa) in blocks.order[s..e].iter().zip(&gp[s..e]) {
-                let st = Stencil::new(V3(state.x[p as usize]), k.inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                // wᵢ (dL/dv + gc4 (i − fx)) = wᵢ (q0 + gc4 (i, j, k)): built by adds.
-                let gc4 = pa.g_c.scale(four_inv_dx);
-                let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
-                let q0 = pa.g_v - gc4.mulv(st.fx);
-                for ii in 0..3 {
-                    let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
-                    for jj in 0..3 {
-                        let qij = qi + gcols[1].scale(T::from_i32(jj as i32));
-                        let wij = st.w[0][ii] * st.w[1][jj];
-                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                        let wij = w[0][ii] * w[1][jj];
                         for kk in 0..3 {
-                            let val = (qij + gcols[2].scale(T::from_i32(kk as i32))).scale(wij * st.w[2][kk]);
+                            // (Rounds like the separate scatter pass this replaced: golden bits.)
+                            let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
+                            let val = q.scale(wij * w[2][kk]);
                             let d = &mut buf[row + kk];
                             d[0] += val.0[0];
                             d[1] += val.0[1];
                             d[2] += val.0[2];
                         }
                     }
+                    gs[0] += p_ww * dw[0][ii];
+                    gs[1] += p_dw * w[0][ii];
+                    gs[2] += p_wd * w[0][ii];
                 }
+                *out = g_x0 + V3(gs).scale(k.inv_dx);
             }
-            None::<Issue>
         });
     }
 }

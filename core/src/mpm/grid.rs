@@ -343,6 +343,45 @@ pub fn for_windowed<T: Real, V: Copy + Send + Sync, O: Send>(
     });
 }
 
+/// Runs `f(slot, buffer, entries)` for every particle block slot, in parallel with `rayon`: `buffer`
+/// is the slot's [`LOCAL_NODES`] chunk of `local`, `entries` the slot's particles' entries of `out`
+/// (one per particle, in block order). Each slot is one task, so results never depend on the
+/// thread count.
+#[inline]
+pub fn for_blocks<L: Send, O: Send>(
+    blocks: &Blocks,
+    local: &mut [L],
+    out: &mut [O],
+    f: &(impl Fn(usize, &mut [L], &mut [O]) + Sync + Send),
+) {
+    fn split<L: Send, O: Send>(
+        blocks: &Blocks,
+        slots: (usize, usize),
+        local: &mut [L],
+        out: &mut [O],
+        f: &(impl Fn(usize, &mut [L], &mut [O]) + Sync + Send),
+    ) {
+        let (s0, s1) = slots;
+        if s1 <= s0 + 1 {
+            if s1 > s0 {
+                f(s0, local, out);
+            }
+            return;
+        }
+        let m = (s0 + s1) / 2;
+        let (la, lb) = local.split_at_mut((m - s0) * LOCAL_NODES);
+        let (oa, ob) = out.split_at_mut((blocks.start[m] - blocks.start[s0]) as usize);
+        #[cfg(feature = "rayon")]
+        rayon::join(|| split(blocks, (s0, m), la, oa, f), || split(blocks, (m, s1), lb, ob, f));
+        #[cfg(not(feature = "rayon"))]
+        {
+            split(blocks, (s0, m), la, oa, f);
+            split(blocks, (m, s1), lb, ob, f);
+        }
+    }
+    split(blocks, (0, blocks.pblocks.len()), local, out, f);
+}
+
 /// Run `f(chunk_index, a_chunk)` over chunks of `a` of size `n`, in parallel with `rayon`.
 /// Returns the smallest error any chunk reported (by `key`), so errors are deterministic too.
 #[inline]

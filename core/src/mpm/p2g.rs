@@ -154,7 +154,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let (j, p, st, off) = (w.j, w.p, &w.st, w.off);
                 let mv = V3(state.v[p]).scale(mass);
                 let a = affine[p];
-                let mut g_x = gp[j].g_x;
+                let mut g_x = gp[j];
                 // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);
                 // Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ.
                 let adx = a.scale(dx);

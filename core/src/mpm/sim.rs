@@ -40,17 +40,6 @@ pub(crate) struct NodeAdj<T> {
     pub g_mv: V3<T>,
 }
 
-/// Adjoint scratch of one particle during the G2P backward pass.
-#[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct ParticleAdj<T> {
-    /// Partial dL/dx (G2P's share).
-    pub g_x: V3<T>,
-    /// dL/d(new velocity), including the advection term.
-    pub g_v: V3<T>,
-    /// dL/d(new C).
-    pub g_c: M3<T>,
-}
-
 /// Constants of the scene in the scalar type.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Consts<T> {
@@ -97,8 +86,8 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_local: Vec<[T; 3]>,
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
-    /// G2P adjoint per particle, in block order (`[j]` is particle `blocks.order[j]`).
-    pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    /// G2P's share of dL/dx per particle, in block order (`[j]` is particle `blocks.order[j]`).
+    pub(crate) g_particles: Vec<V3<T>>,
     /// P2G adjoint's grid side per particle, in block order.
     pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
     /// G2P's gathered velocity and `C`, in block order.
