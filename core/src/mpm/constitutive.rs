@@ -9,7 +9,7 @@
 //! pass took 1.6 → 0.9 ms per Folding substep); its tested error is ≤ 4e-6·(1 + ‖F‖).
 
 use super::real::{Real, M3, V3};
-use super::svd::{svd3, svd3_backward, Svd};
+use super::svd::{clamp_away, svd3, svd3_backward, Svd};
 
 /// Lower clip of the singular values before the logarithm (the original's `SIG_CLIP_EPS`).
 pub const SIGMA_CLIP: f64 = 0.05;
@@ -226,6 +226,320 @@ pub fn material_point_backward<T: Real>(
     (g_f, g_c)
 }
 
+/// Lane matrices of the batched material adjoint: entry `[row][col][lane]`.
+#[derive(Clone, Copy)]
+struct LM<T, const L: usize>([[[T; L]; 3]; 3]);
+/// Lane 3-vectors: entry `[component][lane]`.
+#[derive(Clone, Copy)]
+struct LV<T, const L: usize>([[T; L]; 3]);
+
+impl<T: Real, const L: usize> LM<T, L> {
+    #[inline(always)]
+    fn zero() -> Self {
+        LM([[[T::ZERO; L]; 3]; 3])
+    }
+    #[inline(always)]
+    fn load(m: &[M3<T>; L]) -> Self {
+        let mut r = Self::zero();
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    r.0[i][j][l] = m[l].0[i][j];
+                }
+            }
+        }
+        r
+    }
+    #[inline(always)]
+    fn store(&self, out: &mut [M3<T>; L]) {
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    out[l].0[i][j] = self.0[i][j][l];
+                }
+            }
+        }
+    }
+    #[inline(always)]
+    fn zip(self, o: Self, f: impl Fn(T, T) -> T) -> Self {
+        let mut r = self;
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    r.0[i][j][l] = f(self.0[i][j][l], o.0[i][j][l]);
+                }
+            }
+        }
+        r
+    }
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        self.zip(o, |a, b| a + b)
+    }
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        self.zip(o, |a, b| a - b)
+    }
+    #[inline(always)]
+    fn t(self) -> Self {
+        let mut r = self;
+        for i in 0..3 {
+            for j in 0..3 {
+                r.0[i][j] = self.0[j][i];
+            }
+        }
+        r
+    }
+    /// Matrix product, per lane in [`M3::mul`]'s order.
+    #[inline(always)]
+    fn mul(self, o: Self) -> Self {
+        let (a, b) = (&self.0, &o.0);
+        let mut r = Self::zero();
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    r.0[i][j][l] =
+                        a[i][0][l] * b[0][j][l] + a[i][1][l] * b[1][j][l] + a[i][2][l] * b[2][j][l];
+                }
+            }
+        }
+        r
+    }
+    /// [`M3::mul_diag`] per lane.
+    #[inline(always)]
+    fn mul_diag(self, d: &LV<T, L>) -> Self {
+        let mut r = self;
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    r.0[i][j][l] = self.0[i][j][l] * d.0[j][l];
+                }
+            }
+        }
+        r
+    }
+    /// [`M3::tmul_diagonal`] per lane.
+    #[inline(always)]
+    fn tmul_diagonal(&self, o: &Self) -> LV<T, L> {
+        let (a, b) = (&self.0, &o.0);
+        let mut r = LV([[T::ZERO; L]; 3]);
+        for j in 0..3 {
+            for l in 0..L {
+                r.0[j][l] = a[0][j][l] * b[0][j][l] + a[1][j][l] * b[1][j][l] + a[2][j][l] * b[2][j][l];
+            }
+        }
+        r
+    }
+    #[inline(always)]
+    fn scale(self, s: T) -> Self {
+        let mut r = self;
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..L {
+                    r.0[i][j][l] = self.0[i][j][l] * s;
+                }
+            }
+        }
+        r
+    }
+}
+
+/// [`material_point_backward`] for `L` particles at once, one per lane, with the same operations in
+/// the same order per lane (so the same bits; branches become per-lane selects), laid out so that
+/// each operation is an `L`-wide loop the compiler turns into SIMD instructions. Returns
+/// `(dL/dF, dL/dC)` per lane in `g_f`, `g_c`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn material_point_backward_lanes_impl<T: Real, const L: usize>(
+    f: &[M3<T>; L],
+    c: &[M3<T>; L],
+    dt: T,
+    lame: &[&Lame; L],
+    mp: &[MaterialRecord<T>; L],
+    g_f_new: &[M3<T>; L],
+    g_stress: &[M3<T>; L],
+    g_f: &mut [M3<T>; L],
+    g_c: &mut [M3<T>; L],
+) {
+    let (one, two, three) = (T::ONE, T::from_f64(2.0), T::from_f64(3.0));
+    let z = [T::ZERO; L];
+    let mut two_mu = z;
+    let mut lambda = z;
+    let mut cy = z;
+    let mut yielded = [false; L];
+    for l in 0..L {
+        let m = LameT::<T>::new(lame[l]);
+        two_mu[l] = m.two_mu;
+        lambda[l] = m.lambda;
+        cy[l] = m.cy;
+        yielded[l] = mp[l].yielded;
+    }
+    let u = LM::load(&core::array::from_fn(|l| mp[l].svd.u));
+    let v = LM::load(&core::array::from_fn(|l| mp[l].svd.v));
+    let sn: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].sigma_new.0[i])));
+    let sigma: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].svd.sigma.0[i])));
+    let hat: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].eps_hat.0[i])));
+    let n: [T; L] = core::array::from_fn(|l| mp[l].eps_hat_norm);
+    let gs_m = LM::load(g_stress);
+    let gfn = LM::load(g_f_new);
+    // stress_diag.
+    let mut j = z;
+    let mut k = LV([z; 3]);
+    for l in 0..L {
+        j[l] = sn.0[0][l] * sn.0[1][l] * sn.0[2][l];
+        let vol = lambda[l] * j[l] * (j[l] - one);
+        for i in 0..3 {
+            k.0[i][l] = two_mu[l] * (sn.0[i][l] - one) * sn.0[i][l] + vol;
+        }
+    }
+    let gsu = gs_m.mul(u);
+    let g_k = u.tmul_diagonal(&gsu);
+    let mut g_u = gsu.add(gs_m.t().mul(u)).mul_diag(&k);
+    let mut g_sn = LV([z; 3]);
+    for l in 0..L {
+        let dj = [sn.0[1][l] * sn.0[2][l], sn.0[0][l] * sn.0[2][l], sn.0[0][l] * sn.0[1][l]];
+        let g_vol = (g_k.0[0][l] + g_k.0[1][l] + g_k.0[2][l]) * lambda[l] * (two * j[l] - one);
+        for i in 0..3 {
+            g_sn.0[i][l] = g_k.0[i][l] * two_mu[l] * (two * sn.0[i][l] - one) + g_vol * dj[i];
+        }
+    }
+    // Yielded lanes: F_new = U diag(σn) Vᵀ and the return mapping.
+    let gfv = gfn.mul(v);
+    let g_u_y = g_u.add(gfv.mul_diag(&sn));
+    let g_v_y = gfn.t().mul(u).mul_diag(&sn);
+    let d_sn = u.tmul_diagonal(&gfv);
+    let clip = T::from_f64(SIGMA_CLIP);
+    let mut g_sigma = LV([z; 3]);
+    for l in 0..L {
+        let g_sn_y = [g_sn.0[0][l] + d_sn.0[0][l], g_sn.0[1][l] + d_sn.0[1][l], g_sn.0[2][l] + d_sn.0[2][l]];
+        let g_en = [g_sn_y[0] * sn.0[0][l], g_sn_y[1] * sn.0[1][l], g_sn_y[2] * sn.0[2][l]];
+        let h = [hat.0[0][l], hat.0[1][l], hat.0[2][l]];
+        let nl = n[l];
+        let f_hat = cy[l] / nl - one;
+        let mut g_hat = [g_en[0] * f_hat, g_en[1] * f_hat, g_en[2] * f_hat];
+        let g_n = -cy[l] / (nl * nl) * (h[0] * g_en[0] + h[1] * g_en[1] + h[2] * g_en[2]);
+        let s = g_n / nl;
+        for i in 0..3 {
+            g_hat[i] += h[i] * s;
+        }
+        let mean = (g_hat[0] + g_hat[1] + g_hat[2]) / three;
+        for i in 0..3 {
+            let g_eps = g_en[i] + (g_hat[i] - mean);
+            let gs = if sigma.0[i][l] >= clip { g_eps / sigma.0[i][l] } else { T::ZERO };
+            g_sigma.0[i][l] = if yielded[l] { gs } else { g_sn.0[i][l] };
+        }
+    }
+    let mut g_v = LM::zero();
+    for r in 0..3 {
+        for cc in 0..3 {
+            for l in 0..L {
+                if yielded[l] {
+                    g_u.0[r][cc][l] = g_u_y.0[r][cc][l];
+                    g_v.0[r][cc][l] = g_v_y.0[r][cc][l];
+                }
+            }
+        }
+    }
+    // svd3_backward, per lane.
+    let mut ff = [[z; 3]; 3];
+    for (i, jx) in [(0usize, 1usize), (0, 2), (1, 2)] {
+        for l in 0..L {
+            let d = sigma.0[jx][l] * sigma.0[jx][l] - sigma.0[i][l] * sigma.0[i][l];
+            let fij = T::ONE / clamp_away(d);
+            ff[i][jx][l] = fij;
+            ff[jx][i][l] = if d == T::ZERO { fij } else { -fij };
+        }
+    }
+    let (ut, vt) = (u.t(), v.t());
+    let au = ut.mul(g_u);
+    let av = vt.mul(g_v);
+    let ku = au.sub(au.t());
+    let kv = av.sub(av.t());
+    let mut core_m = LM::zero();
+    for i in 0..3 {
+        for jx in 0..3 {
+            for l in 0..L {
+                core_m.0[i][jx][l] = if i == jx {
+                    g_sigma.0[i][l]
+                } else {
+                    T::ZERO
+                        + (ff[i][jx][l] * ku.0[i][jx][l] * sigma.0[jx][l]
+                            + sigma.0[i][l] * ff[i][jx][l] * kv.0[i][jx][l])
+                };
+            }
+        }
+    }
+    let svd_g = u.mul(core_m).mul(vt);
+    // g_trial = (non-yielded: dL/dF_new) + the SVD's adjoint.
+    let mut g_trial = svd_g;
+    for r in 0..3 {
+        for cc in 0..3 {
+            for l in 0..L {
+                let base = if yielded[l] { T::ZERO } else { gfn.0[r][cc][l] };
+                g_trial.0[r][cc][l] = base + svd_g.0[r][cc][l];
+            }
+        }
+    }
+    let mut a = LM::load(c).scale(dt);
+    for i in 0..3 {
+        for l in 0..L {
+            a.0[i][i][l] = one + a.0[i][i][l];
+        }
+    }
+    // Identity + c·dt: off-diagonal entries are 0 + c·dt in the scalar code.
+    for i in 0..3 {
+        for jx in 0..3 {
+            if i != jx {
+                for l in 0..L {
+                    a.0[i][jx][l] = T::ZERO + a.0[i][jx][l];
+                }
+            }
+        }
+    }
+    a.t().mul(g_trial).store(g_f);
+    g_trial.mul(LM::load(f).t()).scale(dt).store(g_c);
+}
+
+/// [`material_point_backward_lanes_impl`] compiled for the widest SIMD the CPU has (IEEE add, mul,
+/// div give the same bits at any width and nothing is fused, so the path does not change results).
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn material_point_backward_lanes<T: Real, const L: usize>(
+    f: &[M3<T>; L],
+    c: &[M3<T>; L],
+    dt: T,
+    lame: &[&Lame; L],
+    mp: &[MaterialRecord<T>; L],
+    g_f_new: &[M3<T>; L],
+    g_stress: &[M3<T>; L],
+    g_f: &mut [M3<T>; L],
+    g_c: &mut [M3<T>; L],
+) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        #[target_feature(enable = "avx512f")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx512<T: Real, const L: usize>(
+            f: &[M3<T>; L],
+            c: &[M3<T>; L],
+            dt: T,
+            lame: &[&Lame; L],
+            mp: &[MaterialRecord<T>; L],
+            g_f_new: &[M3<T>; L],
+            g_stress: &[M3<T>; L],
+            g_f: &mut [M3<T>; L],
+            g_c: &mut [M3<T>; L],
+        ) {
+            material_point_backward_lanes_impl(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c)
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { avx512(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c) };
+        }
+    }
+    material_point_backward_lanes_impl(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -283,6 +597,41 @@ mod tests {
             }
         }
         assert!(seen[0] >= 5 && seen[1] >= 5, "both regimes exercised: {seen:?}");
+    }
+
+    /// The batched adjoint gives every lane the scalar adjoint's bits (f32 and f64, both regimes,
+    /// mixed materials, a short group).
+    #[test]
+    fn material_adjoint_lanes_match_scalar_bits() {
+        fn check<T: Real>(rng: &mut Pcg32) {
+            let soft = Lame::from_young(4000.0, 0.2, 1e9);
+            let hard = Lame::from_young(4000.0, 0.2, 50.0);
+            let m = |r: &mut Pcg32, s: f64| {
+                M3::<T>::from_array(core::array::from_fn(|_| T::from_f64(s * (2.0 * r.uniform_f64() - 1.0))))
+            };
+            let f: [M3<T>; 16] = core::array::from_fn(|_| M3::identity() + m(rng, 0.25));
+            let c: [M3<T>; 16] = core::array::from_fn(|_| m(rng, 20.0));
+            let lame: [&Lame; 16] = core::array::from_fn(|l| if l % 3 == 0 { &soft } else { &hard });
+            let dt = T::from_f64(5e-4);
+            let rec: [MaterialRecord<T>; 16] =
+                core::array::from_fn(|l| material_point(f[l], c[l], dt, lame[l]).record());
+            let ga: [M3<T>; 16] = core::array::from_fn(|_| m(rng, 1.0));
+            let gb: [M3<T>; 16] = core::array::from_fn(|_| m(rng, 1e-3));
+            let (mut gf, mut gc) = ([M3::zero(); 16], [M3::zero(); 16]);
+            material_point_backward_lanes(&f, &c, dt, &lame, &rec, &ga, &gb, &mut gf, &mut gc);
+            assert!(rec.iter().any(|r| r.yielded) && rec.iter().any(|r| !r.yielded));
+            for l in 0..16 {
+                let (sf, sc) = material_point_backward(f[l], c[l], dt, lame[l], &rec[l], ga[l], gb[l]);
+                let bits = |m: M3<T>| m.to_array().map(|e| e.to_f64().to_bits());
+                assert_eq!(bits(sf), bits(gf[l]), "dL/dF lane {l}");
+                assert_eq!(bits(sc), bits(gc[l]), "dL/dC lane {l}");
+            }
+        }
+        let mut rng = Pcg32::new(5, 2);
+        for _ in 0..4 {
+            check::<f32>(&mut rng);
+            check::<f64>(&mut rng);
+        }
     }
 
     #[test]

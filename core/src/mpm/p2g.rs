@@ -5,7 +5,7 @@
 //! `mᵢ += wᵢ m`, `(mv)ᵢ += wᵢ (m v + A (xᵢ − x))`.
 
 use super::constitutive::{
-    material_point, material_point_backward, material_point_from_svd, trial, MaterialRecord,
+    material_point, material_point_backward_lanes, material_point_from_svd, trial, Lame, MaterialRecord,
 };
 use super::grid::{
     for_chunks, for_chunks2, for_chunks3, for_chunks4, for_windowed, node_in_local, LOCAL_NODES,
@@ -26,6 +26,9 @@ pub(crate) struct ScatterAdj<T> {
     /// dL/d(affine term).
     pub g_a: M3<T>,
 }
+
+/// Particles per group of the batched material adjoint (one AVX-512 register of `f32`).
+const MATERIAL_LANES: usize = 16;
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
@@ -223,20 +226,36 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // Material side, in particle order.
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
         let State { x: gx, v: gv, f: gf, c: gc } = g;
+        // In groups of MATERIAL_LANES particles, one per SIMD lane (a short group repeats its first
+        // particle in the spare lanes and ignores them).
         for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
-            for i in 0..gx.len() {
-                let p = ci * PARTICLE_CHUNK + i;
-                let ScatterAdj { g_x, g_v, g_a } = sa[rank[p] as usize];
-                let f = M3::from_array(state.f[p]);
-                let c = M3::from_array(state.c[p]);
-                let g_stress = g_a.scale(ss);
-                let g_fnew = M3::from_array(gf[i]);
-                let (g_f, g_c) =
-                    material_point_backward(f, c, dt, &lame[objects[p] as usize], &mps[p], g_fnew, g_stress);
-                gx[i] = g_x.0;
-                gv[i] = g_v.0;
-                gf[i] = g_f.to_array();
-                gc[i] = (g_a.scale(mass) + g_c).to_array();
+            let mut i = 0;
+            while i < gx.len() {
+                let w = (gx.len() - i).min(MATERIAL_LANES);
+                let at = |l: usize| i + if l < w { l } else { 0 };
+                let adj: [ScatterAdj<T>; MATERIAL_LANES] =
+                    core::array::from_fn(|l| sa[rank[ci * PARTICLE_CHUNK + at(l)] as usize]);
+                let f: [M3<T>; MATERIAL_LANES] =
+                    core::array::from_fn(|l| M3::from_array(state.f[ci * PARTICLE_CHUNK + at(l)]));
+                let c: [M3<T>; MATERIAL_LANES] =
+                    core::array::from_fn(|l| M3::from_array(state.c[ci * PARTICLE_CHUNK + at(l)]));
+                let lm: [&Lame; MATERIAL_LANES] =
+                    core::array::from_fn(|l| &lame[objects[ci * PARTICLE_CHUNK + at(l)] as usize]);
+                let rec: [MaterialRecord<T>; MATERIAL_LANES] =
+                    core::array::from_fn(|l| mps[ci * PARTICLE_CHUNK + at(l)]);
+                let g_fnew: [M3<T>; MATERIAL_LANES] = core::array::from_fn(|l| M3::from_array(gf[at(l)]));
+                let g_stress: [M3<T>; MATERIAL_LANES] = core::array::from_fn(|l| adj[l].g_a.scale(ss));
+                let mut g_f = [M3::zero(); MATERIAL_LANES];
+                let mut g_c = [M3::zero(); MATERIAL_LANES];
+                material_point_backward_lanes(&f, &c, dt, &lm, &rec, &g_fnew, &g_stress, &mut g_f, &mut g_c);
+                for l in 0..w {
+                    let ScatterAdj { g_x, g_v, g_a } = adj[l];
+                    gx[i + l] = g_x.0;
+                    gv[i + l] = g_v.0;
+                    gf[i + l] = g_f[l].to_array();
+                    gc[i + l] = (g_a.scale(mass) + g_c[l]).to_array();
+                }
+                i += w;
             }
             None::<Issue>
         });

@@ -275,8 +275,9 @@ pub fn svd3<T: Real>(a: M3<T>) -> Svd<T> {
     svd3_lanes::<T, 1>(&[a])[0]
 }
 
+/// `a` moved away from zero to at least the adjoint's clamp, keeping its sign (`+` for zero).
 #[inline(always)]
-fn clamp_away<T: Real>(a: T) -> T {
+pub(crate) fn clamp_away<T: Real>(a: T) -> T {
     let c = T::from_f64(GRAD_CLAMP);
     if a >= T::ZERO {
         a.max(c)
