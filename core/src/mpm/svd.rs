@@ -97,7 +97,14 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     type L<T, const W: usize> = [T; W];
     #[inline(always)]
     fn map<T: Real, const W: usize>(f: impl Fn(usize) -> T) -> L<T, W> {
-        core::array::from_fn(f)
+        // A plain loop, not `core::array::from_fn`: whether the latter's `try_from_fn` got inlined
+        // into the AVX-512 copy depended on unrelated code elsewhere in the crate (when not, every
+        // lane ran through a call in baseline SSE: the material pass took 2.1 ms, not 1.0).
+        let mut r = [T::ZERO; W];
+        for (l, e) in r.iter_mut().enumerate() {
+            *e = f(l);
+        }
+        r
     }
     let (zero, one) = (T::ZERO, T::ONE);
     let two = T::from_f64(2.0);
@@ -195,7 +202,10 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     };
     let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
     for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
-        let c: [bool; W] = core::array::from_fn(|l| rho[i][l] < rho[j][l]);
+        let mut c = [false; W];
+        for (l, e) in c.iter_mut().enumerate() {
+            *e = rho[i][l] < rho[j][l];
+        }
         for m in [&mut b, &mut v] {
             for row in m.iter_mut() {
                 let (x, y) = (row[i], row[j]);
