@@ -40,17 +40,6 @@ pub(crate) struct NodeAdj<T> {
     pub g_mv: V3<T>,
 }
 
-/// Adjoint scratch of one particle during the G2P backward pass.
-#[derive(Clone, Copy, Debug, Default)]
-pub(crate) struct ParticleAdj<T> {
-    /// Partial dL/dx (G2P's share).
-    pub g_x: V3<T>,
-    /// dL/d(new velocity), including the advection term.
-    pub g_v: V3<T>,
-    /// dL/d(new C).
-    pub g_c: M3<T>,
-}
-
 /// Constants of the scene in the scalar type.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Consts<T> {
@@ -97,8 +86,8 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_local: Vec<[T; 3]>,
     pub(crate) g_nodes: Vec<NodeAdj<T>>,
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
-    /// G2P adjoint per particle, in block order (`[j]` is particle `blocks.order[j]`).
-    pub(crate) g_particles: Vec<ParticleAdj<T>>,
+    /// G2P's share of dL/dx per particle, in block order (`[j]` is particle `blocks.order[j]`).
+    pub(crate) g_particles: Vec<V3<T>>,
     /// P2G adjoint's grid side per particle, in block order.
     pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
     /// G2P's gathered velocity and `C`, in block order.
@@ -144,8 +133,10 @@ pub struct StageTimes {
     pub g2p_backward: f64,
     /// Adjoint of the grid update and contact.
     pub grid_backward: f64,
-    /// Adjoint of P2G and of the material point (incl. the SVD's).
+    /// Adjoint of P2G's grid side (node adjoints to particle and affine-term adjoints).
     pub p2g_backward: f64,
+    /// Adjoint of the material point (return mapping, stress, the SVD's).
+    pub material_backward: f64,
 }
 
 /// A stopwatch that compiles to nothing without `std`.
@@ -492,12 +483,13 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             + self.tape_blocks.iter().map(Blocks::bytes).sum::<usize>()
     }
 
-    /// Reverse of one substep: `g` holds dL/d(state after the substep) on entry and dL/d(state
-    /// before) on return; pose gradients are added to `g_start` / `g_end`. The substep's material
+    /// Reverse of one substep from `state_in` (which it turned into `state_out`): `g` holds
+    /// dL/d(state after the substep) on entry and dL/d(state before) on return; pose gradients are added to `g_start` / `g_end`. The substep's material
     /// points must have been recorded ([`Tape::Record`]) since the last adjoint of substep `s`.
     pub(crate) fn substep_backward(
         &mut self,
         state_in: &State<T>,
+        state_out: &State<T>,
         g: &mut State<T>,
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
@@ -507,7 +499,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     ) {
         self.prepare(state_in, start, end, s, Tape::Replay(s));
         let mut w = Watch::start();
-        self.g2p_backward(state_in, g);
+        self.g2p_backward(state_in, &state_out.v, g);
         self.times.g2p_backward += w.lap();
         let per_collider = self.grid_update_backward();
         let ns = T::from_f64(self.params.substeps as f64);
@@ -527,7 +519,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         }
         self.times.grid_backward += w.lap();
         self.p2g_backward(state_in, g);
-        self.times.p2g_backward += w.lap();
     }
 }
 
