@@ -109,6 +109,6 @@ impl OccupancyDecoder {
             net = (net + fc_c.forward(&c)?)?;
             net = block.forward(&net)?;
         }
-        self.fc_out.forward(&net.relu()?)
+        self.fc_out.forward(&super::activation::relu(&net)?)
     }
 }

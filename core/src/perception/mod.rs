@@ -7,6 +7,7 @@
 //! minutes. The custom operations (plane scatter/gather, bilinear sampling, pooling) are in [`ops`],
 //! each with a gradient check.
 
+pub mod activation;
 pub mod checkpoint;
 pub mod conv;
 pub mod data;

@@ -13,6 +13,8 @@ use alloc::vec::Vec;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use super::activation::relu;
+
 /// The three canonical planes in ConvONet's order, as pairs of coordinate axes (first → W, second → H).
 pub const PLANE_AXES: [(usize, usize); 3] = [(0, 2), (0, 1), (1, 2)];
 
@@ -261,9 +263,7 @@ impl ConvGemm {
     /// The convolution of `x` read through `dilate` (1: plain; 2: zeros inserted after every row and
     /// column, making this the stride-2 transposed convolution of [`UpConv3x3`]).
     fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
-        let o = self.weight.dim(0)?;
-        super::conv::conv2d(x, &self.weight, self.stride, dilate)?
-            .broadcast_add(&self.bias.reshape((1, o, 1, 1))?)
+        super::conv::conv2d_bias(x, &self.weight, &self.bias, self.stride, dilate)
     }
 }
 
@@ -374,8 +374,8 @@ impl ResnetBlockFc {
 
 impl Module for ResnetBlockFc {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let net = self.fc_0.forward(&x.relu()?)?;
-        let dx = self.fc_1.forward(&net.relu()?)?;
+        let net = self.fc_0.forward(&relu(x)?)?;
+        let dx = self.fc_1.forward(&relu(&net)?)?;
         match &self.shortcut {
             Some(s) => s.forward(x)? + dx,
             None => x + dx,

@@ -93,7 +93,7 @@ pub struct SceneVae {
 }
 
 fn leaky(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::leaky_relu(x, 0.01)
+    super::activation::leaky_relu(x, 0.01)
 }
 
 impl SceneVae {

@@ -124,7 +124,7 @@ impl Module for Mlp {
         for (i, l) in self.layers.iter().enumerate() {
             h = l.forward(&h)?;
             if i + 1 < self.layers.len() {
-                h = h.relu()?;
+                h = crate::perception::activation::relu(&h)?;
             }
         }
         Ok(h)
