@@ -12,6 +12,7 @@ use std::path::Path;
 
 use candle_core::Shape;
 use candle_core::{backprop::GradStore, DType, Device, Result as CResult, Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, WithDType};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};
 
@@ -290,8 +291,9 @@ impl Adam {
 
     /// Adam over named variables.
     pub fn from_vars(params: Vec<(String, Var)>, lr: f64) -> CResult<Self> {
-        let m = params.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<CResult<Vec<_>>>()?;
-        let v = m.clone();
+        // Separate zero buffers: the moments are updated in place.
+        let zeros = || params.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<CResult<Vec<_>>>();
+        let (m, v) = (zeros()?, zeros()?);
         Ok(Self { params, m, v, step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 })
     }
 
@@ -300,20 +302,29 @@ impl Adam {
         self.step
     }
 
-    /// One update from `grads`; variables without a gradient are left alone.
+    /// One update from `grads`; variables without a gradient are left alone. Moments and weights
+    /// are updated in place (three passes per tensor, no temporaries), with the arithmetic of the
+    /// composed candle form `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
+    /// `w ← w − lr·(m/c₁)/(√(v/c₂) + ε)` operation for operation, so the results are the same bits.
     pub fn step(&mut self, grads: &GradStore) -> CResult<()> {
         self.step += 1;
         let t = self.step as i32;
         let c1 = 1.0 - self.beta1.powi(t);
         let c2 = 1.0 - self.beta2.powi(t);
-        for (i, (_, var)) in self.params.iter().enumerate() {
+        for (i, (name, var)) in self.params.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let upd = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (upd * self.lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            if g.dims() != var.dims() {
+                candle_core::bail!(
+                    "Adam: gradient of `{name}` is {:?}, the variable {:?}",
+                    g.dims(),
+                    var.dims()
+                );
+            }
+            let g = g.contiguous()?;
+            self.m[i].inplace_op2(&g, &Moment { decay: self.beta1, square: false })?;
+            self.v[i].inplace_op2(&g, &Moment { decay: self.beta2, square: true })?;
+            let apply = AdamApply { inv_c1: 1.0 / c1, inv_c2: 1.0 / c2, eps: self.eps, lr: self.lr };
+            var.as_tensor().inplace_op3(&self.m[i], &self.v[i], &apply)?;
         }
         Ok(())
     }
@@ -322,8 +333,9 @@ impl Adam {
     pub fn state(&self) -> CResult<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for (i, (name, _)) in self.params.iter().enumerate() {
-            out.insert(alloc::format!("{OPTIMIZER_PREFIX}m.{name}"), self.m[i].clone());
-            out.insert(alloc::format!("{OPTIMIZER_PREFIX}v.{name}"), self.v[i].clone());
+            // Copies: the live moments change in place at the next step.
+            out.insert(alloc::format!("{OPTIMIZER_PREFIX}m.{name}"), self.m[i].copy()?);
+            out.insert(alloc::format!("{OPTIMIZER_PREFIX}v.{name}"), self.v[i].copy()?);
         }
         // The step count as f64 (exact below 2^53).
         out.insert(alloc::format!("{OPTIMIZER_PREFIX}step"), Tensor::new(&[self.step as f64], &Device::Cpu)?);
@@ -334,15 +346,166 @@ impl Adam {
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> CResult<()> {
         for (i, (name, var)) in self.params.iter().enumerate() {
             if let Some(m) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}m.{name}")) {
-                self.m[i] = m.to_dtype(var.dtype())?;
+                self.m[i] = Self::moment(name, var, m)?;
             }
             if let Some(v) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}v.{name}")) {
-                self.v[i] = v.to_dtype(var.dtype())?;
+                self.v[i] = Self::moment(name, var, v)?;
             }
         }
         if let Some(s) = state.get(&alloc::format!("{OPTIMIZER_PREFIX}step")) {
             self.step = s.to_vec1::<f64>()?[0] as u64;
         }
         Ok(())
+    }
+
+    /// A saved moment as a private contiguous buffer of the variable's shape and dtype.
+    fn moment(name: &str, var: &Var, saved: &Tensor) -> CResult<Tensor> {
+        if saved.dims() != var.dims() {
+            candle_core::bail!(
+                "Adam state: moment of `{name}` is {:?}, the variable {:?}",
+                saved.dims(),
+                var.dims()
+            );
+        }
+        saved.to_dtype(var.dtype())?.copy()
+    }
+}
+
+/// `a·mul + add` in the element type: candle's affine, which the composed Adam used for every
+/// scalar product (kept so that the in-place update gives the same bits).
+#[inline]
+fn affine<T: WithDType>(a: T, mul: T, add: T) -> T {
+    a * mul + add
+}
+
+/// The element types Adam updates in place.
+trait AdamFloat: WithDType {
+    fn sqrt(self) -> Self;
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
+}
+
+impl AdamFloat for f32 {
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
+        match s {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+impl AdamFloat for f64 {
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
+        match s {
+            CpuStorage::F64(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+fn contiguous_mut<'a, T: AdamFloat>(s: &'a mut CpuStorage, l: &Layout) -> CResult<&'a mut [T]> {
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("Adam: state must be contiguous") };
+    match T::storage_mut(s) {
+        Some(v) => Ok(&mut v[a..b]),
+        None => candle_core::bail!("Adam: weight and gradient dtypes differ"),
+    }
+}
+
+fn contiguous_ref<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> CResult<&'a [T]> {
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("Adam: input must be contiguous") };
+    Ok(&s.as_slice::<T>()?[a..b])
+}
+
+/// In place on a moment: `m ← m·decay + g·(1 − decay)`, or with `g²` when `square`.
+struct Moment {
+    decay: f64,
+    square: bool,
+}
+
+impl Moment {
+    fn run<T: WithDType>(&self, m: &mut [T], g: &[T]) -> CResult<()> {
+        if m.len() != g.len() {
+            candle_core::bail!("Adam: moment of {} for a gradient of {}", m.len(), g.len());
+        }
+        let (d, e, zero) = (T::from_f64(self.decay), T::from_f64(1.0 - self.decay), T::from_f64(0.0));
+        for (m, &g) in m.iter_mut().zip(g) {
+            let g = if self.square { g * g } else { g };
+            *m = affine(*m, d, zero) + affine(g, e, zero);
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "adam-moment"
+    }
+
+    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, g: &CpuStorage, gl: &Layout) -> CResult<()> {
+        match g {
+            CpuStorage::F32(_) => self.run(contiguous_mut::<f32>(dst, dst_l)?, contiguous_ref::<f32>(g, gl)?),
+            CpuStorage::F64(_) => self.run(contiguous_mut::<f64>(dst, dst_l)?, contiguous_ref::<f64>(g, gl)?),
+            _ => candle_core::bail!("Adam: f32 or f64 only"),
+        }
+    }
+}
+
+/// In place on a weight: `w ← w − lr·(m·inv_c1)/(√(v·inv_c2) + ε)`.
+struct AdamApply {
+    inv_c1: f64,
+    inv_c2: f64,
+    eps: f64,
+    lr: f64,
+}
+
+impl AdamApply {
+    fn run<T: AdamFloat>(&self, w: &mut [T], m: &[T], v: &[T]) -> CResult<()> {
+        if w.len() != m.len() || w.len() != v.len() {
+            candle_core::bail!("Adam: weight of {} with moments of {} and {}", w.len(), m.len(), v.len());
+        }
+        let (c1, c2, eps, lr) =
+            (T::from_f64(self.inv_c1), T::from_f64(self.inv_c2), T::from_f64(self.eps), T::from_f64(self.lr));
+        let (zero, one) = (T::from_f64(0.0), T::from_f64(1.0));
+        for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
+            let den = affine(AdamFloat::sqrt(affine(v, c2, zero)), one, eps);
+            let upd = affine(m, c1, zero) / den;
+            *w -= affine(upd, lr, zero);
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp3 for AdamApply {
+    fn name(&self) -> &'static str {
+        "adam-apply"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut CpuStorage,
+        dst_l: &Layout,
+        m: &CpuStorage,
+        ml: &Layout,
+        v: &CpuStorage,
+        vl: &Layout,
+    ) -> CResult<()> {
+        match m {
+            CpuStorage::F32(_) => self.run(
+                contiguous_mut::<f32>(dst, dst_l)?,
+                contiguous_ref::<f32>(m, ml)?,
+                contiguous_ref::<f32>(v, vl)?,
+            ),
+            CpuStorage::F64(_) => self.run(
+                contiguous_mut::<f64>(dst, dst_l)?,
+                contiguous_ref::<f64>(m, ml)?,
+                contiguous_ref::<f64>(v, vl)?,
+            ),
+            _ => candle_core::bail!("Adam: f32 or f64 only"),
+        }
     }
 }

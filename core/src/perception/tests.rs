@@ -235,3 +235,45 @@ fn vae_decoder_gradient_matches_central_differences() {
     }
     assert!(worst < 1e-6, "kernel gradient error {worst}");
 }
+
+#[test]
+fn in_place_adam_gives_the_composed_candle_updates_bit_for_bit() {
+    // The composed form the in-place update replaced, as a reference.
+    fn reference(w: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, t: i32) -> (Tensor, Tensor, Tensor) {
+        let (b1, b2, eps, lr) = (0.9, 0.999, 1e-8, 1e-3);
+        let (c1, c2) = (1.0 - f64::powi(b1, t), 1.0 - f64::powi(b2, t));
+        let m = ((m * b1).unwrap() + (g * (1.0 - b1)).unwrap()).unwrap();
+        let v = ((v * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+        let upd = ((&m / c1).unwrap() / ((&v / c2).unwrap().sqrt().unwrap() + eps).unwrap()).unwrap();
+        ((w - (upd * lr).unwrap()).unwrap(), m, v)
+    }
+    let mut rng = Pcg32::new(5, 0);
+    for dtype in [DType::F32, DType::F64] {
+        let vm = VarMap::new();
+        let vb = checkpoint::seeded_var_builder(&vm, 3, dtype, &Device::Cpu);
+        let w = vb.get_with_hints((7, 5), "w", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 }).unwrap();
+        let mut opt = Adam::new(&vm, 1e-3).unwrap();
+        let (mut rw, mut rm, mut rv) = (w.copy().unwrap(), w.zeros_like().unwrap(), w.zeros_like().unwrap());
+        for t in 1..=4 {
+            let x: Vec<f32> = (0..35).map(|_| rng.normal_f32()).collect();
+            let x = Tensor::from_vec(x, (7, 5), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+            let loss = (&w * &x).unwrap().sqr().unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            let g = grads.get(&w).unwrap().clone();
+            // A snapshot of the state must not follow later in-place updates.
+            let snap = opt.state().unwrap();
+            opt.step(&grads).unwrap();
+            (rw, rm, rv) = reference(&rw, &rm, &rv, &g, t);
+            let bits = |a: &Tensor| -> Vec<f64> {
+                a.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+            };
+            assert_eq!(bits(&w), bits(&rw), "{dtype:?} step {t}: weights");
+            let state = opt.state().unwrap();
+            assert_eq!(bits(&state["__adam.m.w"]), bits(&rm), "{dtype:?} step {t}: first moment");
+            assert_eq!(bits(&state["__adam.v.w"]), bits(&rv), "{dtype:?} step {t}: second moment");
+            if t > 1 {
+                assert_ne!(bits(&snap["__adam.m.w"]), bits(&state["__adam.m.w"]));
+            }
+        }
+    }
+}
