@@ -6,10 +6,13 @@
 //! with `LSTMConfig::default()`, and zero initial states. The input projection of all time steps
 //! is one GEMM done by candle (`[B·T, I]·W_ihᵀ + b_ih + b_hh`); the operation runs the recurrence:
 //! per step one GEMM `h·W_hhᵀ` (`gemm` crate, one thread) and the gates with libm's `exp`/`tanh`,
-//! so that results are the same bits on any thread count and in wasm. The backward recomputes the
-//! gates (nothing is kept between passes) and accumulates `dW_hh` in one GEMM over all steps.
+//! so that results are the same bits on any thread count and in wasm. The forward keeps the
+//! activated gates, the cell states and their tanh; the backward reuses them (no recurrence, no
+//! transcendental function again) and accumulates `dW_hh` in one GEMM per batch element.
 
+use alloc::sync::Arc;
 use alloc::vec::Vec;
+use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
@@ -49,15 +52,24 @@ struct Dims {
     h: usize,
 }
 
+/// What the forward keeps for the backward, per (b, t) row: the activated gates `[B, T, 4H]`
+/// (i, f, g, o), the cell states `[B, T, H]` and their tanh `[B, T, H]`.
+#[derive(Debug)]
+struct Kept<T> {
+    gates: Vec<T>,
+    cs: Vec<T>,
+    tcs: Vec<T>,
+}
+
 /// The forward recurrence from input projections `xp` `[B, T, 4H]` and `whh` `[4H, H]`. Returns
-/// per step the hidden states `[B, T, H]`, and when `keep` the activated gates `[B, T, 4H]` (i, f,
-/// g, o) and cell states `[B, T, H]`.
-fn recurrence<T: Gate>(d: Dims, xp: &[T], whh: &[T], keep: bool) -> (Vec<T>, Vec<T>, Vec<T>) {
+/// the hidden states `[B, T, H]` and what the backward needs.
+fn recurrence<T: Gate>(d: Dims, xp: &[T], whh: &[T]) -> (Vec<T>, Kept<T>) {
     let Dims { b, t, h } = d;
     let g4 = 4 * h;
     let mut hs = alloc::vec![T::default(); b * t * h];
-    let mut gates_all = if keep { alloc::vec![T::default(); b * t * g4] } else { Vec::new() };
+    let mut gates_all = alloc::vec![T::default(); b * t * g4];
     let mut cs = alloc::vec![T::default(); b * t * h];
+    let mut tcs = alloc::vec![T::default(); b * t * h];
     let mut c = alloc::vec![T::default(); b * h];
     let mut gates = alloc::vec![T::default(); b * g4];
     for step in 0..t {
@@ -81,24 +93,25 @@ fn recurrence<T: Gate>(d: Dims, xp: &[T], whh: &[T], keep: bool) -> (Vec<T>, Vec
                 let cn = f * cr[j] + i * g;
                 cr[j] = cn;
                 cs[out + j] = cn;
-                hs[out + j] = o * cn.tanh();
+                let tc = cn.tanh();
+                tcs[out + j] = tc;
+                hs[out + j] = o * tc;
                 (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]) = (i, f, g, o);
             }
-            if keep {
-                let dst = (bi * t + step) * g4;
-                gates_all[dst..dst + g4].copy_from_slice(gr);
-            }
+            let dst = (bi * t + step) * g4;
+            gates_all[dst..dst + g4].copy_from_slice(gr);
         }
     }
-    (hs, gates_all, cs)
+    (hs, Kept { gates: gates_all, cs, tcs })
 }
 
 /// Back-propagation through time: gradients of the input projections `[B, T, 4H]` and of `W_hh`
-/// `[4H, H]` from the gradient `dhs` `[B, T, H]` of the hidden states.
-fn backward<T: Gate>(d: Dims, xp: &[T], whh: &[T], dhs: &[T]) -> (Vec<T>, Vec<T>) {
+/// `[4H, H]` from the gradient `dhs` `[B, T, H]` of the hidden states `hs`, with the gates and
+/// cell states the forward kept (no transcendental function is evaluated again).
+fn backward<T: Gate>(d: Dims, hs: &[T], kept: &Kept<T>, whh: &[T], dhs: &[T]) -> (Vec<T>, Vec<T>) {
     let Dims { b, t, h } = d;
     let g4 = 4 * h;
-    let (hs, gates, cs) = recurrence(d, xp, whh, true);
+    let Kept { gates, cs, tcs } = kept;
     let one = T::ONE;
     let mut da = alloc::vec![T::default(); b * t * g4];
     let mut dh = alloc::vec![T::default(); b * h];
@@ -110,9 +123,8 @@ fn backward<T: Gate>(d: Dims, xp: &[T], whh: &[T], dhs: &[T]) -> (Vec<T>, Vec<T>
             let dar = &mut da[row * g4..(row + 1) * g4];
             for j in 0..h {
                 let (i, f, g, o) = (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
-                let c = cs[row * h + j];
                 let c_prev = if step > 0 { cs[(row - 1) * h + j] } else { T::default() };
-                let tc = c.tanh();
+                let tc = tcs[row * h + j];
                 let dhj = dhs[row * h + j] + dh[bi * h + j];
                 let dcj = dc[bi * h + j] + dhj * o * (one - tc * tc);
                 dar[j] = dcj * g * i * (one - i);
@@ -157,18 +169,40 @@ fn values<T: candle_core::WithDType>(t: &Tensor, what: &str) -> Result<Vec<T>> {
     }
 }
 
-/// `(xp, W_hh) → hidden states` `[B, T, H]`.
-#[derive(Clone, Copy, Debug)]
-struct LstmSequence(Dims);
+/// The forward's [`Kept`] state in the element type it ran in.
+#[derive(Debug)]
+enum Saved {
+    F32(Kept<f32>),
+    F64(Kept<f64>),
+}
+
+/// `(xp, W_hh) → hidden states` `[B, T, H]`. The forward leaves its gates and cell states in
+/// `saved` for the backward of the same node (the op lives in the graph as long as its output).
+#[derive(Clone, Debug)]
+struct LstmSequence {
+    dims: Dims,
+    saved: Arc<Mutex<Option<Saved>>>,
+}
 
 impl LstmSequence {
-    fn grads<T: Gate>(&self, xp: &Tensor, whh: &Tensor, dhs: &Tensor) -> Result<(Tensor, Tensor)> {
-        let Dims { b, t, h } = self.0;
-        let (x, w, g) = (values::<T>(xp, "input")?, values::<T>(whh, "W_hh")?, values::<T>(dhs, "gradient")?);
-        let (dxp, dw) = backward(self.0, &x, &w, &g);
+    fn grads<T: Gate>(
+        &self,
+        kept: &Kept<T>,
+        hs: &Tensor,
+        whh: &Tensor,
+        dhs: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let Dims { b, t, h } = self.dims;
+        let (storage, layout) = hs.storage_and_layout();
+        let candle_core::Storage::Cpu(hs_s) = &*storage else {
+            candle_core::bail!("lstm-sequence: hidden states must be on the CPU")
+        };
+        let hs_v = slice::<T>(hs_s, layout, "hidden states")?;
+        let (w, g) = (values::<T>(whh, "W_hh")?, values::<T>(dhs, "gradient")?);
+        let (dxp, dw) = backward(self.dims, hs_v, kept, &w, &g);
         Ok((
-            Tensor::from_vec(dxp, (b, t, 4 * h), xp.device())?,
-            Tensor::from_vec(dw, (4 * h, h), xp.device())?,
+            Tensor::from_vec(dxp, (b, t, 4 * h), hs.device())?,
+            Tensor::from_vec(dw, (4 * h, h), hs.device())?,
         ))
     }
 }
@@ -185,33 +219,37 @@ impl CustomOp2 for LstmSequence {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let Dims { b, t, h } = self.0;
-        let out = match s1 {
+        let Dims { b, t, h } = self.dims;
+        let (out, saved) = match s1 {
             CpuStorage::F32(_) => {
                 let (xp, w) = (slice::<f32>(s1, l1, "input")?, slice::<f32>(s2, l2, "W_hh")?);
-                CpuStorage::F32(recurrence(self.0, xp, w, false).0)
+                let (hs, kept) = recurrence(self.dims, xp, w);
+                (CpuStorage::F32(hs), Saved::F32(kept))
             }
             CpuStorage::F64(_) => {
                 let (xp, w) = (slice::<f64>(s1, l1, "input")?, slice::<f64>(s2, l2, "W_hh")?);
-                CpuStorage::F64(recurrence(self.0, xp, w, false).0)
+                let (hs, kept) = recurrence(self.dims, xp, w);
+                (CpuStorage::F64(hs), Saved::F64(kept))
             }
             _ => candle_core::bail!("lstm-sequence: f32 or f64 only"),
         };
+        *self.saved.lock().expect("lstm state lock") = Some(saved);
         Ok((out, (b, t, h).into()))
     }
 
     fn bwd(
         &self,
-        xp: &Tensor,
+        _xp: &Tensor,
         whh: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         dhs: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dhs = dhs.contiguous()?;
-        let (dxp, dw) = match xp.dtype() {
-            candle_core::DType::F32 => self.grads::<f32>(xp, whh, &dhs)?,
-            candle_core::DType::F64 => self.grads::<f64>(xp, whh, &dhs)?,
-            d => candle_core::bail!("lstm-sequence: f32 or f64 only, not {d:?}"),
+        let saved = self.saved.lock().expect("lstm state lock");
+        let (dxp, dw) = match &*saved {
+            Some(Saved::F32(k)) => self.grads::<f32>(k, res, whh, &dhs)?,
+            Some(Saved::F64(k)) => self.grads::<f64>(k, res, whh, &dhs)?,
+            None => candle_core::bail!("lstm-sequence: backward before forward"),
         };
         Ok((Some(dxp), Some(dw)))
     }
@@ -231,7 +269,8 @@ pub fn lstm_sequence(xp: &Tensor, whh: &Tensor) -> Result<Tensor> {
             whh.dtype()
         );
     }
-    xp.contiguous()?.apply_op2(&whh.contiguous()?, LstmSequence(Dims { b, t, h }))
+    let op = LstmSequence { dims: Dims { b, t, h }, saved: Arc::new(Mutex::new(None)) };
+    xp.contiguous()?.apply_op2(&whh.contiguous()?, op)
 }
 
 /// One LSTM layer (zero initial states), parameters as `candle_nn::rnn::lstm`.
