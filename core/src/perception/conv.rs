@@ -318,16 +318,21 @@ impl CustomOp2 for Conv2dGemm {
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
+        // A gradient nobody asks for (a detached input such as the VAE's planes) is not computed.
+        let (want_x, want_w) = (x.track_op(), w.track_op());
         if self.pass == Pass::Transposed {
             // y = Aᵀx: dx = A·dy (the convolution of dy), dw = the kernel gradient of A at input dy
             // and output gradient x.
-            let dx = dy.apply_op2_no_bwd(w, &Self { pass: Pass::Forward, ..*self })?;
-            let dw = dy.apply_op2_no_bwd(x, &Self { pass: Pass::Kernel, ..*self })?;
-            return Ok((Some(dx), Some(dw)));
+            let dx =
+                want_x.then(|| dy.apply_op2_no_bwd(w, &Self { pass: Pass::Forward, ..*self })).transpose()?;
+            let dw =
+                want_w.then(|| dy.apply_op2_no_bwd(x, &Self { pass: Pass::Kernel, ..*self })).transpose()?;
+            return Ok((dx, dw));
         }
-        let dx = w.apply_op2_no_bwd(&dy, &Self { pass: Pass::Input, ..*self })?;
-        let dw = x.apply_op2_no_bwd(&dy, &Self { pass: Pass::Kernel, ..*self })?;
-        Ok((Some(dx), Some(dw)))
+        let dx = want_x.then(|| w.apply_op2_no_bwd(&dy, &Self { pass: Pass::Input, ..*self })).transpose()?;
+        let dw =
+            want_w.then(|| x.apply_op2_no_bwd(&dy, &Self { pass: Pass::Kernel, ..*self })).transpose()?;
+        Ok((dx, dw))
     }
 }
 
@@ -377,15 +382,15 @@ impl CustomOp3 for Conv2dGemmBias {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _bias: &Tensor,
+        bias: &Tensor,
         res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
         let (dx, dw) = self.0.bwd(x, w, res, &dy)?;
         let (b, ch) = (dy.dim(0)?, dy.dim(1)?);
-        let db = dy.reshape((b, ch, ()))?.sum(2)?.sum(0)?;
-        Ok((dx, dw, Some(db)))
+        let db = bias.track_op().then(|| dy.reshape((b, ch, ()))?.sum(2)?.sum(0)).transpose()?;
+        Ok((dx, dw, db))
     }
 }
 
@@ -489,6 +494,27 @@ mod tests {
             let eb = grad_check(&bias, &|t| fb(&x, &w, t)).unwrap();
             assert!(ex < 1e-6 && ew < 1e-6 && eb < 1e-6, "with bias: gradient errors {ex}, {ew}, {eb}");
         }
+    }
+
+    #[test]
+    fn a_detached_input_gets_no_gradient_and_the_kernel_gradient_is_unchanged() {
+        let mut rng = Pcg32::new(13, 0);
+        let x = random(&[2, 3, 6, 4], &mut rng);
+        let (w, bias) = (
+            candle_core::Var::from_tensor(&random(&[4, 3, 3, 3], &mut rng)).unwrap(),
+            random(&[4], &mut rng),
+        );
+        let xv = candle_core::Var::from_tensor(&x).unwrap();
+        let m = random(&[2, 4, 3, 2], &mut rng);
+        let loss = |xx: &Tensor| {
+            (conv2d_bias(xx, w.as_tensor(), &bias, 2, 1).unwrap() * &m).unwrap().sum_all().unwrap()
+        };
+        let (tracked, detached) = (loss(xv.as_tensor()).backward().unwrap(), loss(&x).backward().unwrap());
+        assert!(tracked.get(xv.as_tensor()).is_some() && detached.get(&x).is_none());
+        assert!(detached.get(&bias).is_none(), "a constant bias gets no gradient");
+        let (a, b) = (tracked.get(w.as_tensor()).unwrap(), detached.get(w.as_tensor()).unwrap());
+        let diff: f64 = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert_eq!(diff, 0.0);
     }
 
     #[test]
