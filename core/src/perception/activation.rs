@@ -99,6 +99,25 @@ impl CustomOp2 for RectifierGrad {
     }
 }
 
+/// `dy · f'(z)` of the rectifier with `slope`, read from its output `y = f(z)` (same sign as z), with
+/// PyTorch's convention at 0 (gradient `slope`): for operations that apply the rectifier in their
+/// epilogue and keep only their output.
+pub(crate) fn grad_from_output(dy: &Tensor, y: &Tensor, slope: f64) -> Result<Tensor> {
+    dy.contiguous()?
+        .apply_op2_no_bwd(&y.contiguous()?, &RectifierGrad(Rectifier { slope, one_at_zero: false }))
+}
+
+/// In place: `v ← f(v)` for the rectifier with `slope` (the same values as [`leaky_relu`]).
+pub(crate) fn rectify_in_place<T: WithDType>(v: &mut [T], slope: f64) {
+    let (zero, s) = (T::zero(), T::from_f64(slope));
+    for x in v {
+        if *x > zero {
+            continue;
+        }
+        *x = if slope == 0.0 { zero } else { *x * s };
+    }
+}
+
 /// `max(x, 0)`, differentiable (gradient 1 at 0, as candle's `relu`).
 pub fn relu(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Rectifier { slope: 0.0, one_at_zero: true })

@@ -338,8 +338,21 @@ impl CustomOp2 for Conv2dGemm {
 
 /// The convolution with a bias, as one operation: the bias is added in place and its gradient is
 /// a contiguous row sum (candle's backward of a broadcast add reduces over strided axes, slowly).
+/// With `slope`, the rectifier with that negative slope (0: ReLU) is applied in place too, and its
+/// gradient taken from the output (one graph node instead of two).
 #[derive(Clone, Copy, Debug)]
-struct Conv2dGemmBias(Conv2dGemm);
+struct Conv2dGemmBias(Conv2dGemm, Option<f64>);
+
+fn add_rectify<T: Element + candle_core::WithDType>(y: &mut [T], bias: &[T], p: usize, slope: Option<f64>) {
+    for (row, &b) in y.chunks_exact_mut(p).zip(bias.iter().cycle()) {
+        for v in row.iter_mut() {
+            *v += b;
+        }
+        if let Some(s) = slope {
+            super::activation::rectify_in_place(row, s);
+        }
+    }
+}
 
 impl CustomOp3 for Conv2dGemmBias {
     fn name(&self) -> &'static str {
@@ -355,22 +368,15 @@ impl CustomOp3 for Conv2dGemmBias {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn add<T: Element + candle_core::WithDType>(y: &mut [T], bias: &[T], p: usize) {
-            for (row, &b) in y.chunks_exact_mut(p).zip(bias.iter().cycle()) {
-                for v in row {
-                    *v += b;
-                }
-            }
-        }
         let (out, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
         let p = shape.dims()[2..].iter().product();
         let out = match out {
             CpuStorage::F32(mut y) => {
-                add(&mut y, slice::<f32>(s3, l3, "bias")?, p);
+                add_rectify(&mut y, slice::<f32>(s3, l3, "bias")?, p, self.1);
                 CpuStorage::F32(y)
             }
             CpuStorage::F64(mut y) => {
-                add(&mut y, slice::<f64>(s3, l3, "bias")?, p);
+                add_rectify(&mut y, slice::<f64>(s3, l3, "bias")?, p, self.1);
                 CpuStorage::F64(y)
             }
             _ => candle_core::bail!("conv2d-gemm: f32 or f64 only"),
@@ -386,7 +392,10 @@ impl CustomOp3 for Conv2dGemmBias {
         res: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dy = dy.contiguous()?;
+        let dy = match self.1 {
+            Some(slope) => super::activation::grad_from_output(dy, res, slope)?,
+            None => dy.contiguous()?,
+        };
         let (dx, dw) = self.0.bwd(x, w, res, &dy)?;
         let (b, ch) = (dy.dim(0)?, dy.dim(1)?);
         let db = bias.track_op().then(|| dy.reshape((b, ch, ()))?.sum(2)?.sum(0)).transpose()?;
@@ -396,6 +405,19 @@ impl CustomOp3 for Conv2dGemmBias {
 
 /// [`conv2d`] plus a bias `[O]` per output channel, in one differentiable operation.
 pub fn conv2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize, dilate: usize) -> Result<Tensor> {
+    conv2d_bias_rectified(x, w, bias, stride, dilate, None)
+}
+
+/// [`conv2d_bias`] followed, when `slope` is given, by the rectifier `z > 0 ? z : slope·z` (0: ReLU;
+/// gradient `slope` at exactly 0, PyTorch's convention), in one differentiable operation.
+pub fn conv2d_bias_rectified(
+    x: &Tensor,
+    w: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    dilate: usize,
+    slope: Option<f64>,
+) -> Result<Tensor> {
     let geometry = geometry(x, w, stride, dilate)?;
     if bias.dims() != [geometry.o] || bias.dtype() != x.dtype() {
         candle_core::bail!(
@@ -405,7 +427,7 @@ pub fn conv2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize, dilate:
             geometry.o
         );
     }
-    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Forward });
+    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Forward }, slope);
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, op)
 }
 
@@ -430,6 +452,17 @@ fn geometry(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Geom
 /// `[B, O, 2H, 2W]`, the adjoint of the stride-2 convolution with the same kernel. Computed as
 /// GEMM + col2im on the input pixels (no inserted zeros); differentiable in all three.
 pub fn conv_transpose2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    conv_transpose2d_bias_rectified(x, w, bias, None)
+}
+
+/// [`conv_transpose2d_bias`] followed, when `slope` is given, by the rectifier (see
+/// [`conv2d_bias_rectified`]), in one differentiable operation.
+pub fn conv_transpose2d_bias_rectified(
+    x: &Tensor,
+    w: &Tensor,
+    bias: &Tensor,
+    slope: Option<f64>,
+) -> Result<Tensor> {
     let (b, c, h, wd) = x.dims4()?;
     let (c2, o, k, k2) = w.dims4()?;
     if c != c2 || k != k2 || k % 2 == 0 || x.dtype() != w.dtype() || bias.dims() != [o] {
@@ -442,7 +475,7 @@ pub fn conv_transpose2d_bias(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Te
     }
     // The convolution it is the adjoint of: input [B, O, 2H, 2W] → output [B, C, H, W].
     let geometry = Geometry { b, c: o, h: 2 * h, w: 2 * wd, o: c, k, stride: 2, dilate: 1 };
-    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Transposed });
+    let op = Conv2dGemmBias(Conv2dGemm { geometry, pass: Pass::Transposed }, slope);
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, op)
 }
 
@@ -515,6 +548,42 @@ mod tests {
         let (a, b) = (tracked.get(w.as_tensor()).unwrap(), detached.get(w.as_tensor()).unwrap());
         let diff: f64 = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
         assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn rectified_convolutions_equal_convolution_then_rectifier_and_match_central_differences() {
+        use crate::perception::activation::leaky_relu;
+        let mut rng = Pcg32::new(14, 0);
+        let x = random(&[2, 3, 4, 4], &mut rng);
+        let w = random(&[5, 3, 3, 3], &mut rng);
+        let wt = random(&[3, 5, 3, 3], &mut rng);
+        let bias = random(&[5], &mut rng);
+        for slope in [0.0, 0.2] {
+            let want = leaky_relu(&conv2d_bias(&x, &w, &bias, 2, 1).unwrap(), slope).unwrap();
+            let got = conv2d_bias_rectified(&x, &w, &bias, 2, 1, Some(slope)).unwrap();
+            let diff: f64 = (&got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+            assert_eq!(diff, 0.0, "slope {slope}");
+            let want_t = leaky_relu(&conv_transpose2d_bias(&x, &wt, &bias).unwrap(), slope).unwrap();
+            let got_t = conv_transpose2d_bias_rectified(&x, &wt, &bias, Some(slope)).unwrap();
+            let diff: f64 =
+                (&got_t - &want_t).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+            assert_eq!(diff, 0.0, "transposed, slope {slope}");
+            let m = random(got.dims(), &mut rng);
+            let f = |xx: &Tensor, ww: &Tensor, bb: &Tensor| {
+                (conv2d_bias_rectified(xx, ww, bb, 2, 1, Some(slope))? * &m)?.sum_all()
+            };
+            let ex = grad_check(&x, &|t| f(t, &w, &bias)).unwrap();
+            let ew = grad_check(&w, &|t| f(&x, t, &bias)).unwrap();
+            let eb = grad_check(&bias, &|t| f(&x, &w, t)).unwrap();
+            assert!(ex < 1e-6 && ew < 1e-6 && eb < 1e-6, "slope {slope}: gradient errors {ex}, {ew}, {eb}");
+            let mt = random(got_t.dims(), &mut rng);
+            let ft = |xx: &Tensor, ww: &Tensor| {
+                (conv_transpose2d_bias_rectified(xx, ww, &bias, Some(slope))? * &mt)?.sum_all()
+            };
+            let ex = grad_check(&x, &|t| ft(t, &wt)).unwrap();
+            let ew = grad_check(&wt, &|t| ft(&x, t)).unwrap();
+            assert!(ex < 1e-6 && ew < 1e-6, "transposed, slope {slope}: gradient errors {ex}, {ew}");
+        }
     }
 
     #[test]

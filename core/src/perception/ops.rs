@@ -265,6 +265,11 @@ impl ConvGemm {
     fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
         super::conv::conv2d_bias(x, &self.weight, &self.bias, self.stride, dilate)
     }
+
+    /// The convolution followed by the rectifier with negative `slope` (0: ReLU), as one operation.
+    pub fn forward_rectified(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        super::conv::conv2d_bias_rectified(x, &self.weight, &self.bias, self.stride, 1, Some(slope))
+    }
 }
 
 impl Module for ConvGemm {
@@ -289,12 +294,23 @@ impl UpConv3x3 {
     }
 }
 
-impl Module for UpConv3x3 {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl UpConv3x3 {
+    /// The up-convolution followed by the rectifier with negative `slope` (0: ReLU), as one operation.
+    pub fn forward_rectified(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        self.up(x, Some(slope))
+    }
+
+    fn up(&self, x: &Tensor, slope: Option<f64>) -> Result<Tensor> {
         // The stored direct kernel [O, C, 3, 3] is the transposed kernel [C, O, 3, 3] flipped; the
         // transposed form skips the ¾ of taps that would read inserted zeros.
         let wt = self.conv.weight.flip(&[2, 3])?.transpose(0, 1)?;
-        super::conv::conv_transpose2d_bias(x, &wt, &self.conv.bias)
+        super::conv::conv_transpose2d_bias_rectified(x, &wt, &self.conv.bias, slope)
+    }
+}
+
+impl Module for UpConv3x3 {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.up(x, None)
     }
 }
 

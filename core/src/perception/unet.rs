@@ -8,7 +8,6 @@ use alloc::vec::Vec;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::activation::relu;
 use super::ops::{max_pool2x2, ConvGemm, UpConv2x2};
 
 /// Sizes of a [`UNet`].
@@ -67,7 +66,7 @@ impl Module for UNet {
         let mut skips = Vec::with_capacity(self.down.len());
         let mut x = x.clone();
         for (i, (c1, c2)) in self.down.iter().enumerate() {
-            x = relu(&c2.forward(&relu(&c1.forward(&x)?)?)?)?;
+            x = c2.forward_rectified(&c1.forward_rectified(&x, 0.0)?, 0.0)?;
             if i + 1 < self.down.len() {
                 skips.push(x.clone());
                 x = max_pool2x2(&x)?;
@@ -76,7 +75,7 @@ impl Module for UNet {
         for (up, c1, c2) in &self.up {
             let skip = skips.pop().expect("one skip per up level");
             let u = up.forward(&x)?;
-            x = relu(&c2.forward(&relu(&c1.forward(&Tensor::cat(&[&u, &skip], 1)?)?)?)?)?;
+            x = c2.forward_rectified(&c1.forward_rectified(&Tensor::cat(&[&u, &skip], 1)?, 0.0)?, 0.0)?;
         }
         self.last.forward(&x)
     }

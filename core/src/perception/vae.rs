@@ -92,9 +92,8 @@ pub struct SceneVae {
     final_conv: ConvGemm,
 }
 
-fn leaky(x: &Tensor) -> Result<Tensor> {
-    super::activation::leaky_relu(x, 0.01)
-}
+/// LeakyReLU's negative slope (PyTorch's default), applied inside each convolution's operation.
+const LEAKY_SLOPE: f64 = 0.01;
 
 impl SceneVae {
     /// Build under `vb`.
@@ -139,7 +138,7 @@ impl SceneVae {
         let (b, _, c, r, _) = planes.dims5()?;
         let mut h = planes.reshape((b * 3, c, r, r))?;
         for conv in &self.enc {
-            h = leaky(&conv.forward(&h)?)?;
+            h = conv.forward_rectified(&h, LEAKY_SLOPE)?;
         }
         let (_, ch, s, _) = h.dims4()?;
         let h = h.reshape((b, 3, ch * s * s))?.sum(1)?;
@@ -153,9 +152,9 @@ impl SceneVae {
         let last = *self.cfg.channels.last().expect("non-empty");
         let mut h = self.fc_dec.forward(z)?.reshape((b, last, s, s))?;
         for up in &self.dec {
-            h = leaky(&up.forward(&h)?)?;
+            h = up.forward_rectified(&h, LEAKY_SLOPE)?;
         }
-        h = self.final_conv.forward(&leaky(&self.final_up.forward(&h)?)?)?;
+        h = self.final_conv.forward(&self.final_up.forward_rectified(&h, LEAKY_SLOPE)?)?;
         let (c, r) = (self.cfg.c_dim, self.cfg.plane_reso);
         h.reshape((b, 3, c, r, r))
     }
