@@ -181,11 +181,43 @@ pub(super) fn fingertips_lowest(shapes: &[Shape], fk: &kinematics::Kinematics) -
 
 /// A target of the fingertips: where the centre of the four fingertips should be, the base pitch
 /// (fingers up positive) and the finger posture.
-struct TipTarget {
-    step: f32,
-    tip: Vec3,
+pub(super) struct TipTarget {
+    pub step: f32,
+    pub tip: Vec3,
+    pub pitch: f32,
+    pub qpos: [f32; NUM_JOINTS],
+}
+
+/// The rigid turn of straight fingers (tips at `under`, base pitch `pitch`, posture `flat`) by `alpha`
+/// about the line through `hinge` along `axis`, as fast as base (0.015 rad a step) and wrist flexion
+/// WRJ0 (taking `flexion` of it, 0.0264 rad a step) allow at 95 % of their rates, from step `start`:
+/// eight targets. Shared by Folding and Wrap.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn turn_about(
+    hinge: Vec3,
+    axis: Vec3,
+    under: Vec3,
+    alpha: f32,
+    flexion: f32,
     pitch: f32,
-    qpos: [f32; NUM_JOINTS],
+    flat: &[f32; NUM_JOINTS],
+    start: f32,
+) -> impl Iterator<Item = TipTarget> + '_ {
+    let rate = 0.95;
+    let turn_steps = ((alpha - flexion) / 0.015 / rate).max(flexion / 0.0264 / rate);
+    let n = 8;
+    (1..=n).map(move |k| {
+        let u = k as f32 / n as f32;
+        let a = alpha * u;
+        let mut q = *flat;
+        q[1] = flexion * u;
+        TipTarget {
+            step: start + turn_steps * u,
+            tip: hinge + Quat::from_axis_angle(axis, a) * (under - hinge),
+            pitch: pitch - a + flexion * u,
+            qpos: q,
+        }
+    })
 }
 
 /// Folding (front, left, right): the fingers, straight and held together, point along the fold
@@ -272,21 +304,7 @@ fn folding(variant: &str, initial: &[HandState], rng: &mut Pcg32) -> Option<Scri
     ];
     // Turn rigidly about the centre line (the flap's mid-plane), as fast as base and wrist allow.
     let hinge = centre + side + Vec3::Y * 0.062;
-    let rate = 0.95;
-    let turn_steps = ((alpha - flexion) / 0.015 / rate).max(flexion / 0.0264 / rate);
-    let n = 8;
-    for k in 1..=n {
-        let u = k as f32 / n as f32;
-        let a = alpha * u;
-        let mut q = flat;
-        q[1] = flexion * u;
-        targets.push(TipTarget {
-            step: s3 + turn_steps * u,
-            tip: hinge + Quat::from_axis_angle(axis, a) * (under - hinge),
-            pitch: -phi - a + flexion * u,
-            qpos: q,
-        });
-    }
+    targets.extend(turn_about(hinge, axis, under, alpha, flexion, -phi, &flat, s3));
     // Push the standing flap over toward `dir`, then lift straight away.
     let last = targets.last()?;
     let (tip, pitch, q, s4) = (last.tip, last.pitch, last.qpos, last.step);

@@ -20,7 +20,7 @@ use alloc::string::ToString;
 use alloc::vec::Vec;
 use glam::{Quat, Vec3};
 
-use super::{fingertips_lowest, lowest_y, FingerFrame, Script, Waypoint};
+use super::{fingertips_lowest, lowest_y, turn_about, FingerFrame, Script, TipTarget, Waypoint};
 use crate::geom::Pose;
 use crate::hand::teleop::{synergy_posture, Synergies};
 use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
@@ -131,46 +131,37 @@ pub(super) fn script(initial: &[HandState], rng: &mut Pcg32) -> Option<Script> {
     let s2 = s1 + 10.0;
     let s3 = s2 + (rho + 0.04) / 0.01 * 1.4;
     let under = at_height(edge + dir * rho, low, &flat, -phi);
+    let tt = |step: f32, tip: Vec3, pitch: f32, qpos: [f32; NUM_JOINTS]| TipTarget { step, tip, pitch, qpos };
     let mut tips = alloc::vec![
-        (s1, above, -phi, flat),
-        (s2, at_height(approach, low, &flat, -phi), -phi, flat),
-        (s3, under, -phi, flat),
+        tt(s1, above, -phi, flat),
+        tt(s2, at_height(approach, low, &flat, -phi), -phi, flat),
+        tt(s3, under, -phi, flat),
     ];
     let horizon_f = spec.horizon as f32;
     let hinge = Vec3::new(hinge_x, ROPE.y, ROPE.z + lateral);
-    let flexion = 0.45;
-    let rate = 0.95;
-    let turn_steps = ((alpha - flexion) / 0.015 / rate).max(flexion / 0.0264 / rate);
-    let n = 8;
-    for k in 1..=n {
-        let u = k as f32 / n as f32;
-        let a = alpha * u;
-        let mut q = flat;
-        q[1] = flexion * u;
-        tips.push((
-            s3 + turn_steps * u,
-            hinge + Quat::from_axis_angle(axis, a) * (under - hinge),
-            -phi - a + flexion * u,
-            q,
-        ));
-    }
+    tips.extend(turn_about(hinge, axis, under, alpha, 0.45, -phi, &flat, s3));
     // Then the hand, still upright on the side's outer face, rises until its fingertips are just above
     // the ball's top, sweeps toward −x so the part of the side above the ball bends over onto it, and
     // presses it down; held there to the horizon.
-    let &(s4, tip, pitch, q) = tips.last()?;
+    let &TipTarget { step: s4, tip, pitch, qpos: q } = tips.last()?;
     let ball_top = rope_top + 2.0 * BALL_RADIUS;
     let raised = Vec3::new(tip.x, ball_top + 0.02, tip.z);
     let swept = Vec3::new(hinge_x - over, raised.y, tip.z);
     let pressed = swept - Vec3::Y * 0.05;
     let t_up = (raised.y - tip.y).abs() / 0.01 + 2.0;
     let t_over = (raised.x - swept.x).abs() / 0.01 + 3.0;
-    tips.push((s4 + t_up, raised, pitch, q));
-    tips.push((s4 + t_up + t_over, swept, pitch, q));
-    tips.push((s4 + t_up + t_over + 8.0, pressed, pitch, q));
-    tips.push((horizon_f, pressed, pitch, q));
-    wps.extend(tips.iter().map(|&(step, tip, pitch, q)| {
-        let r = turned(pitch);
-        Waypoint { step: step.min(horizon_f) as usize, position: tip - tip_of(&q, r).0, rotation: r, qpos: q }
+    tips.push(tt(s4 + t_up, raised, pitch, q));
+    tips.push(tt(s4 + t_up + t_over, swept, pitch, q));
+    tips.push(tt(s4 + t_up + t_over + 8.0, pressed, pitch, q));
+    tips.push(tt(horizon_f, pressed, pitch, q));
+    wps.extend(tips.iter().map(|t| {
+        let r = turned(t.pitch);
+        Waypoint {
+            step: t.step.min(horizon_f) as usize,
+            position: t.tip - tip_of(&t.qpos, r).0,
+            rotation: r,
+            qpos: t.qpos,
+        }
     }));
     let parameters = serde_json::json!({
         "reach": reach, "squeeze": squeeze, "ball_dx": ball_dx, "lateral": lateral, "pitch": phi,
