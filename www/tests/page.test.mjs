@@ -56,9 +56,12 @@ test("page replays a trajectory and teleoperates a hand", { timeout: 240_000 }, 
     await page.waitForFunction(() => window.dexdeform.mode === "live", null, { timeout: 60_000 });
     const before = await page.evaluate(() => Array.from(window.dexdeform.live.colliders().slice(4, 7)));
     await page.focus("#view");
+    // Live mode steps on its own: count the 4 steps from when the keys are down (on an idle machine it
+    // had passed step 4 before the key events arrived, and the hand had not moved).
     await page.keyboard.down("KeyD");
     await page.keyboard.down("KeyE");
-    await page.waitForFunction(() => window.dexdeform.live.step_index() >= 4, null, { timeout: 120_000 });
+    const s0 = await page.evaluate(() => window.dexdeform.live.step_index());
+    await page.waitForFunction((s) => window.dexdeform.live.step_index() >= s + 4, s0, { timeout: 120_000 });
     await page.keyboard.up("KeyD");
     await page.keyboard.up("KeyE");
     const after = await page.evaluate(() => Array.from(window.dexdeform.live.colliders().slice(4, 7)));
