@@ -154,8 +154,12 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
             let (dy, dx) = (tap / g.k, tap % g.k);
             let (y0, y1) = valid(ho, g.h, s, dy, pad);
             let (x0, x1) = valid(wo, g.w, s, dx, pad);
-            row.fill(T::default());
+            // Only the padding is zeroed: the valid block is overwritten below.
+            row[..y0 * wo].fill(T::default());
+            row[y1 * wo..].fill(T::default());
             for y in y0..y1 {
+                row[y * wo..y * wo + x0].fill(T::default());
+                row[y * wo + x1..(y + 1) * wo].fill(T::default());
                 let sy = y * s + dy - pad;
                 let out = &mut row[y * wo + x0..y * wo + x1];
                 let first = sy * g.w + x0 * s + dx - pad;
@@ -208,6 +212,21 @@ fn forward<T: Element>(g: &Geometry, x: &[T], w: &[T]) -> Vec<T> {
     for n in 0..g.b {
         im2col(g, &taps, &x[n * g.c * g.h * g.w..(n + 1) * g.c * g.h * g.w], &mut cols);
         gemm(g.o, p, kk, &mut out[n * g.o * p..(n + 1) * g.o * p], false, w, (kk, 1), &cols, (p, 1));
+    }
+    out
+}
+
+/// [`forward`] of `x` and [`backward_kernel`] at input `x` and output gradient `dy`, sharing each
+/// image's columns: `[y (B·O·P), dw (O·C·k²)]` in one vector, the same bits as the two passes.
+fn forward_and_kernel<T: Element>(g: &Geometry, x: &[T], w: &[T], dy: &[T]) -> Vec<T> {
+    let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
+    let mut out = alloc::vec![T::default(); g.b * g.o * p + g.o * kk];
+    let (y, dw) = out.split_at_mut(g.b * g.o * p);
+    let mut cols = alloc::vec![T::default(); kk * p];
+    for n in 0..g.b {
+        im2col(g, &taps, &x[n * chw..(n + 1) * chw], &mut cols);
+        gemm(g.o, p, kk, &mut y[n * g.o * p..(n + 1) * g.o * p], false, w, (kk, 1), &cols, (p, 1));
+        gemm(g.o, kk, p, dw, n > 0, &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1), &cols, (1, p));
     }
     out
 }
@@ -322,7 +341,13 @@ impl CustomOp2 for Conv2dGemm {
         let (want_x, want_w) = (x.track_op(), w.track_op());
         if self.pass == Pass::Transposed {
             // y = Aᵀx: dx = A·dy (the convolution of dy), dw = the kernel gradient of A at input dy
-            // and output gradient x.
+            // and output gradient x; both read the columns of dy, built once when both are wanted.
+            if want_x && want_w {
+                let both = dy.apply_op3_no_bwd(w, x, &ForwardAndKernel(self.geometry))?;
+                let dx = both.narrow(0, 0, x.elem_count())?.reshape(x.shape())?;
+                let dw = both.narrow(0, x.elem_count(), w.elem_count())?.reshape(w.shape())?;
+                return Ok((Some(dx), Some(dw)));
+            }
             let dx =
                 want_x.then(|| dy.apply_op2_no_bwd(w, &Self { pass: Pass::Forward, ..*self })).transpose()?;
             let dw =
@@ -333,6 +358,45 @@ impl CustomOp2 for Conv2dGemm {
         let dw =
             want_w.then(|| x.apply_op2_no_bwd(&dy, &Self { pass: Pass::Kernel, ..*self })).transpose()?;
         Ok((dx, dw))
+    }
+}
+
+/// `(x, w, dy) → [y, dw]` flattened: [`forward_and_kernel`] as a candle operation (no gradient).
+#[derive(Clone, Copy, Debug)]
+struct ForwardAndKernel(Geometry);
+
+impl CustomOp3 for ForwardAndKernel {
+    fn name(&self) -> &'static str {
+        "conv2d-gemm-forward-and-kernel"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let n = g.b * g.o * g.p() + g.o * g.kk();
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(forward_and_kernel::<f32>(
+                g,
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "kernel")?,
+                slice(s3, l3, "output gradient")?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(forward_and_kernel::<f64>(
+                g,
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "kernel")?,
+                slice(s3, l3, "output gradient")?,
+            )),
+            _ => candle_core::bail!("conv2d-gemm: f32 or f64 only"),
+        };
+        Ok((out, n.into()))
     }
 }
 
