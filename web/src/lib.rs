@@ -151,7 +151,7 @@ impl LiveScene {
 
     /// Set the goal shape (3 floats per point) for the score and the reward.
     pub fn set_goal(&mut self, points: &[f32]) -> Result<(), JsValue> {
-        if points.len() % 3 != 0 {
+        if !points.len().is_multiple_of(3) {
             return Err(js_err(format!("goal has {} floats, not a multiple of 3", points.len())));
         }
         let goal = points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();

@@ -272,7 +272,7 @@ impl Rig {
     /// Run `actions` (`K × action_dim`, row-major) from `initial`.
     pub fn rollout(&self, initial: &[HandState], actions: &[f32]) -> Result<Rollout, HandError> {
         let dim = self.action_dim();
-        if dim == 0 || actions.len() % dim != 0 {
+        if dim == 0 || !actions.len().is_multiple_of(dim) {
             return Err(HandError::Length {
                 what: "actions (a whole number of steps of the rig's action size)",
                 expected: dim,

@@ -313,7 +313,7 @@ impl Recorder {
     pub fn record<const N: usize>(&mut self, env: &crate::task::Env<N>, action: &[f32]) {
         self.traj.actions.extend_from_slice(action);
         let k = env.step_index();
-        self.snapshot(env, k % self.traj.meta.frame_stride == 0);
+        self.snapshot(env, k.is_multiple_of(self.traj.meta.frame_stride));
     }
 
     /// Finish: store the final frame (if the stride skipped it) and the full final state.

@@ -187,7 +187,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         colliders: Vec<Collider>,
         objects: Vec<u32>,
     ) -> Result<Self, MpmError> {
-        if N % 4 != 0 || N < 8 {
+        if !N.is_multiple_of(4) || N < 8 {
             return Err(MpmError::InvalidParams("grid resolution N must be a multiple of 4 and at least 8"));
         }
         if params.dt.is_nan() || params.dt <= 0.0 || params.substeps == 0 {

@@ -70,9 +70,45 @@ impl Geometry {
 /// The element types the operation runs on.
 pub(crate) trait Element: Copy + Default + core::ops::AddAssign + 'static {
     const ONE: Self;
+    /// [`gemm`] by this crate's AVX-512 kernel where the type and the CPU have one (f32 on x86_64);
+    /// false when the caller must take the `gemm` crate.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_avx512(
+        _m: usize,
+        _n: usize,
+        _k: usize,
+        _dst: &mut [Self],
+        _accumulate: bool,
+        _lhs: &[Self],
+        _lhs_strides: (usize, usize),
+        _rhs: &[Self],
+        _rhs_strides: (usize, usize),
+    ) -> bool {
+        false
+    }
 }
 impl Element for f32 {
     const ONE: Self = 1.0;
+    #[cfg(target_arch = "x86_64")]
+    fn gemm_avx512(
+        m: usize,
+        n: usize,
+        k: usize,
+        dst: &mut [Self],
+        accumulate: bool,
+        lhs: &[Self],
+        lhs_strides: (usize, usize),
+        rhs: &[Self],
+        rhs_strides: (usize, usize),
+    ) -> bool {
+        if !super::sgemm::available() {
+            return false;
+        }
+        // SAFETY: AVX-512F is available (checked above); `gemm` checked the strides against the
+        // slices' lengths.
+        unsafe { super::sgemm::sgemm(m, n, k, dst, accumulate, lhs, lhs_strides, rhs, rhs_strides) };
+        true
+    }
 }
 impl Element for f64 {
     const ONE: Self = 1.0;
@@ -98,6 +134,9 @@ pub(crate) fn gemm<T: Element>(
             && rhs.len() > last(rhs_rs, rhs_cs, k, n)
     );
     if m == 0 || n == 0 {
+        return;
+    }
+    if T::gemm_avx512(m, n, k, dst, accumulate, lhs, (lhs_rs, lhs_cs), rhs, (rhs_rs, rhs_cs)) {
         return;
     }
     // SAFETY: the asserts above keep every index the strides reach inside the three slices; `dst`
@@ -136,15 +175,16 @@ fn valid(n_out: usize, n_in: usize, stride: usize, d: usize, pad: usize) -> (usi
     (lo.min(hi), hi)
 }
 
-/// im2col of image `img` `[C, H·W]` into `cols` `[C·k², P]`. With dilate 1 the rows are gathered
-/// by their valid ranges (contiguous copies for stride 1); dilate 2 goes through the tap table.
-fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
+/// im2col of image `img` `[C, H·W]` into `cols` `[C·k², P]` with row stride `ld` (≥ P: the
+/// columns of several images side by side). With dilate 1 the rows are gathered by their valid
+/// ranges (contiguous copies for stride 1); dilate 2 goes through the tap table.
+fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T], ld: usize) {
     let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
     let (ho, wo, s, pad) = (g.ho(), g.wo(), g.stride, g.k / 2);
     for c in 0..g.c {
         let src = &img[c * hw..(c + 1) * hw];
         for tap in 0..t {
-            let row = &mut cols[(c * t + tap) * p..(c * t + tap + 1) * p];
+            let row = &mut cols[(c * t + tap) * ld..][..p];
             if g.dilate != 1 {
                 for (dst, &i) in row.iter_mut().zip(&taps[tap * p..(tap + 1) * p]) {
                     *dst = if i == u32::MAX { T::default() } else { src[i as usize] };
@@ -175,14 +215,15 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T]) {
     }
 }
 
-/// col2im: add `cols` `[C·k², P]` into image gradient `img` `[C, H·W]` (fixed order).
-fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], img: &mut [T]) {
+/// col2im: add `cols` `[C·k², P]` (row stride `ld`) into image gradient `img` `[C, H·W]` (fixed
+/// order).
+fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], ld: usize, img: &mut [T]) {
     let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
     let (ho, wo, s, pad) = (g.ho(), g.wo(), g.stride, g.k / 2);
     for c in 0..g.c {
         let dst = &mut img[c * hw..(c + 1) * hw];
         for tap in 0..t {
-            let row = &cols[(c * t + tap) * p..(c * t + tap + 1) * p];
+            let row = &cols[(c * t + tap) * ld..][..p];
             if g.dilate != 1 {
                 for (&v, &i) in row.iter().zip(&taps[tap * p..(tap + 1) * p]) {
                     if i != u32::MAX {
@@ -205,28 +246,91 @@ fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], img: &mut [T]) {
     }
 }
 
+/// Pixels one product should span at least: images with fewer output pixels (the 16² … 2² maps)
+/// are multiplied in groups, their columns side by side, instead of one small product each.
+const GROUP_PIXELS: usize = 1024;
+
+/// Images per product: `⌈GROUP_PIXELS / P⌉`, at most B.
+fn group_size(g: &Geometry) -> usize {
+    GROUP_PIXELS.div_ceil(g.p().max(1)).clamp(1, g.b.max(1))
+}
+
+/// Images `n0..n0 + gs` of `t` `[B, O, P]` as `[O, gs·P]` (a borrowed slice when gs is 1).
+fn grouped<'a, T: Element>(t: &'a [T], g: &Geometry, n0: usize, gs: usize, buf: &'a mut Vec<T>) -> &'a [T] {
+    let (o, p) = (g.o, g.p());
+    if gs == 1 {
+        return &t[n0 * o * p..(n0 + 1) * o * p];
+    }
+    buf.clear();
+    for ch in 0..o {
+        for i in n0..n0 + gs {
+            buf.extend_from_slice(&t[(i * o + ch) * p..][..p]);
+        }
+    }
+    buf
+}
+
+/// Write `[O, gs·P]` back as images `n0..n0 + gs` of `t` `[B, O, P]`.
+fn ungroup<T: Element>(src: &[T], g: &Geometry, n0: usize, gs: usize, t: &mut [T]) {
+    let (o, p) = (g.o, g.p());
+    for ch in 0..o {
+        for gi in 0..gs {
+            t[((n0 + gi) * o + ch) * p..][..p].copy_from_slice(&src[(ch * gs + gi) * p..][..p]);
+        }
+    }
+}
+
+/// The images in groups: `(first image, images)`.
+fn groups(g: &Geometry) -> impl Iterator<Item = (usize, usize)> {
+    let (b, gs) = (g.b, group_size(g));
+    (0..b).step_by(gs).map(move |n0| (n0, gs.min(b - n0)))
+}
+
+/// The columns of images `n0..n0 + gs` of `x`, side by side: `[C·k², gs·P]`.
+fn group_columns<T: Element>(g: &Geometry, taps: &[u32], x: &[T], n0: usize, gs: usize, cols: &mut Vec<T>) {
+    let (p, kk, chw) = (g.p(), g.kk(), g.c * g.h * g.w);
+    cols.resize(kk * gs * p, T::default());
+    for gi in 0..gs {
+        im2col(g, taps, &x[(n0 + gi) * chw..][..chw], &mut cols[gi * p..], gs * p);
+    }
+}
+
 fn forward<T: Element>(g: &Geometry, x: &[T], w: &[T]) -> Vec<T> {
     let (p, kk, taps) = (g.p(), g.kk(), g.taps());
     let mut out = alloc::vec![T::default(); g.b * g.o * p];
-    let mut cols = alloc::vec![T::default(); kk * p];
-    for n in 0..g.b {
-        im2col(g, &taps, &x[n * g.c * g.h * g.w..(n + 1) * g.c * g.h * g.w], &mut cols);
-        gemm(g.o, p, kk, &mut out[n * g.o * p..(n + 1) * g.o * p], false, w, (kk, 1), &cols, (p, 1));
+    let (mut cols, mut y) = (Vec::new(), Vec::new());
+    for (n0, gs) in groups(g) {
+        group_columns(g, &taps, x, n0, gs, &mut cols);
+        if gs == 1 {
+            gemm(g.o, p, kk, &mut out[n0 * g.o * p..][..g.o * p], false, w, (kk, 1), &cols, (p, 1));
+        } else {
+            y.resize(g.o * gs * p, T::default());
+            gemm(g.o, gs * p, kk, &mut y, false, w, (kk, 1), &cols, (gs * p, 1));
+            ungroup(&y, g, n0, gs, &mut out);
+        }
     }
     out
 }
 
 /// [`forward`] of `x` and [`backward_kernel`] at input `x` and output gradient `dy`, sharing each
-/// image's columns: `[y (B·O·P), dw (O·C·k²)]` in one vector, the same bits as the two passes.
+/// group's columns: `[y (B·O·P), dw (O·C·k²)]` in one vector, the same bits as the two passes.
 fn forward_and_kernel<T: Element>(g: &Geometry, x: &[T], w: &[T], dy: &[T]) -> Vec<T> {
-    let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
+    let (p, kk, taps) = (g.p(), g.kk(), g.taps());
     let mut out = alloc::vec![T::default(); g.b * g.o * p + g.o * kk];
     let (y, dw) = out.split_at_mut(g.b * g.o * p);
-    let mut cols = alloc::vec![T::default(); kk * p];
-    for n in 0..g.b {
-        im2col(g, &taps, &x[n * chw..(n + 1) * chw], &mut cols);
-        gemm(g.o, p, kk, &mut y[n * g.o * p..(n + 1) * g.o * p], false, w, (kk, 1), &cols, (p, 1));
-        gemm(g.o, kk, p, dw, n > 0, &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1), &cols, (1, p));
+    let (mut cols, mut yb, mut db) = (Vec::new(), Vec::new(), Vec::new());
+    for (n0, gs) in groups(g) {
+        group_columns(g, &taps, x, n0, gs, &mut cols);
+        let n = gs * p;
+        if gs == 1 {
+            gemm(g.o, p, kk, &mut y[n0 * g.o * p..][..g.o * p], false, w, (kk, 1), &cols, (p, 1));
+        } else {
+            yb.resize(g.o * n, T::default());
+            gemm(g.o, n, kk, &mut yb, false, w, (kk, 1), &cols, (n, 1));
+            ungroup(&yb, g, n0, gs, y);
+        }
+        let dyg = grouped(dy, g, n0, gs, &mut db);
+        gemm(g.o, kk, n, dw, n0 > 0, dyg, (n, 1), &cols, (1, n));
     }
     out
 }
@@ -234,23 +338,28 @@ fn forward_and_kernel<T: Element>(g: &Geometry, x: &[T], w: &[T], dy: &[T]) -> V
 fn backward_input<T: Element>(g: &Geometry, w: &[T], dy: &[T]) -> Vec<T> {
     let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
     let mut dx = alloc::vec![T::default(); g.b * chw];
-    let mut cols = alloc::vec![T::default(); kk * p];
-    for n in 0..g.b {
-        // Wᵀ [C·k², O] (element (r, o) at w[o·kk + r]) times dY [O, P].
-        gemm(kk, p, g.o, &mut cols, false, w, (1, kk), &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1));
-        col2im(g, &taps, &cols, &mut dx[n * chw..(n + 1) * chw]);
+    let (mut cols, mut db) = (Vec::new(), Vec::new());
+    for (n0, gs) in groups(g) {
+        let n = gs * p;
+        cols.resize(kk * n, T::default());
+        // Wᵀ [C·k², O] (element (r, o) at w[o·kk + r]) times dY [O, gs·P].
+        gemm(kk, n, g.o, &mut cols, false, w, (1, kk), grouped(dy, g, n0, gs, &mut db), (n, 1));
+        for gi in 0..gs {
+            col2im(g, &taps, &cols[gi * p..], n, &mut dx[(n0 + gi) * chw..][..chw]);
+        }
     }
     dx
 }
 
 fn backward_kernel<T: Element>(g: &Geometry, x: &[T], dy: &[T]) -> Vec<T> {
-    let (p, kk, taps, chw) = (g.p(), g.kk(), g.taps(), g.c * g.h * g.w);
+    let (p, kk, taps) = (g.p(), g.kk(), g.taps());
     let mut dw = alloc::vec![T::default(); g.o * kk];
-    let mut cols = alloc::vec![T::default(); kk * p];
-    for n in 0..g.b {
-        im2col(g, &taps, &x[n * chw..(n + 1) * chw], &mut cols);
-        // dY [O, P] times colsᵀ [P, C·k²] (element (p, r) at cols[r·P + p]), summed over images.
-        gemm(g.o, kk, p, &mut dw, n > 0, &dy[n * g.o * p..(n + 1) * g.o * p], (p, 1), &cols, (1, p));
+    let (mut cols, mut db) = (Vec::new(), Vec::new());
+    for (n0, gs) in groups(g) {
+        let n = gs * p;
+        group_columns(g, &taps, x, n0, gs, &mut cols);
+        // dY [O, gs·P] times colsᵀ [gs·P, C·k²] (element (q, r) at cols[r·n + q]), summed over groups.
+        gemm(g.o, kk, n, &mut dw, n0 > 0, grouped(dy, g, n0, gs, &mut db), (n, 1), &cols, (1, n));
     }
     dw
 }

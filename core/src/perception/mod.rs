@@ -14,6 +14,8 @@ pub mod data;
 pub mod decoder;
 pub mod encoder;
 pub mod ops;
+#[cfg(target_arch = "x86_64")]
+mod sgemm;
 pub mod unet;
 pub mod vae;
 

@@ -248,7 +248,7 @@ impl ConvGemm {
     /// A `c_in → c_out` convolution with kernel `k` and `stride` under `vb` (PyTorch's default init:
     /// Kaiming-uniform with a = √5, i.e. bound 1/√fan_in, for weight and bias).
     pub fn new(c_in: usize, c_out: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
-        if k % 2 == 0 || !(stride == 1 || stride == 2) {
+        if k.is_multiple_of(2) || !(stride == 1 || stride == 2) {
             candle_core::bail!("ConvGemm: kernel {k} must be odd and stride {stride} 1 or 2");
         }
         let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
