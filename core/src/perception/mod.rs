@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod conv;
 pub mod data;
 pub mod decoder;
+mod dense;
 pub mod encoder;
 pub mod ops;
 #[cfg(target_arch = "x86_64")]

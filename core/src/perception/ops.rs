@@ -315,9 +315,10 @@ impl Module for UpConv3x3 {
 }
 
 /// A linear layer `y = x·Wᵀ + b` over the last axis of an input of any rank, as candle_nn's `Linear`
-/// (same `weight` `[O, I]` / `bias` `[O]` names and initialisation), computed on the 2D view with the
-/// bias added as a rank-1 matrix product, so that its gradient is one GEMM (candle's backward of a
-/// broadcast add reduces over strided leading axes, which dominated the MLP training steps).
+/// (same `weight` `[O, I]` / `bias` `[O]` names and initialisation), computed on the 2D view as one
+/// operation with its own backward (`dense::affine`: the convolution's GEMM, the bias added in place
+/// and its gradient a row-order column sum; candle's backward of a broadcast add reduces over strided
+/// leading axes, which dominated the MLP training steps).
 #[derive(Clone, Debug)]
 pub struct Affine {
     weight: Tensor,
@@ -349,11 +350,7 @@ impl Module for Affine {
         let i = *dims.last().unwrap_or(&0);
         let m = x.elem_count() / i.max(1);
         let o = self.weight.dim(0)?;
-        let mut y = x.reshape((m, i))?.matmul(&self.weight.t()?)?;
-        if let Some(b) = &self.bias {
-            let ones = Tensor::ones((m, 1), x.dtype(), x.device())?;
-            y = (y + ones.matmul(&b.reshape((1, o))?)?)?;
-        }
+        let y = super::dense::affine(&x.reshape((m, i))?, &self.weight, self.bias.as_ref())?;
         let mut out = dims.to_vec();
         if let Some(l) = out.last_mut() {
             *l = o;

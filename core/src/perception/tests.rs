@@ -84,14 +84,16 @@ fn scene_model_overfits_a_tiny_dataset() {
 fn occupancy_accuracy_on_held_out_frames_beats_the_majority_class() {
     // Train on 6 trajectories × 4 frames, test on 2 unseen trajectories: accuracy must exceed 0.7
     // and beat always-"free" by at least 0.2 (16² planes; 8² cells are wider than the objects).
-    // Measured: 0.750 against a majority class of 0.454.
+    // Measured: 0.837 (AVX-512 GEMM) and 0.822 (the `gemm` crate's kernels) against a majority class
+    // of 0.454. 300 steps at lr 2e-3: at 200 steps and 5e-3 the outcome swung 0.64–0.76 with
+    // rounding-level changes in the products.
     let mut cfg = tiny();
     cfg.encoder.plane_reso = 16;
     cfg.decoder.plane_reso = 16;
     cfg.vae.plane_reso = 16;
     let train = tiny_data(6, 4, 384, 2);
     let test = tiny_data(2, 4, 384, 99);
-    let (_, model, _) = train_perception(&cfg, &train, 200, 4, 5e-3);
+    let (_, model, _) = train_perception(&cfg, &train, 300, 4, 2e-3);
     let idx: Vec<usize> = (0..test.samples.len()).collect();
     let b = batch(&test, &idx, &cfg);
     let (_, acc) = model.loss(&b, &Device::Cpu).unwrap();
