@@ -255,7 +255,10 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     }
     let (ch3, sh3) = qr_givens(r2[1][1], r2[2][1]);
     let m1 = -one;
-    core::array::from_fn(|l| {
+    // Plain loops again (see `map`): a `from_fn` here was inlined or not depending on unrelated
+    // code (cell-group G2P moved the material pass 0.84 → 0.98 ms through it).
+    let mut out = [Svd { u: M3::zero(), sigma: V3::zero(), v: M3::zero() }; W];
+    for (l, o) in out.iter_mut().enumerate() {
         let (ch1, sh1, ch2, sh2, ch3, sh3) = (ch1[l], sh1[l], ch2[l], sh2[l], ch3[l], sh3[l]);
         let (a3, b3) = (one - two * sh3 * sh3, two * ch3 * sh3);
         let s11 = r2[0][0][l];
@@ -275,9 +278,15 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
             ],
             [two * ch2 * sh2, two * ch3 * (one - two * sh22) * sh3, (m1 + two * sh22) * (m1 + two * sh32)],
         ]);
-        let vm = M3(core::array::from_fn(|i| core::array::from_fn(|j| v[i][j][l])));
-        Svd { u, sigma: V3([s11, s22, s33]), v: vm }
-    })
+        let mut vm = M3::zero();
+        for i in 0..3 {
+            for j in 0..3 {
+                vm.0[i][j] = v[i][j][l];
+            }
+        }
+        *o = Svd { u, sigma: V3([s11, s22, s33]), v: vm };
+    }
+    out
 }
 
 /// Decompose `a`: one lane of [`svd3_lanes`], so scalar and batched paths agree bitwise.
