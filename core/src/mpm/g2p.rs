@@ -4,8 +4,8 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
-use super::grid::{for_blocks, for_chunks4, for_windowed, gather_window, node_in_local, LOCAL_NODES};
-use super::kernel::Stencil;
+use super::grid::{for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, LOCAL_NODES};
+use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
@@ -21,8 +21,9 @@ pub(crate) struct Gathered<T> {
 
 /// Velocity and `C` of the particle with stencil `st` from a node window (`off`: its base node in
 /// the window). Separable sums: along `k` per row (plain and `k`-weighted), along `j` per plane,
-/// then along `i`; `C = (4/dx)[Σ wᵢ vᵢ (i, j, k)ᵀ − v fxᵀ]`.
-#[inline(always)]
+/// then along `i`; `C = (4/dx)[Σ wᵢ vᵢ (i, j, k)ᵀ − v fxᵀ]`. The per-particle recipe (it ran
+/// the forward gather before the cell groups) that [`gather_stencil_lanes`] must match bit for bit.
+#[cfg(test)]
 pub(crate) fn gather_stencil<T: Real>(
     st: &Stencil<T>,
     win: &[[T; 3]; LOCAL_NODES],
@@ -69,10 +70,81 @@ pub(crate) fn gather_stencil<T: Real>(
     Gathered { v, c }
 }
 
+/// [`gather_stencil`] for `L` particles that share a base node (`off` in the window), one per
+/// lane: each lane runs exactly the scalar recipe (same operations, same order), with every node
+/// value read once for all lanes.
+#[inline(always)]
+pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
+    st: &LaneStencil<T, L>,
+    win: &[[T; 3]; LOCAL_NODES],
+    off: [usize; 3],
+    four_inv_dx: T,
+) -> [Gathered<T>; L] {
+    type Ln<T, const L: usize> = [T; L];
+    // Plain loops, not `core::array::from_fn` (whose inlining has varied between builds).
+    #[inline(always)]
+    fn lanes<T: Real, const L: usize>(f: impl Fn(usize) -> T) -> Ln<T, L> {
+        let mut o = [T::ZERO; L];
+        for (l, e) in o.iter_mut().enumerate() {
+            *e = f(l);
+        }
+        o
+    }
+    let two = T::from_f64(2.0);
+    let w = &st.w;
+    let kw: [Ln<T, L>; 2] = [w[2][1], lanes(|l| two * w[2][2][l])];
+    let jw: [Ln<T, L>; 2] = [w[1][1], lanes(|l| two * w[1][2][l])];
+    let iw: [Ln<T, L>; 2] = [w[0][1], lanes(|l| two * w[0][2][l])];
+    let z = [[T::ZERO; L]; 3];
+    let (mut v, mut ci, mut cj, mut ck) = (z, z, z, z);
+    // One velocity component at a time (fewer live registers); per component exactly the scalar
+    // order of operations.
+    for e in 0..3 {
+        let (mut ve, mut cie, mut cje, mut cke) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        for ii in 0..3 {
+            let (mut s, mut sj, mut sk) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+            for jj in 0..3 {
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let (a, b, c) = (win[row][e], win[row + 1][e], win[row + 2][e]);
+                for l in 0..L {
+                    let r = a * w[2][0][l] + b * w[2][1][l] + c * w[2][2][l];
+                    let rk = b * kw[0][l] + c * kw[1][l];
+                    s[l] += r * w[1][jj][l];
+                    sk[l] += rk * w[1][jj][l];
+                    if jj > 0 {
+                        sj[l] += r * jw[jj - 1][l];
+                    }
+                }
+            }
+            for l in 0..L {
+                ve[l] += s[l] * w[0][ii][l];
+                cje[l] += sj[l] * w[0][ii][l];
+                cke[l] += sk[l] * w[0][ii][l];
+                if ii > 0 {
+                    cie[l] += s[l] * iw[ii - 1][l];
+                }
+            }
+        }
+        (v[e], ci[e], cj[e], ck[e]) = (ve, cie, cje, cke);
+    }
+    let cols = [ci, cj, ck];
+    let mut out = [Gathered::default(); L];
+    for (l, o) in out.iter_mut().enumerate() {
+        for r in 0..3 {
+            o.v.0[r] = v[r][l];
+            for col in 0..3 {
+                o.c.0[r][col] = (cols[col][r][l] - v[r][l] * st.fx[col][l]) * four_inv_dx;
+            }
+        }
+    }
+    out
+}
+
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Gather and advect every particle in place: first, in block order, velocity and `C` from
-    /// each particle block's node window ([`gather_window`]); then, in particle order, advection,
-    /// clamping, the plastic F and the checks.
+    /// each particle block's node window ([`gather_window`]), for the particles of one cell at a
+    /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping, the
+    /// plastic F and the checks.
     pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
         let (blocks, nodes, f_new) = (&self.blocks, &self.nodes, &self.f_new);
         let k = self.k;
@@ -82,7 +154,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.gathered.resize(n, Gathered::default());
         let xs = &state.x;
         let get = |i: usize| nodes[i].v.0;
-        for_windowed(
+        for_cell_groups(
             blocks,
             xs,
             k.inv_dx,
@@ -90,9 +162,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &mut self.gathered,
             [T::ZERO; 3],
             get,
-            |w, win, o| {
-                *o = gather_stencil(&w.st, win, w.off, four_inv_dx);
-            },
+            |sts, _, off, win| gather_stencil_lanes(sts, win, off, four_inv_dx),
         );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         let State { x: xs, v: vs, f: fs, c: cs } = state;
@@ -210,5 +280,48 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 *out = g_x0 + V3(gs).scale(k.inv_dx);
             }
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpm::grid::CELL_LANES;
+    use crate::rng::Pcg32;
+
+    /// The lane gather gives every particle the bits of the scalar recipe, spare lanes included.
+    #[test]
+    fn lane_gather_matches_scalar_bits() {
+        let mut rng = Pcg32::new(7, 1);
+        let mut win = [[0f32; 3]; LOCAL_NODES];
+        for n in win.iter_mut() {
+            *n = [0, 1, 2].map(|_| rng.range_f32(-2.0, 2.0));
+        }
+        let inv_dx = 64.0f32;
+        let four_inv_dx = 4.0 * inv_dx;
+        for (off, used) in [([0usize, 0, 0], CELL_LANES), ([3, 1, 2], 5), ([2, 3, 3], 1)] {
+            // Particles of one cell: base node (4 + off) on every axis.
+            let base = off.map(|o| (4 + o) as i32);
+            let mut x = [[0f32; CELL_LANES]; 3];
+            for l in 0..CELL_LANES {
+                let src = if l < used { l } else { 0 };
+                for a in 0..3 {
+                    let mut r = Pcg32::new(11 + src as u64, a as u64);
+                    x[a][l] = (base[a] as f32 + 0.5 + r.uniform_f32() * 0.999) / inv_dx;
+                }
+            }
+            let lanes = gather_stencil_lanes(&LaneStencil::new(&x, base, inv_dx), &win, off, four_inv_dx);
+            for (l, got) in lanes.iter().enumerate() {
+                let st = Stencil::new(V3([x[0][l], x[1][l], x[2][l]]), inv_dx);
+                assert_eq!(st.base, base, "lane {l} left its cell");
+                let want = gather_stencil(&st, &win, off, four_inv_dx);
+                assert_eq!(got.v.0.map(f32::to_bits), want.v.0.map(f32::to_bits), "v, lane {l}, off {off:?}");
+                assert_eq!(
+                    got.c.to_array().map(f32::to_bits),
+                    want.c.to_array().map(f32::to_bits),
+                    "C, lane {l}, off {off:?}"
+                );
+            }
+        }
     }
 }

@@ -12,7 +12,7 @@
 
 use alloc::vec::Vec;
 
-use super::kernel::Stencil;
+use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, V3};
 
 /// Block edge, in nodes.
@@ -341,6 +341,138 @@ pub fn for_windowed<T: Real, V: Copy + Send + Sync, O: Send>(
         }
         None::<()>
     });
+}
+
+/// Particles per lane group of [`for_cell_groups`] (one AVX2 register of `f32`).
+pub const CELL_LANES: usize = 8;
+
+/// Like [`for_windowed`], but hands `each` up to [`CELL_LANES`] particles at a time that share one
+/// base node (so the same 27 window nodes): their stencils, how many are real (the spare lanes
+/// repeat the first), and the common base node in the window. Lanes then read every node value
+/// once for all of them instead of once per particle. `each` returns one entry per lane; the real
+/// ones land at the particles' ranks. Per-particle results, so the grouping changes no bits.
+#[inline]
+pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
+    blocks: &Blocks,
+    xs: &[[T; 3]],
+    inv_dx: T,
+    chunk: usize,
+    out: &mut [O],
+    zero: V,
+    get: impl Fn(usize) -> V + Sync + Send,
+    each: impl Fn(&LaneStencil<T, CELL_LANES>, usize, [usize; 3], &[V; LOCAL_NODES]) -> [O; CELL_LANES]
+        + Sync
+        + Send,
+) {
+    for_chunks(out, chunk, |ci, out| {
+        // Same code compiled for wider registers when the CPU has them; nothing is fused, so the
+        // bits do not depend on the path.
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        {
+            #[target_feature(enable = "avx2")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn avx2<T: Real, V: Copy, O: Copy>(
+                blocks: &Blocks,
+                xs: &[[T; 3]],
+                inv_dx: T,
+                first: usize,
+                out: &mut [O],
+                zero: V,
+                get: &impl Fn(usize) -> V,
+                each: &impl Fn(
+                    &LaneStencil<T, CELL_LANES>,
+                    usize,
+                    [usize; 3],
+                    &[V; LOCAL_NODES],
+                ) -> [O; CELL_LANES],
+            ) {
+                cell_groups_chunk(blocks, xs, inv_dx, first, out, zero, get, each)
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                unsafe { avx2(blocks, xs, inv_dx, ci * chunk, out, zero, &get, &each) };
+                return None::<()>;
+            }
+        }
+        cell_groups_chunk(blocks, xs, inv_dx, ci * chunk, out, zero, &get, &each);
+        None::<()>
+    });
+}
+
+/// Most entries of one [`for_cell_groups`] chunk.
+const MAX_CELL_CHUNK: usize = 512;
+
+/// One chunk of [`for_cell_groups`]: entries `first..first + out.len()` in block order.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
+    blocks: &Blocks,
+    xs: &[[T; 3]],
+    inv_dx: T,
+    first: usize,
+    out: &mut [O],
+    zero: V,
+    get: &impl Fn(usize) -> V,
+    each: &impl Fn(&LaneStencil<T, CELL_LANES>, usize, [usize; 3], &[V; LOCAL_NODES]) -> [O; CELL_LANES],
+) {
+    assert!(
+        out.len() <= MAX_CELL_CHUNK,
+        "cell-group chunk of {} entries (at most {MAX_CELL_CHUNK})",
+        out.len()
+    );
+    let mut win = [zero; LOCAL_NODES];
+    // Per entry of a block segment: its cell in the block (0..64); then the entries sorted by cell
+    // (stable: rank order inside a cell).
+    let mut cell = [0u8; MAX_CELL_CHUNK];
+    let mut sorted = [0u16; MAX_CELL_CHUNK];
+    let end = first + out.len();
+    let mut j0 = first;
+    let mut slot = 0;
+    while j0 < end {
+        slot = slot_of_rank(blocks, j0, slot);
+        let j1 = (blocks.start[slot + 1] as usize).min(end);
+        gather_window(blocks, slot, get, zero, &mut win);
+        let bc = blocks.coords(blocks.pblocks[slot]);
+        let mut counts = [0u16; BLOCK_NODES + 1];
+        for j in j0..j1 {
+            let b = super::kernel::base_node(V3(xs[blocks.order[j] as usize]), inv_dx);
+            let o = [0, 1, 2].map(|a| b[a] as usize - BLOCK * bc[a]);
+            let c = node_in_block(o);
+            cell[j - j0] = c as u8;
+            counts[c + 1] += 1;
+        }
+        for c in 0..BLOCK_NODES {
+            counts[c + 1] += counts[c];
+        }
+        for j in j0..j1 {
+            let c = &mut counts[cell[j - j0] as usize];
+            sorted[*c as usize] = (j - j0) as u16;
+            *c += 1;
+        }
+        // counts[c] is now the end of cell c's run.
+        let mut g0 = 0;
+        while g0 < j1 - j0 {
+            let c = cell[sorted[g0] as usize] as usize;
+            let run_end = counts[c] as usize;
+            let g1 = run_end.min(g0 + CELL_LANES);
+            let n = g1 - g0;
+            let mut x = [[T::ZERO; CELL_LANES]; 3];
+            for l in 0..CELL_LANES {
+                let p = blocks.order[j0 + sorted[g0 + if l < n { l } else { 0 }] as usize] as usize;
+                for a in 0..3 {
+                    x[a][l] = xs[p][a];
+                }
+            }
+            let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
+            let base = [0, 1, 2].map(|a| (BLOCK * bc[a] + off[a]) as i32);
+            let res = each(&LaneStencil::new(&x, base, inv_dx), n, off, &win);
+            for l in 0..n {
+                out[j0 + sorted[g0 + l] as usize - first] = res[l];
+            }
+            g0 = g1;
+        }
+        j0 = j1;
+    }
 }
 
 /// Runs `f(slot, buffer, entries)` for every particle block slot, in parallel with `rayon`: `buffer`

@@ -33,6 +33,47 @@ pub fn base_node<T: Real>(x: V3<T>, inv_dx: T) -> [i32; 3] {
     [fl(x.0[0] * inv_dx - h), fl(x.0[1] * inv_dx - h), fl(x.0[2] * inv_dx - h)]
 }
 
+/// The stencils of `L` particles that share a base node, one per SIMD lane: entry `[..][lane]`.
+/// Every lane gets exactly the bits [`Stencil::new`] gives that particle.
+#[derive(Clone, Copy, Debug)]
+pub struct LaneStencil<T, const L: usize> {
+    /// `x/dx − base`, per axis.
+    pub fx: [[T; L]; 3],
+    /// `w[axis][i]`: weight of node `base + i` along `axis`.
+    pub w: [[[T; L]; 3]; 3],
+    /// `dw[axis][i]`: derivative of `w[axis][i]` with respect to `fx[axis]`.
+    pub dw: [[[T; L]; 3]; 3],
+}
+
+impl<T: Real, const L: usize> LaneStencil<T, L> {
+    /// The stencils of particles at `x[axis][lane]`, all with base node `base`.
+    #[inline(always)]
+    pub fn new(x: &[[T; L]; 3], base: [i32; 3], inv_dx: T) -> Self {
+        let c = |a: f64| T::from_f64(a);
+        let mut fx = [[T::ZERO; L]; 3];
+        let mut w = [[[T::ZERO; L]; 3]; 3];
+        let mut dw = [[[T::ZERO; L]; 3]; 3];
+        for a in 0..3 {
+            let b = T::from_i32(base[a]);
+            for l in 0..L {
+                // The operations of `Stencil::new`, lane by lane.
+                let f = x[a][l] * inv_dx - b;
+                fx[a][l] = f;
+                let t0 = c(1.5) - f;
+                let t1 = f - c(1.0);
+                let t2 = f - c(0.5);
+                w[a][0][l] = c(0.5) * t0 * t0;
+                w[a][1][l] = c(0.75) - t1 * t1;
+                w[a][2][l] = c(0.5) * t2 * t2;
+                dw[a][0][l] = -t0;
+                dw[a][1][l] = c(-2.0) * t1;
+                dw[a][2][l] = t2;
+            }
+        }
+        Self { fx, w, dw }
+    }
+}
+
 impl<T: Real> Stencil<T> {
     /// The stencil of a particle at `x`.
     #[inline(always)]
