@@ -162,7 +162,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &mut self.gathered,
             [T::ZERO; 3],
             get,
-            |sts, _, off, win| gather_stencil_lanes(sts, win, off, four_inv_dx),
+            |g, win| gather_stencil_lanes(&g.st, win, g.off, four_inv_dx),
         );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         let State { x: xs, v: vs, f: fs, c: cs } = state;

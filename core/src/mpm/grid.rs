@@ -346,9 +346,23 @@ pub fn for_windowed<T: Real, V: Copy + Send + Sync, O: Send>(
 /// Particles per lane group of [`for_cell_groups`] (one AVX2 register of `f32`).
 pub const CELL_LANES: usize = 8;
 
+/// Up to [`CELL_LANES`] particles of one block that share a base node, one per lane
+/// ([`for_cell_groups`]); lanes from `n` on repeat lane 0.
+pub struct CellGroup<T> {
+    /// The lanes' stencils.
+    pub st: LaneStencil<T, CELL_LANES>,
+    /// Real lanes.
+    pub n: usize,
+    /// The common base node in the block's node window ([`node_in_local`] coordinates).
+    pub off: [usize; 3],
+    /// Rank of each lane's particle in block order.
+    pub rank: [usize; CELL_LANES],
+    /// Index of each lane's particle.
+    pub particle: [usize; CELL_LANES],
+}
+
 /// Like [`for_windowed`], but hands `each` up to [`CELL_LANES`] particles at a time that share one
-/// base node (so the same 27 window nodes): their stencils, how many are real (the spare lanes
-/// repeat the first), and the common base node in the window. Lanes then read every node value
+/// base node (so the same 27 window nodes), as a [`CellGroup`]. Lanes then read every node value
 /// once for all of them instead of once per particle. `each` returns one entry per lane; the real
 /// ones land at the particles' ranks. Per-particle results, so the grouping changes no bits.
 #[inline]
@@ -360,9 +374,7 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
     out: &mut [O],
     zero: V,
     get: impl Fn(usize) -> V + Sync + Send,
-    each: impl Fn(&LaneStencil<T, CELL_LANES>, usize, [usize; 3], &[V; LOCAL_NODES]) -> [O; CELL_LANES]
-        + Sync
-        + Send,
+    each: impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES] + Sync + Send,
 ) {
     for_chunks(out, chunk, |ci, out| {
         // Same code compiled for wider registers when the CPU has them; nothing is fused, so the
@@ -379,12 +391,7 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
                 out: &mut [O],
                 zero: V,
                 get: &impl Fn(usize) -> V,
-                each: &impl Fn(
-                    &LaneStencil<T, CELL_LANES>,
-                    usize,
-                    [usize; 3],
-                    &[V; LOCAL_NODES],
-                ) -> [O; CELL_LANES],
+                each: &impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES],
             ) {
                 cell_groups_chunk(blocks, xs, inv_dx, first, out, zero, get, each)
             }
@@ -413,7 +420,7 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
     out: &mut [O],
     zero: V,
     get: &impl Fn(usize) -> V,
-    each: &impl Fn(&LaneStencil<T, CELL_LANES>, usize, [usize; 3], &[V; LOCAL_NODES]) -> [O; CELL_LANES],
+    each: &impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES],
 ) {
     assert!(
         out.len() <= MAX_CELL_CHUNK,
@@ -457,15 +464,19 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
             let g1 = run_end.min(g0 + CELL_LANES);
             let n = g1 - g0;
             let mut x = [[T::ZERO; CELL_LANES]; 3];
+            let (mut rank, mut particle) = ([0; CELL_LANES], [0; CELL_LANES]);
             for l in 0..CELL_LANES {
-                let p = blocks.order[j0 + sorted[g0 + if l < n { l } else { 0 }] as usize] as usize;
+                let j = j0 + sorted[g0 + if l < n { l } else { 0 }] as usize;
+                let p = blocks.order[j] as usize;
+                (rank[l], particle[l]) = (j, p);
                 for a in 0..3 {
                     x[a][l] = xs[p][a];
                 }
             }
             let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
             let base = [0, 1, 2].map(|a| (BLOCK * bc[a] + off[a]) as i32);
-            let res = each(&LaneStencil::new(&x, base, inv_dx), n, off, &win);
+            let group = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle };
+            let res = each(&group, &win);
             for l in 0..n {
                 out[j0 + sorted[g0 + l] as usize - first] = res[l];
             }

@@ -8,7 +8,8 @@ use super::constitutive::{
     material_point, material_point_backward_lanes, material_point_from_svd, trial, Lame, MaterialRecord,
 };
 use super::grid::{
-    for_chunks, for_chunks2, for_chunks3, for_chunks4, for_windowed, node_in_local, LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CELL_LANES,
+    LOCAL_NODES,
 };
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
@@ -29,6 +30,127 @@ pub(crate) struct ScatterAdj<T> {
 
 /// Particles per group of the batched material adjoint (one AVX-512 register of `f32`).
 const MATERIAL_LANES: usize = 16;
+
+/// The grid side of the P2G adjoint for the particles of one cell ([`for_cell_groups`]), one per
+/// lane, from the window of node adjoints `[dL/dmᵢ, dL/d(mv)ᵢ]`: with dposᵢ = (i − fx) dx,
+/// mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop); Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ −
+/// (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ. Separable sums (per row along k, per plane along j,
+/// then along i), with sᵢ = m·gmᵢ + gmvᵢ·(mv + A dposᵢ): Σ wᵢ gmvᵢ (plain and (i, j, k)-weighted) and
+/// Σ ∇wᵢ sᵢ = (1/dx)(Σ dw₀w₁w₂ s, Σ w₀dw₁w₂ s, Σ w₀w₁dw₂ s). Every lane runs the operations of
+/// the per-particle recipe in its order (the `s` sums and each component of the `gmv` sums are
+/// separate chains, taken one after the other), so the grouping changes no bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn scatter_adj_lanes<T: Real>(
+    g: &CellGroup<T>,
+    win: &[[T; 4]; LOCAL_NODES],
+    v: &[[T; 3]],
+    affine: &[M3<T>],
+    gp: &[V3<T>],
+    mass: T,
+    dx: T,
+    inv_dx: T,
+) -> [ScatterAdj<T>; CELL_LANES] {
+    const L: usize = CELL_LANES;
+    let (st, off) = (&g.st, g.off);
+    let (w, dw) = (&st.w, &st.dw);
+    let two = T::from_f64(2.0);
+    // Per lane: b0 = mv − A dx fx and the columns of A dx, as in the per-particle recipe.
+    let mut b0 = [[T::ZERO; L]; 3];
+    let mut cols = [[[T::ZERO; L]; 3]; 3];
+    for l in 0..L {
+        let p = g.particle[l];
+        let mv = V3(v[p]).scale(mass);
+        let adx = affine[p].scale(dx);
+        let fx = V3([st.fx[0][l], st.fx[1][l], st.fx[2][l]]);
+        let b = mv - adx.mulv(fx);
+        for c in 0..3 {
+            b0[c][l] = b.0[c];
+            let col = adx.col(c);
+            for e in 0..3 {
+                cols[c][e][l] = col.0[e];
+            }
+        }
+    }
+    // The `s` chains: Σᵢ of (dw₀ w₁w₂ s, w₀ dw₁w₂ s, w₀ w₁dw₂ s).
+    let mut gs = [[T::ZERO; L]; 3];
+    for ii in 0..3 {
+        let (mut p_ww, mut p_dw, mut p_wd) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        let fi = T::from_i32(ii as i32);
+        for jj in 0..3 {
+            let fj = T::from_i32(jj as i32);
+            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+            let (n0, n1, n2) = (win[row], win[row + 1], win[row + 2]);
+            for l in 0..L {
+                let bi = [0, 1, 2].map(|e| b0[e][l] + cols[0][e][l] * fi);
+                let bij = [0, 1, 2].map(|e| bi[e] + cols[1][e][l] * fj);
+                let v1 = [0, 1, 2].map(|e| bij[e] + cols[2][e][l]);
+                let v2 = [0, 1, 2].map(|e| v1[e] + cols[2][e][l]);
+                let s0 = mass * n0[0] + (n0[1] * bij[0] + n0[2] * bij[1] + n0[3] * bij[2]);
+                let s1 = mass * n1[0] + (n1[1] * v1[0] + n1[2] * v1[1] + n1[3] * v1[2]);
+                let s2 = mass * n2[0] + (n2[1] * v2[0] + n2[2] * v2[1] + n2[3] * v2[2]);
+                let t_w = s0 * w[2][0][l] + s1 * w[2][1][l] + s2 * w[2][2][l];
+                let t_d = s0 * dw[2][0][l] + s1 * dw[2][1][l] + s2 * dw[2][2][l];
+                p_ww[l] += t_w * w[1][jj][l];
+                p_dw[l] += t_w * dw[1][jj][l];
+                p_wd[l] += t_d * w[1][jj][l];
+            }
+        }
+        for l in 0..L {
+            gs[0][l] += p_ww[l] * dw[0][ii][l];
+            gs[1][l] += p_dw[l] * w[0][ii][l];
+            gs[2][l] += p_wd[l] * w[0][ii][l];
+        }
+    }
+    // The `gmv` chains, one component at a time.
+    let mut sum_wg = [[T::ZERO; L]; 3];
+    let mut s_cols = [[[T::ZERO; L]; 3]; 3];
+    for e in 0..3 {
+        let (mut sw, mut c0, mut c1, mut c2) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        for ii in 0..3 {
+            let (mut p, mut pj, mut pk) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+            for jj in 0..3 {
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let (g0, g1, g2) = (win[row][1 + e], win[row + 1][1 + e], win[row + 2][1 + e]);
+                let fj = T::from_i32(jj as i32);
+                for l in 0..L {
+                    let r = g0 * w[2][0][l] + g1 * w[2][1][l] + g2 * w[2][2][l];
+                    let rk = g1 * w[2][1][l] + g2 * (two * w[2][2][l]);
+                    p[l] += r * w[1][jj][l];
+                    pj[l] += r * (w[1][jj][l] * fj);
+                    pk[l] += rk * w[1][jj][l];
+                }
+            }
+            let fi = T::from_i32(ii as i32);
+            for l in 0..L {
+                sw[l] += p[l] * w[0][ii][l];
+                c0[l] += p[l] * (w[0][ii][l] * fi);
+                c1[l] += pj[l] * w[0][ii][l];
+                c2[l] += pk[l] * w[0][ii][l];
+            }
+        }
+        sum_wg[e] = sw;
+        (s_cols[0][e], s_cols[1][e], s_cols[2][e]) = (c0, c1, c2);
+    }
+    let mut out = [ScatterAdj::default(); L];
+    for (l, o) in out.iter_mut().enumerate() {
+        let p = g.particle[l];
+        let a = affine[p];
+        let swg = V3([sum_wg[0][l], sum_wg[1][l], sum_wg[2][l]]);
+        let mut g_x = gp[g.rank[l]];
+        g_x += V3([gs[0][l], gs[1][l], gs[2][l]]).scale(inv_dx);
+        g_x -= a.tmulv(swg);
+        let g_v = swg.scale(mass);
+        let mut g_a = M3::zero();
+        for r in 0..3 {
+            for col in 0..3 {
+                g_a.0[r][col] = (s_cols[col][r][l] - swg.0[r] * st.fx[col][l]) * dx;
+            }
+        }
+        *o = ScatterAdj { g_x, g_v, g_a };
+    }
+    out
+}
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
@@ -145,7 +267,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             [n.g_m, n.g_mv.0[0], n.g_mv.0[1], n.g_mv.0[2]]
         };
         let xs = &state.x;
-        for_windowed(
+        for_cell_groups(
             blocks,
             xs,
             inv_dx,
@@ -153,74 +275,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &mut self.scatter_adj,
             [T::ZERO; 4],
             get,
-            |w, win, o| {
-                let (j, p, st, off) = (w.j, w.p, &w.st, w.off);
-                let mv = V3(state.v[p]).scale(mass);
-                let a = affine[p];
-                let mut g_x = gp[j];
-                // With dposᵢ = (i − fx) dx: mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop);
-                // Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ.
-                let adx = a.scale(dx);
-                let cols = [adx.col(0), adx.col(1), adx.col(2)];
-                let b0 = mv - adx.mulv(st.fx);
-                // Separable sums (per row along k, per plane along j, then along i), with
-                // sᵢ = m·gmᵢ + gmvᵢ·(mv + A dposᵢ): Σ wᵢ gmvᵢ (plain and (i, j, k)-weighted) and
-                // Σ ∇wᵢ sᵢ = (1/dx)(Σ dw₀w₁w₂ s, Σ w₀dw₁w₂ s, Σ w₀w₁dw₂ s).
-                let (w, dw) = (&st.w, &st.dw);
-                let two = T::from_f64(2.0);
-                let mut sum_wg = V3::zero();
-                let mut s_cols = [V3::zero(); 3];
-                // Σᵢ of (dw₀ w₁w₂ s, w₀ dw₁w₂ s, w₀ w₁dw₂ s).
-                let mut gs = [T::ZERO; 3];
-                for ii in 0..3 {
-                    let bi = b0 + cols[0].scale(T::from_i32(ii as i32));
-                    // Plane sums over j of the row sums.
-                    let mut p = V3::zero();
-                    let mut pj = V3::zero();
-                    let mut pk = V3::zero();
-                    let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
-                    for jj in 0..3 {
-                        let bij = bi + cols[1].scale(T::from_i32(jj as i32));
-                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                        let (n0, n1, n2) = (win[row], win[row + 1], win[row + 2]);
-                        let g0 = V3([n0[1], n0[2], n0[3]]);
-                        let g1 = V3([n1[1], n1[2], n1[3]]);
-                        let g2 = V3([n2[1], n2[2], n2[3]]);
-                        let v1 = bij + cols[2];
-                        let v2 = v1 + cols[2];
-                        let s0 = mass * n0[0] + g0.dot(bij);
-                        let s1 = mass * n1[0] + g1.dot(v1);
-                        let s2 = mass * n2[0] + g2.dot(v2);
-                        let r = g0.scale(w[2][0]) + g1.scale(w[2][1]) + g2.scale(w[2][2]);
-                        let rk = g1.scale(w[2][1]) + g2.scale(two * w[2][2]);
-                        let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
-                        let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
-                        p += r.scale(w[1][jj]);
-                        pj += r.scale(w[1][jj] * T::from_i32(jj as i32));
-                        pk += rk.scale(w[1][jj]);
-                        p_ww += t_w * w[1][jj];
-                        p_dw += t_w * dw[1][jj];
-                        p_wd += t_d * w[1][jj];
-                    }
-                    sum_wg += p.scale(w[0][ii]);
-                    s_cols[0] += p.scale(w[0][ii] * T::from_i32(ii as i32));
-                    s_cols[1] += pj.scale(w[0][ii]);
-                    s_cols[2] += pk.scale(w[0][ii]);
-                    gs[0] += p_ww * dw[0][ii];
-                    gs[1] += p_dw * w[0][ii];
-                    gs[2] += p_wd * w[0][ii];
-                }
-                g_x += V3(gs).scale(inv_dx);
-                g_x -= a.tmulv(sum_wg);
-                let g_v = sum_wg.scale(mass);
-                let mut g_a = M3::zero();
-                for r in 0..3 {
-                    for col in 0..3 {
-                        g_a.0[r][col] = (s_cols[col].0[r] - sum_wg.0[r] * st.fx.0[col]) * dx;
-                    }
-                }
-                *o = ScatterAdj { g_x, g_v, g_a };
-            },
+            |g, win| scatter_adj_lanes(g, win, &state.v, affine, gp, mass, dx, inv_dx),
         );
         self.times.p2g_backward += watch.lap();
         // Material side, in particle order.
@@ -260,5 +315,129 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             None::<Issue>
         });
         self.times.material_backward += watch.lap();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpm::kernel::LaneStencil;
+    use crate::rng::Pcg32;
+    use alloc::vec::Vec;
+
+    /// The per-particle recipe that ran the P2G adjoint's grid side before the cell groups.
+    #[allow(clippy::too_many_arguments)]
+    fn scatter_adj_particle(
+        st: &Stencil<f32>,
+        off: [usize; 3],
+        win: &[[f32; 4]; LOCAL_NODES],
+        v: [f32; 3],
+        a: M3<f32>,
+        gp: V3<f32>,
+        mass: f32,
+        dx: f32,
+        inv_dx: f32,
+    ) -> ScatterAdj<f32> {
+        let mv = V3(v).scale(mass);
+        let mut g_x = gp;
+        let adx = a.scale(dx);
+        let cols = [adx.col(0), adx.col(1), adx.col(2)];
+        let b0 = mv - adx.mulv(st.fx);
+        let (w, dw) = (&st.w, &st.dw);
+        let two = 2.0f32;
+        let mut sum_wg = V3::zero();
+        let mut s_cols = [V3::zero(); 3];
+        let mut gs = [0f32; 3];
+        for ii in 0..3 {
+            let bi = b0 + cols[0].scale(ii as f32);
+            let mut p = V3::zero();
+            let mut pj = V3::zero();
+            let mut pk = V3::zero();
+            let (mut p_ww, mut p_dw, mut p_wd) = (0f32, 0f32, 0f32);
+            for jj in 0..3 {
+                let bij = bi + cols[1].scale(jj as f32);
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let (n0, n1, n2) = (win[row], win[row + 1], win[row + 2]);
+                let g0 = V3([n0[1], n0[2], n0[3]]);
+                let g1 = V3([n1[1], n1[2], n1[3]]);
+                let g2 = V3([n2[1], n2[2], n2[3]]);
+                let v1 = bij + cols[2];
+                let v2 = v1 + cols[2];
+                let s0 = mass * n0[0] + g0.dot(bij);
+                let s1 = mass * n1[0] + g1.dot(v1);
+                let s2 = mass * n2[0] + g2.dot(v2);
+                let r = g0.scale(w[2][0]) + g1.scale(w[2][1]) + g2.scale(w[2][2]);
+                let rk = g1.scale(w[2][1]) + g2.scale(two * w[2][2]);
+                let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
+                let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
+                p += r.scale(w[1][jj]);
+                pj += r.scale(w[1][jj] * jj as f32);
+                pk += rk.scale(w[1][jj]);
+                p_ww += t_w * w[1][jj];
+                p_dw += t_w * dw[1][jj];
+                p_wd += t_d * w[1][jj];
+            }
+            sum_wg += p.scale(w[0][ii]);
+            s_cols[0] += p.scale(w[0][ii] * ii as f32);
+            s_cols[1] += pj.scale(w[0][ii]);
+            s_cols[2] += pk.scale(w[0][ii]);
+            gs[0] += p_ww * dw[0][ii];
+            gs[1] += p_dw * w[0][ii];
+            gs[2] += p_wd * w[0][ii];
+        }
+        g_x += V3(gs).scale(inv_dx);
+        g_x -= a.tmulv(sum_wg);
+        let g_v = sum_wg.scale(mass);
+        let mut g_a = M3::zero();
+        for r in 0..3 {
+            for col in 0..3 {
+                g_a.0[r][col] = (s_cols[col].0[r] - sum_wg.0[r] * st.fx.0[col]) * dx;
+            }
+        }
+        ScatterAdj { g_x, g_v, g_a }
+    }
+
+    /// The lane version gives every particle the bits of the per-particle recipe.
+    #[test]
+    fn lane_scatter_adjoint_matches_per_particle_bits() {
+        let mut rng = Pcg32::new(5, 2);
+        let mut win = [[0f32; 4]; LOCAL_NODES];
+        for n in win.iter_mut() {
+            *n = [0; 4].map(|_| rng.range_f32(-3.0, 3.0));
+        }
+        let (inv_dx, mass) = (64.0f32, 1.3e-5f32);
+        let dx = 1.0 / inv_dx;
+        let n = CELL_LANES;
+        let v: Vec<[f32; 3]> = (0..n).map(|_| [0; 3].map(|_| rng.range_f32(-1.0, 1.0))).collect();
+        let affine: Vec<M3<f32>> =
+            (0..n).map(|_| M3::from_array([0; 9].map(|_| rng.range_f32(-50.0, 50.0)))).collect();
+        let gp: Vec<V3<f32>> = (0..n).map(|_| V3([0; 3].map(|_| rng.range_f32(-1.0, 1.0)))).collect();
+        for (off, used) in [([1usize, 2, 0], n), ([3, 3, 3], 3)] {
+            let base = off.map(|o| (8 + o) as i32);
+            let mut x = [[0f32; CELL_LANES]; 3];
+            let (mut rank, mut particle) = ([0; CELL_LANES], [0; CELL_LANES]);
+            for l in 0..CELL_LANES {
+                let src = if l < used { l } else { 0 };
+                // Particle `src` at rank `n − 1 − src`.
+                (rank[l], particle[l]) = (n - 1 - src, src);
+                for a in 0..3 {
+                    let mut r = Pcg32::new(21 + src as u64, a as u64);
+                    x[a][l] = (base[a] as f32 + 0.5 + r.uniform_f32() * 0.999) / inv_dx;
+                }
+            }
+            let g = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n: used, off, rank, particle };
+            let gpr: Vec<V3<f32>> = (0..n).map(|j| gp[n - 1 - j]).collect();
+            let got = scatter_adj_lanes(&g, &win, &v, &affine, &gpr, mass, dx, inv_dx);
+            for l in 0..CELL_LANES {
+                let p = particle[l];
+                let st = Stencil::new(V3([x[0][l], x[1][l], x[2][l]]), inv_dx);
+                assert_eq!(st.base, base, "lane {l} left its cell");
+                let want = scatter_adj_particle(&st, off, &win, v[p], affine[p], gp[p], mass, dx, inv_dx);
+                let bits = |s: &ScatterAdj<f32>| {
+                    (s.g_x.0.map(f32::to_bits), s.g_v.0.map(f32::to_bits), s.g_a.to_array().map(f32::to_bits))
+                };
+                assert_eq!(bits(&got[l]), bits(&want), "lane {l}, off {off:?}");
+            }
+        }
     }
 }
