@@ -197,7 +197,9 @@ pub fn run(a: Args) -> Result<()> {
             "rope" => scenes::rope(2023),
             other => anyhow::bail!("unknown scene {other:?} (folding, rope)"),
         };
-        let v = run_scene(&scene, &a)?;
+        // On a pool thread, as the simulator's callers inside the pool run it: the parallel stages
+        // then start without a cross-thread hand-off (and its wake-up) from the main thread.
+        let v = rayon::scope(|_| run_scene(&scene, &a))?;
         if a.json {
             println!("{v}");
         } else {
