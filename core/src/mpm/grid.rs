@@ -12,7 +12,7 @@
 
 use alloc::vec::Vec;
 
-use super::kernel::{LaneStencil, Stencil};
+use super::kernel::LaneStencil;
 use super::real::{Real, V3};
 
 /// Block edge, in nodes.
@@ -294,55 +294,6 @@ pub fn gather_window<V: Copy>(
     }
 }
 
-/// A particle of a block-ordered pass ([`for_windowed`]): its rank `j` in block order, its index
-/// `p`, its stencil, and the offset of the stencil's base node in its block's node window.
-pub struct Windowed<T> {
-    /// Rank in block order (the entry of `out` it fills).
-    pub j: usize,
-    /// Particle index.
-    pub p: usize,
-    /// Quadratic B-spline stencil at the particle's position.
-    pub st: Stencil<T>,
-    /// Base node of the stencil in the window ([`node_in_local`] coordinates).
-    pub off: [usize; 3],
-}
-
-/// Fills `out` (one entry per particle, in block order) in chunks of `chunk`, calling
-/// `each(particle, window, entry)` with the `6³` node window of the particle's block — read by `get`,
-/// absent nodes as `zero` ([`gather_window`]) and reloaded only where the block changes. `xs` are the
-/// particle positions (particle order).
-#[inline]
-pub fn for_windowed<T: Real, V: Copy + Send + Sync, O: Send>(
-    blocks: &Blocks,
-    xs: &[[T; 3]],
-    inv_dx: T,
-    chunk: usize,
-    out: &mut [O],
-    zero: V,
-    get: impl Fn(usize) -> V + Sync + Send,
-    each: impl Fn(&Windowed<T>, &[V; LOCAL_NODES], &mut O) + Sync + Send,
-) {
-    for_chunks(out, chunk, |ci, out| {
-        let first = ci * chunk;
-        let mut win = [zero; LOCAL_NODES];
-        let mut slot = usize::MAX;
-        for (i, o) in out.iter_mut().enumerate() {
-            let j = first + i;
-            let s = slot_of_rank(blocks, j, if slot == usize::MAX { 0 } else { slot });
-            if s != slot {
-                slot = s;
-                gather_window(blocks, slot, &get, zero, &mut win);
-            }
-            let bc = blocks.coords(blocks.pblocks[slot]);
-            let p = blocks.order[j] as usize;
-            let st = Stencil::new(V3(xs[p]), inv_dx);
-            let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-            each(&Windowed { j, p, st, off }, &win, o);
-        }
-        None::<()>
-    });
-}
-
 /// Particles per lane group of [`for_cell_groups`] (one AVX2 register of `f32`).
 pub const CELL_LANES: usize = 8;
 
@@ -361,7 +312,7 @@ pub struct CellGroup<T> {
     pub particle: [usize; CELL_LANES],
 }
 
-/// Like [`for_windowed`], but hands `each` up to [`CELL_LANES`] particles at a time that share one
+/// A block-ordered pass that hands `each` up to [`CELL_LANES`] particles at a time that share one
 /// base node (so the same 27 window nodes), as a [`CellGroup`]. Lanes then read every node value
 /// once for all of them instead of once per particle. `each` returns one entry per lane; the real
 /// ones land at the particles' ranks. Per-particle results, so the grouping changes no bits.
