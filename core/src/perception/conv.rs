@@ -238,8 +238,15 @@ fn col2im<T: Element>(g: &Geometry, taps: &[u32], cols: &[T], ld: usize, img: &m
             for y in y0..y1 {
                 let sy = y * s + dy - pad;
                 let first = sy * g.w + x0 * s + dx - pad;
-                for (j, &v) in row[y * wo + x0..y * wo + x1].iter().enumerate() {
-                    dst[first + j * s] += v;
+                let src = &row[y * wo + x0..y * wo + x1];
+                if s == 1 {
+                    for (d, &v) in dst[first..first + src.len()].iter_mut().zip(src) {
+                        *d += v;
+                    }
+                } else {
+                    for (j, &v) in src.iter().enumerate() {
+                        dst[first + j * s] += v;
+                    }
                 }
             }
         }

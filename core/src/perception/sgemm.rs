@@ -212,22 +212,19 @@ fn pack_a(m: usize, kc: usize, lhs: &[f32], (rs, cs): (usize, usize), ap: &mut [
     for (ip, panel) in ap.chunks_exact_mut(MR * kc).take(m.div_ceil(MR)).enumerate() {
         let rows = MR.min(m - ip * MR);
         if cs == 1 {
-            for r in 0..MR {
-                if r < rows {
-                    let src = &lhs[(ip * MR + r) * rs..][..kc];
-                    for (p, &v) in src.iter().enumerate() {
-                        panel[p * MR + r] = v;
-                    }
-                } else {
-                    for p in 0..kc {
-                        panel[p * MR + r] = 0.0;
-                    }
+            // Rows contiguous along k: transpose MR rows into the panel, eight k at a time.
+            let src: [&[f32]; MR] =
+                core::array::from_fn(|r| if r < rows { &lhs[(ip * MR + r) * rs..][..kc] } else { &[] });
+            for (p, out) in panel.chunks_exact_mut(MR).enumerate() {
+                for (r, o) in out.iter_mut().enumerate() {
+                    *o = if r < rows { src[r][p] } else { 0.0 };
                 }
             }
         } else {
             for (p, out) in panel.chunks_exact_mut(MR).enumerate() {
+                let col = &lhs[p * cs..];
                 for (r, o) in out.iter_mut().enumerate() {
-                    *o = if r < rows { lhs[(ip * MR + r) * rs + p * cs] } else { 0.0 };
+                    *o = if r < rows { col[(ip * MR + r) * rs] } else { 0.0 };
                 }
             }
         }
