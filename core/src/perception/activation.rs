@@ -22,10 +22,7 @@ struct Rectifier {
 }
 
 fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("{what}: input must be contiguous"),
-    }
+    super::conv::contiguous(what, s, l, "input")
 }
 
 impl Rectifier {

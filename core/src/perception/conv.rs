@@ -72,46 +72,50 @@ pub(crate) trait Element: Copy + Default + core::ops::AddAssign + 'static {
     const ONE: Self;
     /// [`gemm`] by this crate's AVX-512 kernel where the type and the CPU have one (f32 on x86_64);
     /// false when the caller must take the `gemm` crate.
-    #[allow(clippy::too_many_arguments)]
-    fn gemm_avx512(
-        _m: usize,
-        _n: usize,
-        _k: usize,
-        _dst: &mut [Self],
-        _accumulate: bool,
-        _lhs: &[Self],
-        _lhs_strides: (usize, usize),
-        _rhs: &[Self],
-        _rhs_strides: (usize, usize),
-    ) -> bool {
+    fn gemm_avx512(_call: &mut GemmCall<'_, Self>) -> bool {
         false
     }
 }
 impl Element for f32 {
     const ONE: Self = 1.0;
     #[cfg(target_arch = "x86_64")]
-    fn gemm_avx512(
-        m: usize,
-        n: usize,
-        k: usize,
-        dst: &mut [Self],
-        accumulate: bool,
-        lhs: &[Self],
-        lhs_strides: (usize, usize),
-        rhs: &[Self],
-        rhs_strides: (usize, usize),
-    ) -> bool {
+    fn gemm_avx512(c: &mut GemmCall<'_, Self>) -> bool {
         if !super::sgemm::available() {
             return false;
         }
         // SAFETY: AVX-512F is available (checked above); `gemm` checked the strides against the
         // slices' lengths.
-        unsafe { super::sgemm::sgemm(m, n, k, dst, accumulate, lhs, lhs_strides, rhs, rhs_strides) };
+        unsafe {
+            super::sgemm::sgemm(
+                c.m,
+                c.n,
+                c.k,
+                c.dst,
+                c.accumulate,
+                c.lhs,
+                c.lhs_strides,
+                c.rhs,
+                c.rhs_strides,
+            )
+        };
         true
     }
 }
 impl Element for f64 {
     const ONE: Self = 1.0;
+}
+
+/// The operands of one [`gemm`] call, as [`Element::gemm_avx512`] takes them.
+pub(crate) struct GemmCall<'a, T> {
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &'a mut [T],
+    accumulate: bool,
+    lhs: &'a [T],
+    lhs_strides: (usize, usize),
+    rhs: &'a [T],
+    rhs_strides: (usize, usize),
 }
 
 /// `dst[m×n] (+)= lhs[m×k]·rhs[k×n]`, each given by (row stride, column stride); one thread.
@@ -136,9 +140,21 @@ pub(crate) fn gemm<T: Element>(
     if m == 0 || n == 0 {
         return;
     }
-    if T::gemm_avx512(m, n, k, dst, accumulate, lhs, (lhs_rs, lhs_cs), rhs, (rhs_rs, rhs_cs)) {
+    let mut call = GemmCall {
+        m,
+        n,
+        k,
+        dst,
+        accumulate,
+        lhs,
+        lhs_strides: (lhs_rs, lhs_cs),
+        rhs,
+        rhs_strides: (rhs_rs, rhs_cs),
+    };
+    if T::gemm_avx512(&mut call) {
         return;
     }
+    let dst = call.dst;
     // SAFETY: the asserts above keep every index the strides reach inside the three slices; `dst`
     // is row-major m × n and does not alias the inputs (it is a distinct `&mut`).
     unsafe {
@@ -372,10 +388,21 @@ fn backward_kernel<T: Element>(g: &Geometry, x: &[T], dy: &[T]) -> Vec<T> {
 }
 
 fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    contiguous("conv2d-gemm", s, l, what)
+}
+
+/// The values of a custom operation's contiguous input `what` of operation `op`, or an error naming
+/// both.
+pub(crate) fn contiguous<'a, T: candle_core::WithDType>(
+    op: &str,
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("conv2d-gemm: {what} must be contiguous"),
+        None => candle_core::bail!("{op}: {what} must be contiguous"),
     }
 }
 
@@ -669,15 +696,9 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Te
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::perception::ops::tests::grad_check;
+    use crate::perception::ops::tests::{grad_check, random};
     use crate::rng::Pcg32;
-    use candle_core::{DType, Device};
-
-    fn random(shape: &[usize], rng: &mut Pcg32) -> Tensor {
-        let n: usize = shape.iter().product();
-        let v: Vec<f64> = (0..n).map(|_| f64::from(rng.normal_f32())).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
+    use candle_core::DType;
 
     #[test]
     fn gemm_convolution_equals_candles_and_both_gradients_match_central_differences() {

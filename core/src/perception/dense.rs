@@ -36,11 +36,7 @@ struct AffineGemm {
 }
 
 fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    let v = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("affine: {what} must be contiguous"),
-    }
+    super::conv::contiguous("affine", s, l, what)
 }
 
 fn product<T: Element>(z: Sizes, pass: Pass, a: &[T], b: &[T]) -> Vec<T> {
@@ -237,15 +233,8 @@ pub fn affine(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::perception::ops::tests::grad_check;
+    use crate::perception::ops::tests::{grad_check, random};
     use crate::rng::Pcg32;
-    use candle_core::Device;
-
-    fn random(shape: &[usize], rng: &mut Pcg32) -> Tensor {
-        let n: usize = shape.iter().product();
-        let v: Vec<f64> = (0..n).map(|_| f64::from(rng.normal_f32())).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
 
     #[test]
     fn affine_equals_matmul_plus_bias_and_its_gradients_match_central_differences() {

@@ -447,7 +447,8 @@ pub(crate) mod tests {
         Ok(worst)
     }
 
-    fn random(shape: &[usize], rng: &mut Pcg32) -> Tensor {
+    /// A tensor of unit normals in f64.
+    pub(crate) fn random(shape: &[usize], rng: &mut Pcg32) -> Tensor {
         let n: usize = shape.iter().product();
         let v: Vec<f64> = (0..n).map(|_| f64::from(rng.normal_f32())).collect();
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()

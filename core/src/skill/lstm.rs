@@ -153,11 +153,7 @@ fn backward<T: Gate>(d: Dims, hs: &[T], kept: &Kept<T>, whh: &[T], dhs: &[T]) ->
 }
 
 fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    let v = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("lstm-sequence: {what} must be contiguous"),
-    }
+    crate::perception::conv::contiguous("lstm-sequence", s, l, what)
 }
 
 /// The values of a contiguous CPU tensor.
