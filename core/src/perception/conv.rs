@@ -197,6 +197,9 @@ fn valid(n_out: usize, n_in: usize, stride: usize, d: usize, pad: usize) -> (usi
 fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T], ld: usize) {
     let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
     let (ho, wo, s, pad) = (g.ho(), g.wo(), g.stride, g.k / 2);
+    if s == 2 && g.dilate == 1 {
+        return im2col_stride2(g, img, cols, ld);
+    }
     for c in 0..g.c {
         let src = &img[c * hw..(c + 1) * hw];
         for tap in 0..t {
@@ -226,6 +229,48 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T], ld:
                         *v = src[first + j * s];
                     }
                 }
+            }
+        }
+    }
+}
+
+/// [`im2col`] for stride 2 (dilate 1): each image row is first split into its even and odd
+/// columns, so that every tap's row is a contiguous copy instead of a stride-2 gather.
+fn im2col_stride2<T: Element>(g: &Geometry, img: &[T], cols: &mut [T], ld: usize) {
+    let (p, t, hw) = (g.p(), g.k * g.k, g.h * g.w);
+    let (ho, wo, pad) = (g.ho(), g.wo(), g.k / 2);
+    let half = g.w.div_ceil(2);
+    // split[(c·H + y)·2 + parity][i] = img[c][y][2i + parity].
+    let mut split = alloc::vec![T::default(); g.c * g.h * 2 * half];
+    for (row, out) in img[..g.c * hw].chunks_exact(g.w).zip(split.chunks_exact_mut(2 * half)) {
+        let (even, odd) = out.split_at_mut(half);
+        for (i, pair) in row.chunks(2).enumerate() {
+            even[i] = pair[0];
+            if let Some(&v) = pair.get(1) {
+                odd[i] = v;
+            }
+        }
+    }
+    for c in 0..g.c {
+        for tap in 0..t {
+            let row = &mut cols[(c * t + tap) * ld..][..p];
+            let (dy, dx) = (tap / g.k, tap % g.k);
+            let (y0, y1) = valid(ho, g.h, 2, dy, pad);
+            let (x0, x1) = valid(wo, g.w, 2, dx, pad);
+            row[..y0 * wo].fill(T::default());
+            row[y1 * wo..].fill(T::default());
+            for y in y0..y1 {
+                row[y * wo..y * wo + x0].fill(T::default());
+                row[y * wo + x1..(y + 1) * wo].fill(T::default());
+                if x1 <= x0 {
+                    continue;
+                }
+                let sy = 2 * y + dy - pad;
+                // Source column 2x + dx − pad: parity (dx − pad) mod 2, index (column − parity) / 2.
+                let col0 = 2 * x0 + dx - pad;
+                let parity = col0 % 2;
+                let first = ((c * g.h + sy) * 2 + parity) * half + (col0 - parity) / 2;
+                row[y * wo + x0..y * wo + x1].copy_from_slice(&split[first..first + (x1 - x0)]);
             }
         }
     }
@@ -651,6 +696,9 @@ fn geometry(x: &Tensor, w: &Tensor, stride: usize, dilate: usize) -> Result<Geom
     if x.dtype() != w.dtype() {
         candle_core::bail!("conv2d-gemm: input is {:?}, kernel {:?}", x.dtype(), w.dtype());
     }
+    if stride == 2 && (h % 2 == 1 || wd % 2 == 1) {
+        candle_core::bail!("conv2d-gemm: stride 2 needs an even input size, got {h} × {wd}");
+    }
     Ok(Geometry { b, c, h, w: wd, o, k, stride, dilate })
 }
 
@@ -703,8 +751,10 @@ mod tests {
     #[test]
     fn gemm_convolution_equals_candles_and_both_gradients_match_central_differences() {
         let mut rng = Pcg32::new(11, 0);
-        let x = random(&[2, 3, 6, 4], &mut rng);
-        for (k, stride) in [(3, 1), (3, 2), (1, 1), (5, 1)] {
+        let (x4, x10) = (random(&[2, 3, 6, 4], &mut rng), random(&[2, 3, 6, 10], &mut rng));
+        for (k, stride, x) in [(3, 1, &x4), (3, 2, &x4), (1, 1, &x4), (5, 1, &x4), (3, 2, &x10), (5, 2, &x10)]
+        {
+            let x = x.clone();
             let w = random(&[4, 3, k, k], &mut rng);
             let want = x.conv2d(&w, k / 2, stride, 1, 1).unwrap();
             let got = conv2d(&x, &w, stride, 1).unwrap();
