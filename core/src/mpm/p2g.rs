@@ -31,6 +31,9 @@ pub(crate) struct ScatterAdj<T> {
 /// Particles per group of the batched material adjoint (one AVX-512 register of `f32`).
 const MATERIAL_LANES: usize = 16;
 
+/// Particles whose P2G inputs are copied at once (see [`Simulator::p2g`]).
+const P2G_GATHER: usize = 32;
+
 /// The grid side of the P2G adjoint for the particles of one cell ([`for_cell_groups`]), one per
 /// lane, from the window of node adjoints `[dL/dmᵢ, dL/d(mv)ᵢ]`: with dposᵢ = (i − fx) dx,
 /// mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop); Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ −
@@ -220,29 +223,40 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             buf.iter_mut().for_each(|b| *b = [T::ZERO; 4]);
             let bc = blocks.coords(blocks.pblocks[slot]);
             let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
-            for &p in &blocks.order[s..e] {
-                let p = p as usize;
-                let st = Stencil::new(V3(state.x[p]), inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                let mv = V3(state.v[p]).scale(mass);
-                // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
-                let adx = affine[p].scale(dx);
-                let cols = [adx.col(0), adx.col(1), adx.col(2)];
-                let b0 = mv - adx.mulv(st.fx);
-                for i in 0..3 {
-                    let bi = b0 + cols[0].scale(T::from_i32(i as i32));
-                    for j in 0..3 {
-                        let bij = bi + cols[1].scale(T::from_i32(j as i32));
-                        let wij = st.w[0][i] * st.w[1][j];
-                        let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
-                        for k in 0..3 {
-                            let w = wij * st.w[2][k];
-                            let val = (bij + cols[2].scale(T::from_i32(k as i32))).scale(w);
-                            let d = &mut buf[row + k];
-                            d[0] += mass * w;
-                            d[1] += val.0[0];
-                            d[2] += val.0[1];
-                            d[3] += val.0[2];
+            // The particles' inputs are first copied in groups of P2G_GATHER: those independent loads
+            // overlap, while the scatter loop below would stall on each (x and v were last written by
+            // G2P, often on the other core). Forward 1.25 → 1.09 ms/substep at 2 threads; same bits.
+            let mut xs = [[T::ZERO; 3]; P2G_GATHER];
+            let mut vs = [[T::ZERO; 3]; P2G_GATHER];
+            let mut afs = [M3::<T>::zero(); P2G_GATHER];
+            for group in blocks.order[s..e].chunks(P2G_GATHER) {
+                for (i, &p) in group.iter().enumerate() {
+                    let p = p as usize;
+                    (xs[i], vs[i], afs[i]) = (state.x[p], state.v[p], affine[p]);
+                }
+                for q in 0..group.len() {
+                    let st = Stencil::new(V3(xs[q]), inv_dx);
+                    let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                    let mv = V3(vs[q]).scale(mass);
+                    // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
+                    let adx = afs[q].scale(dx);
+                    let cols = [adx.col(0), adx.col(1), adx.col(2)];
+                    let b0 = mv - adx.mulv(st.fx);
+                    for i in 0..3 {
+                        let bi = b0 + cols[0].scale(T::from_i32(i as i32));
+                        for j in 0..3 {
+                            let bij = bi + cols[1].scale(T::from_i32(j as i32));
+                            let wij = st.w[0][i] * st.w[1][j];
+                            let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
+                            for k in 0..3 {
+                                let w = wij * st.w[2][k];
+                                let val = (bij + cols[2].scale(T::from_i32(k as i32))).scale(w);
+                                let d = &mut buf[row + k];
+                                d[0] += mass * w;
+                                d[1] += val.0[0];
+                                d[2] += val.0[1];
+                                d[3] += val.0[2];
+                            }
                         }
                     }
                 }
