@@ -225,7 +225,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
             // The particles' inputs are first copied in groups of P2G_GATHER: those independent loads
             // overlap, while the scatter loop below would stall on each (x and v were last written by
-            // G2P, often on the other core). Forward 1.25 → 1.09 ms/substep at 2 threads; same bits.
+            // G2P, often on the other core). Forward 1.25 → 1.07 ms/substep at 2 threads; same bits.
             let mut xs = [[T::ZERO; 3]; P2G_GATHER];
             let mut vs = [[T::ZERO; 3]; P2G_GATHER];
             let mut afs = [M3::<T>::zero(); P2G_GATHER];

@@ -213,12 +213,8 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T], ld:
             let (dy, dx) = (tap / g.k, tap % g.k);
             let (y0, y1) = valid(ho, g.h, s, dy, pad);
             let (x0, x1) = valid(wo, g.w, s, dx, pad);
-            // Only the padding is zeroed: the valid block is overwritten below.
-            row[..y0 * wo].fill(T::default());
-            row[y1 * wo..].fill(T::default());
+            zero_padding(row, wo, (y0, y1), (x0, x1));
             for y in y0..y1 {
-                row[y * wo..y * wo + x0].fill(T::default());
-                row[y * wo + x1..(y + 1) * wo].fill(T::default());
                 let sy = y * s + dy - pad;
                 let out = &mut row[y * wo + x0..y * wo + x1];
                 let first = sy * g.w + x0 * s + dx - pad;
@@ -231,6 +227,17 @@ fn im2col<T: Element>(g: &Geometry, taps: &[u32], img: &[T], cols: &mut [T], ld:
                 }
             }
         }
+    }
+}
+
+/// Zero the entries of one im2col row (`Ho × Wo` output pixels, row width `wo`) outside the valid
+/// rows `y0..y1` and columns `x0..x1`; the valid block is overwritten by the caller.
+fn zero_padding<T: Element>(row: &mut [T], wo: usize, (y0, y1): (usize, usize), (x0, x1): (usize, usize)) {
+    row[..y0 * wo].fill(T::default());
+    row[y1 * wo..].fill(T::default());
+    for y in y0..y1 {
+        row[y * wo..y * wo + x0].fill(T::default());
+        row[y * wo + x1..(y + 1) * wo].fill(T::default());
     }
 }
 
@@ -257,14 +264,11 @@ fn im2col_stride2<T: Element>(g: &Geometry, img: &[T], cols: &mut [T], ld: usize
             let (dy, dx) = (tap / g.k, tap % g.k);
             let (y0, y1) = valid(ho, g.h, 2, dy, pad);
             let (x0, x1) = valid(wo, g.w, 2, dx, pad);
-            row[..y0 * wo].fill(T::default());
-            row[y1 * wo..].fill(T::default());
+            zero_padding(row, wo, (y0, y1), (x0, x1));
+            if x1 <= x0 {
+                continue;
+            }
             for y in y0..y1 {
-                row[y * wo..y * wo + x0].fill(T::default());
-                row[y * wo + x1..(y + 1) * wo].fill(T::default());
-                if x1 <= x0 {
-                    continue;
-                }
                 let sy = 2 * y + dy - pad;
                 // Source column 2x + dx − pad: parity (dx − pad) mod 2, index (column − parity) / 2.
                 let col0 = 2 * x0 + dx - pad;
@@ -363,19 +367,34 @@ fn group_columns<T: Element>(g: &Geometry, taps: &[u32], x: &[T], n0: usize, gs:
     }
 }
 
+/// `W·cols` for images `n0..n0 + gs` (their columns side by side), written into `out` `[B, O, P]`:
+/// directly for one image, through `buf` and [`ungroup`] for several.
+fn forward_group<T: Element>(
+    g: &Geometry,
+    w: &[T],
+    cols: &[T],
+    n0: usize,
+    gs: usize,
+    buf: &mut Vec<T>,
+    out: &mut [T],
+) {
+    let (p, kk) = (g.p(), g.kk());
+    if gs == 1 {
+        gemm(g.o, p, kk, &mut out[n0 * g.o * p..][..g.o * p], false, w, (kk, 1), cols, (p, 1));
+    } else {
+        buf.resize(g.o * gs * p, T::default());
+        gemm(g.o, gs * p, kk, buf, false, w, (kk, 1), cols, (gs * p, 1));
+        ungroup(buf, g, n0, gs, out);
+    }
+}
+
 fn forward<T: Element>(g: &Geometry, x: &[T], w: &[T]) -> Vec<T> {
-    let (p, kk, taps) = (g.p(), g.kk(), g.taps());
-    let mut out = alloc::vec![T::default(); g.b * g.o * p];
+    let taps = g.taps();
+    let mut out = alloc::vec![T::default(); g.b * g.o * g.p()];
     let (mut cols, mut y) = (Vec::new(), Vec::new());
     for (n0, gs) in groups(g) {
         group_columns(g, &taps, x, n0, gs, &mut cols);
-        if gs == 1 {
-            gemm(g.o, p, kk, &mut out[n0 * g.o * p..][..g.o * p], false, w, (kk, 1), &cols, (p, 1));
-        } else {
-            y.resize(g.o * gs * p, T::default());
-            gemm(g.o, gs * p, kk, &mut y, false, w, (kk, 1), &cols, (gs * p, 1));
-            ungroup(&y, g, n0, gs, &mut out);
-        }
+        forward_group(g, w, &cols, n0, gs, &mut y, &mut out);
     }
     out
 }
@@ -390,13 +409,7 @@ fn forward_and_kernel<T: Element>(g: &Geometry, x: &[T], w: &[T], dy: &[T]) -> V
     for (n0, gs) in groups(g) {
         group_columns(g, &taps, x, n0, gs, &mut cols);
         let n = gs * p;
-        if gs == 1 {
-            gemm(g.o, p, kk, &mut y[n0 * g.o * p..][..g.o * p], false, w, (kk, 1), &cols, (p, 1));
-        } else {
-            yb.resize(g.o * n, T::default());
-            gemm(g.o, n, kk, &mut yb, false, w, (kk, 1), &cols, (n, 1));
-            ungroup(&yb, g, n0, gs, y);
-        }
+        forward_group(g, w, &cols, n0, gs, &mut yb, y);
         let dyg = grouped(dy, g, n0, gs, &mut db);
         gemm(g.o, kk, n, dw, n0 > 0, dyg, (n, 1), &cols, (1, n));
     }
