@@ -9,7 +9,7 @@
 //! pass took 1.6 → 0.9 ms per Folding substep); its tested error is ≤ 4e-6·(1 + ‖F‖).
 
 use super::real::{Real, M3, V3};
-use super::svd::{clamp_away, svd3, svd3_backward, Svd};
+use super::svd::{clamp_away, svd3, svd3_backward, svd3_soa, Svd, SvdSoa};
 
 /// Lower clip of the singular values before the logarithm (the original's `SIG_CLIP_EPS`).
 pub const SIGMA_CLIP: f64 = 0.05;
@@ -224,6 +224,245 @@ pub fn material_point_backward<T: Real>(
     let g_f = a.t().mul(g_trial);
     let g_c = g_trial.mul(f.t()).scale(dt);
     (g_f, g_c)
+}
+
+/// Per-lane material constants of [`material_lanes`] (from [`Lame`], as the scalar code derives them).
+#[derive(Clone, Copy)]
+pub(crate) struct LameLanes<T, const W: usize> {
+    pub two_mu: [T; W],
+    pub lambda: [T; W],
+    pub cy: [T; W],
+}
+
+impl<T: Real, const W: usize> LameLanes<T, W> {
+    /// The constants of `lame(l)` in lane `l`.
+    #[inline(always)]
+    pub(crate) fn new<'a>(lame: impl Fn(usize) -> &'a Lame) -> Self {
+        let mut r = Self { two_mu: [T::ZERO; W], lambda: [T::ZERO; W], cy: [T::ZERO; W] };
+        for l in 0..W {
+            let m = LameT::<T>::new(lame(l));
+            (r.two_mu[l], r.lambda[l], r.cy[l]) = (m.two_mu, m.lambda, m.cy);
+        }
+        r
+    }
+}
+
+/// What [`material_lanes`] computes for `W` particles, in structure-of-arrays form.
+#[derive(Clone, Copy)]
+pub(crate) struct MaterialLanes<T, const W: usize> {
+    /// Deformation gradient after plasticity, `[row][col][lane]`.
+    pub f_new: [[[T; W]; 3]; 3],
+    /// APIC affine term `stress_scale·τ + mass·C`.
+    pub affine: [[[T; W]; 3]; 3],
+    /// SVD of the trial `F*`.
+    pub svd: SvdSoa<T, W>,
+    pub yielded: [bool; W],
+    pub sigma_new: [[T; W]; 3],
+    pub eps_hat: [[T; W]; 3],
+    pub eps_hat_norm: [T; W],
+}
+
+impl<T: Real, const W: usize> MaterialLanes<T, W> {
+    /// All zeros (an output buffer).
+    pub(crate) fn zeroed() -> Self {
+        let m = [[[T::ZERO; W]; 3]; 3];
+        let v = [[T::ZERO; W]; 3];
+        Self {
+            f_new: m,
+            affine: m,
+            svd: SvdSoa { u: m, sigma: v, v: m },
+            yielded: [false; W],
+            sigma_new: v,
+            eps_hat: v,
+            eps_hat_norm: [T::ZERO; W],
+        }
+    }
+}
+
+/// [`material_point`] for `W` particles at once, one per lane, inputs `F`, `C` in
+/// structure-of-arrays form (`[row][col][lane]`), and the APIC affine term
+/// `stress_scale·τ + mass·C` with it. Each lane runs the scalar recipe's operations in its order (the
+/// trial `(I + dt·C)F`, [`svd3_soa`], the return mapping, the stress), branches as per-lane selects,
+/// so every lane gets [`material_point`]'s bits. The logarithms and exponentials stay `libm`'s.
+#[inline(always)]
+pub(crate) fn material_lanes<T: Real, const W: usize>(
+    f: &[[[T; W]; 3]; 3],
+    c: &[[[T; W]; 3]; 3],
+    dt: T,
+    mass: T,
+    stress_scale: T,
+    m: &LameLanes<T, W>,
+) -> MaterialLanes<T, W> {
+    let (zero, one, three) = (T::ZERO, T::ONE, T::from_f64(3.0));
+    // F* = (I + dt·C) F, with the identity's zeros added as in the scalar code.
+    let mut a = LM(*c).scale(dt);
+    for i in 0..3 {
+        for j in 0..3 {
+            let id = if i == j { one } else { zero };
+            for l in 0..W {
+                a.0[i][j][l] = id + a.0[i][j][l];
+            }
+        }
+    }
+    let ft = a.mul(LM(*f));
+    let svd = svd3_soa(&ft.0);
+    let clip = T::from_f64(SIGMA_CLIP);
+    let norm_eps = T::from_f64(NORM_EPS);
+    // Hencky strain ε = ln max(σ, clip), its deviatoric part ε̂ and norm; where Δγ = ‖ε̂‖ − c > 0,
+    // σn = exp(ε − (Δγ/‖ε̂‖) ε̂) (lanes that do not yield take exp(1), on the fast path, and keep σ).
+    let mut eps = [[zero; W]; 3];
+    for i in 0..3 {
+        for l in 0..W {
+            eps[i][l] = svd.sigma[i][l].max(clip);
+        }
+        T::ln_lanes(&mut eps[i]);
+    }
+    let mut hat = [[zero; W]; 3];
+    let mut norm = [zero; W];
+    let mut yielded = [false; W];
+    let mut en = [[zero; W]; 3];
+    for l in 0..W {
+        let mean = (eps[0][l] + eps[1][l] + eps[2][l]) / three;
+        let h = [eps[0][l] - mean, eps[1][l] - mean, eps[2][l] - mean];
+        let n = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] + norm_eps).sqrt();
+        let dg = n - m.cy[l];
+        yielded[l] = dg > zero;
+        let r = dg / n;
+        for i in 0..3 {
+            en[i][l] = if yielded[l] { eps[i][l] - h[i] * r } else { one };
+            hat[i][l] = h[i];
+        }
+        norm[l] = n;
+    }
+    let mut sn = svd.sigma;
+    for i in 0..3 {
+        T::exp_lanes(&mut en[i]);
+        for l in 0..W {
+            if yielded[l] {
+                sn[i][l] = en[i][l];
+            }
+        }
+    }
+    // F_new = U diag(σn) Vᵀ where the mapping projected, else F*. (Nested functions rather than
+    // closures here: a closure left out of line would run without the caller's SIMD features.)
+    #[inline(always)]
+    fn diag<T: Real, const W: usize>(d: &[[T; W]; 3]) -> LM<T, W> {
+        let mut r = LM::zero();
+        for i in 0..3 {
+            r.0[i][i] = d[i];
+        }
+        r
+    }
+    let u = LM(svd.u);
+    let projected = u.mul(diag(&sn)).mul(LM(svd.v).t());
+    let mut f_new = ft;
+    for i in 0..3 {
+        for j in 0..3 {
+            for l in 0..W {
+                if yielded[l] {
+                    f_new.0[i][j][l] = projected.0[i][j][l];
+                }
+            }
+        }
+    }
+    // τ = U diag(k) Uᵀ, k from σn ([`stress_diag`]).
+    let mut k = [[zero; W]; 3];
+    for l in 0..W {
+        let j = sn[0][l] * sn[1][l] * sn[2][l];
+        let vol = m.lambda[l] * j * (j - one);
+        for i in 0..3 {
+            k[i][l] = m.two_mu[l] * (sn[i][l] - one) * sn[i][l] + vol;
+        }
+    }
+    let stress = u.mul(diag(&k)).mul(u.t());
+    let affine = stress.scale(stress_scale).add(LM(*c).scale(mass));
+    MaterialLanes {
+        f_new: f_new.0,
+        affine: affine.0,
+        svd,
+        yielded,
+        sigma_new: sn,
+        eps_hat: hat,
+        eps_hat_norm: norm,
+    }
+}
+
+impl<T: Real, const W: usize> MaterialLanes<T, W> {
+    /// The adjoint's records of the first `out.len()` lanes (not inlined, so that these scattered
+    /// stores do not compile to the slow vector scatters of the caller's SIMD features).
+    #[inline(never)]
+    pub(crate) fn records(&self, out: &mut [MaterialRecord<T>]) {
+        for (l, o) in out.iter_mut().enumerate() {
+            let mut svd = Svd { u: M3::zero(), sigma: V3::zero(), v: M3::zero() };
+            let (mut sn, mut hat) = (V3::zero(), V3::zero());
+            for i in 0..3 {
+                for j in 0..3 {
+                    svd.u.0[i][j] = self.svd.u[i][j][l];
+                    svd.v.0[i][j] = self.svd.v[i][j][l];
+                }
+                svd.sigma.0[i] = self.svd.sigma[i][l];
+                sn.0[i] = self.sigma_new[i][l];
+                hat.0[i] = self.eps_hat[i][l];
+            }
+            *o = MaterialRecord {
+                svd,
+                yielded: self.yielded[l],
+                sigma_new: sn,
+                eps_hat: hat,
+                eps_hat_norm: self.eps_hat_norm[l],
+            };
+        }
+    }
+}
+
+/// [`material_lanes`] compiled for the widest SIMD the CPU has (IEEE add, mul, div and sqrt give
+/// the same bits at any width and nothing is fused; `libm` is plain Rust), written into `out`.
+#[inline]
+pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
+    f: &[[[T; W]; 3]; 3],
+    c: &[[[T; W]; 3]; 3],
+    dt: T,
+    mass: T,
+    stress_scale: T,
+    m: &LameLanes<T, W>,
+    out: &mut MaterialLanes<T, W>,
+) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn avx512<T: Real, const W: usize>(
+            f: &[[[T; W]; 3]; 3],
+            c: &[[[T; W]; 3]; 3],
+            dt: T,
+            mass: T,
+            stress_scale: T,
+            m: &LameLanes<T, W>,
+            out: &mut MaterialLanes<T, W>,
+        ) {
+            *out = material_lanes(f, c, dt, mass, stress_scale, m);
+        }
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<T: Real, const W: usize>(
+            f: &[[[T; W]; 3]; 3],
+            c: &[[[T; W]; 3]; 3],
+            dt: T,
+            mass: T,
+            stress_scale: T,
+            m: &LameLanes<T, W>,
+            out: &mut MaterialLanes<T, W>,
+        ) {
+            *out = material_lanes(f, c, dt, mass, stress_scale, m);
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { avx512(f, c, dt, mass, stress_scale, m, out) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { avx2(f, c, dt, mass, stress_scale, m, out) };
+        }
+    }
+    *out = material_lanes(f, c, dt, mass, stress_scale, m);
 }
 
 /// Lane matrices of the batched material adjoint: entry `[row][col][lane]`.

@@ -5,7 +5,8 @@
 //! `mᵢ += wᵢ m`, `(mv)ᵢ += wᵢ (m v + A (xᵢ − x))`.
 
 use super::constitutive::{
-    material_point, material_point_backward_lanes, material_point_from_svd, trial, Lame, MaterialRecord,
+    material_lanes_simd, material_point, material_point_backward_lanes, Lame, LameLanes, MaterialLanes,
+    MaterialRecord,
 };
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CELL_LANES,
@@ -14,7 +15,7 @@ use super::grid::{
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
-use super::svd::{svd3_lanes, LANES};
+use super::svd::{rows_to_soa, soa_to_m3, LANES};
 use super::State;
 
 /// The grid side of one particle's P2G adjoint (block order, see [`Simulator::p2g_backward`]).
@@ -156,8 +157,8 @@ pub(crate) fn scatter_adj_lanes<T: Real>(
 }
 
 impl<const N: usize, T: Real> Simulator<N, T> {
-    /// Material points of every particle (in particle order; `cache` keeps them for the adjoint).
-    /// SVDs run [`LANES`] particles at a time in SIMD lanes ([`svd3_lanes`]).
+    /// Material points of every particle (in particle order; `cache` keeps them for the adjoint),
+    /// [`LANES`] particles at a time in SIMD lanes ([`material_lanes`]).
     pub(crate) fn material_pass(&mut self, state: &State<T>, cache: bool) {
         let n = state.len();
         let dt = self.k.dt;
@@ -166,24 +167,22 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
         let run =
             |first: usize, fo: &mut [M3<T>], ao: &mut [M3<T>], mut keep: Option<&mut [MaterialRecord<T>]>| {
+                let identity = M3::<T>::identity().to_array();
+                let mut fs = [[[T::ZERO; LANES]; 3]; 3];
+                let mut cs = [[[T::ZERO; LANES]; 3]; 3];
+                let mut out = MaterialLanes::<T, LANES>::zeroed();
                 let mut g = 0;
                 while g < fo.len() {
                     let w = (fo.len() - g).min(LANES);
-                    let mut trials = [M3::<T>::identity(); LANES];
-                    for l in 0..w {
-                        let p = first + g + l;
-                        trials[l] = trial(M3::from_array(state.f[p]), M3::from_array(state.c[p]), dt);
-                    }
-                    let svds = svd3_lanes(&trials);
-                    for l in 0..w {
-                        let p = first + g + l;
-                        let mp = material_point_from_svd(trials[l], svds[l], &lame[objects[p] as usize]);
-                        let c = M3::from_array(state.c[p]);
-                        fo[g + l] = mp.f_new;
-                        ao[g + l] = mp.stress.scale(ss) + c.scale(mass);
-                        if let Some(k) = keep.as_deref_mut() {
-                            k[g + l] = mp.record();
-                        }
+                    let p0 = first + g;
+                    rows_to_soa(&state.f[p0..p0 + w], identity, &mut fs);
+                    rows_to_soa(&state.c[p0..p0 + w], [T::ZERO; 9], &mut cs);
+                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                    material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out);
+                    soa_to_m3(&out.f_new, &mut fo[g..g + w]);
+                    soa_to_m3(&out.affine, &mut ao[g..g + w]);
+                    if let Some(k) = keep.as_deref_mut() {
+                        out.records(&mut k[g..g + w]);
                     }
                     g += w;
                 }

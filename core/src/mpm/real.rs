@@ -40,6 +40,21 @@ pub trait Real:
     fn exp(self) -> Self;
     /// Natural logarithm (libm).
     fn ln(self) -> Self;
+    /// [`Real::ln`] of every lane in place, the same bits per lane, in a form the compiler can
+    /// turn into SIMD instructions where the type has one ([`ln_lanes_f32`]).
+    #[inline(always)]
+    fn ln_lanes<const W: usize>(x: &mut [Self; W]) {
+        for e in x.iter_mut() {
+            *e = e.ln();
+        }
+    }
+    /// [`Real::exp`] of every lane in place, the same bits per lane ([`exp_lanes_f32`]).
+    #[inline(always)]
+    fn exp_lanes<const W: usize>(x: &mut [Self; W]) {
+        for e in x.iter_mut() {
+            *e = e.exp();
+        }
+    }
     /// Largest integer not above `self`.
     fn floor(self) -> Self;
     /// Absolute value.
@@ -100,6 +115,14 @@ impl Real for f32 {
     #[inline(always)]
     fn ln(self) -> Self {
         libm::logf(self)
+    }
+    #[inline(always)]
+    fn ln_lanes<const W: usize>(x: &mut [Self; W]) {
+        ln_lanes_f32(x)
+    }
+    #[inline(always)]
+    fn exp_lanes<const W: usize>(x: &mut [Self; W]) {
+        exp_lanes_f32(x)
     }
     #[inline(always)]
     fn floor(self) -> Self {
@@ -173,6 +196,95 @@ impl Real for f64 {
     fn from_i32(v: i32) -> Self {
         f64::from(v)
     }
+}
+
+/// `libm::logf` of every lane, bit for bit: its path for positive normal inputs (reduction to
+/// `[√2/2, √2]`, the same polynomial, the same operations in the same order) without branches, so
+/// that it vectorises; lanes outside that path (zero, subnormal, negative, infinite, NaN) and 1
+/// (which `logf` returns early) take `logf` itself.
+#[inline(always)]
+pub fn ln_lanes_f32<const W: usize>(x: &mut [f32; W]) {
+    const LN2_HI: f32 = 6.9313812256e-01;
+    const LN2_LO: f32 = 9.0580006145e-06;
+    const LG1: f32 = 0.66666662693;
+    const LG2: f32 = 0.40000972152;
+    const LG3: f32 = 0.28498786688;
+    const LG4: f32 = 0.24279078841;
+    let mut out = [0f32; W];
+    let mut special = false;
+    for l in 0..W {
+        let ix = x[l].to_bits();
+        special |= !(0x0080_0000..0x7f80_0000).contains(&ix) || ix == 0x3f80_0000;
+        let ix = ix.wrapping_add(0x3f80_0000 - 0x3f35_04f3);
+        let k = ((ix >> 23) as i32) - 0x7f;
+        let xr = f32::from_bits((ix & 0x007f_ffff) + 0x3f35_04f3);
+        let f = xr - 1.;
+        let s = f / (2. + f);
+        let z = s * s;
+        let w = z * z;
+        let t1 = w * (LG2 + w * LG4);
+        let t2 = z * (LG1 + w * LG3);
+        let r = t2 + t1;
+        let hfsq = 0.5 * f * f;
+        let dk = k as f32;
+        out[l] = s * (hfsq + r) + dk * LN2_LO - hfsq + f + dk * LN2_HI;
+    }
+    if special {
+        for l in 0..W {
+            let ix = x[l].to_bits();
+            if !(0x0080_0000..0x7f80_0000).contains(&ix) || ix == 0x3f80_0000 {
+                out[l] = libm::logf(x[l]);
+            }
+        }
+    }
+    *x = out;
+}
+
+/// `libm::expf` of every lane, bit for bit: its path for `2⁻¹⁴ < |x| < 87.34` without branches
+/// (the reduction `k = 0` of `|x| ≤ ln2/2` is the general reduction with `k = 0`, which changes no
+/// bits; `scalbnf` of a result in `[1/2, 2]` by `|k| ≤ 126` is one exact product by `2ᵏ`), so that it
+/// vectorises; other lanes take `expf` itself.
+#[inline(always)]
+pub fn exp_lanes_f32<const W: usize>(x: &mut [f32; W]) {
+    const LN2_HI: f32 = 6.9314575195e-01;
+    const LN2_LO: f32 = 1.4286067653e-06;
+    const INV_LN2: f32 = 1.4426950216e+00;
+    const P1: f32 = 1.6666625440e-1;
+    const P2: f32 = -2.7667332906e-3;
+    let mut out = [0f32; W];
+    let mut special = false;
+    for l in 0..W {
+        let xl = x[l];
+        let bits = xl.to_bits();
+        let sign = (bits >> 31) as i32;
+        let hx = bits & 0x7fff_ffff;
+        special |= hx >= 0x42ae_ac50 || hx <= 0x3900_0000;
+        let half = if sign != 0 { -0.5f32 } else { 0.5 };
+        let k = if hx > 0x3f85_1592 {
+            (INV_LN2 * xl + half) as i32
+        } else if hx > 0x3eb1_7218 {
+            1 - sign - sign
+        } else {
+            0
+        };
+        let kf = k as f32;
+        let hi = xl - kf * LN2_HI;
+        let lo = kf * LN2_LO;
+        let xr = hi - lo;
+        let xx = xr * xr;
+        let c = xr - xx * (P1 + xx * P2);
+        let y = 1. + (xr * c / (2. - c) - lo + hi);
+        out[l] = y * f32::from_bits(((0x7f + k) as u32) << 23);
+    }
+    if special {
+        for l in 0..W {
+            let hx = x[l].to_bits() & 0x7fff_ffff;
+            if hx >= 0x42ae_ac50 || hx <= 0x3900_0000 {
+                out[l] = libm::expf(x[l]);
+            }
+        }
+    }
+    *x = out;
 }
 
 /// A 3-vector.
@@ -519,5 +631,31 @@ impl<T: Real> Qt<T> {
     pub fn rotate_inv_backward(self, v: V3<T>, g: V3<T>) -> (Qt<T>, V3<T>) {
         let (gq, gv) = self.conj().rotate_backward(v, g);
         (gq.conj(), gv)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lane logarithm and exponential give `libm`'s bits on a stride through every `f32` bit
+    /// pattern (both signs, zeros, subnormals, infinities, NaNs) and on the special values.
+    #[test]
+    fn lane_ln_and_exp_match_libm_bits() {
+        const W: usize = 16;
+        let mut xs: alloc::vec::Vec<f32> = (0..=u32::MAX).step_by(251).map(f32::from_bits).collect();
+        xs.extend([0.0, -0.0, 1.0, -1.0, 0.05, 2f32.powi(-14), f32::MIN_POSITIVE, f32::INFINITY, f32::NAN]);
+        xs.extend([88.7, 88.73, -87.3, -103.98, 0.3465, 0.3466, 1.0397, 1.0398]);
+        for chunk in xs.chunks(W) {
+            let mut a = [1.5f32; W];
+            a[..chunk.len()].copy_from_slice(chunk);
+            let (mut l, mut e) = (a, a);
+            ln_lanes_f32(&mut l);
+            exp_lanes_f32(&mut e);
+            for i in 0..W {
+                assert_eq!(l[i].to_bits(), libm::logf(a[i]).to_bits(), "ln({:e}) [{:#x}]", a[i], a[i].to_bits());
+                assert_eq!(e[i].to_bits(), libm::expf(a[i]).to_bits(), "exp({:e}) [{:#x}]", a[i], a[i].to_bits());
+            }
+        }
     }
 }

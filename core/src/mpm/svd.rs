@@ -94,6 +94,30 @@ unsafe fn svd3_lanes_avx2<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W
 
 #[inline(always)]
 fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
+    // The inputs in structure-of-arrays form, copied matrix by matrix: the lane loops then load
+    // whole registers, where reading `a[l]` in them compiled to gathers (stride 36 B), which took
+    // most of the decomposition's time.
+    let mut aa = [[[T::ZERO; W]; 3]; 3];
+    soa_in(a, &mut aa);
+    let d = svd3_soa(&aa);
+    let mut out = [Svd { u: M3::zero(), sigma: V3::zero(), v: M3::zero() }; W];
+    soa_out(&d.u, &d.sigma, &d.v, &mut out);
+    out
+}
+
+/// `W` decompositions in structure-of-arrays form: entry `[row][col][lane]`, singular values
+/// `[i][lane]`.
+#[derive(Clone, Copy)]
+pub(crate) struct SvdSoa<T, const W: usize> {
+    pub u: [[[T; W]; 3]; 3],
+    pub sigma: [[T; W]; 3],
+    pub v: [[[T; W]; 3]; 3],
+}
+
+/// The decomposition of [`svd3_lanes`] on inputs and outputs in structure-of-arrays form
+/// (`aa[i][j][l]` is entry `(i, j)` of matrix `l`); callers compile it into their SIMD code.
+#[inline(always)]
+pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa<T, W> {
     type L<T, const W: usize> = [T; W];
     #[inline(always)]
     fn map<T: Real, const W: usize>(f: impl Fn(usize) -> T) -> L<T, W> {
@@ -111,13 +135,12 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     let half = T::from_f64(0.5);
     let (four, eight) = (T::from_f64(4.0), T::from_f64(8.0));
     let tiny = jacobi_tiny::<T>();
-    let qr_eps = T::from_f64(QR_EPS);
     // s[i][j] = (AᵀA)ᵢⱼ, v = I.
     let mut s: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
             s[i][j] = map(|l| {
-                a[l].0[0][i] * a[l].0[0][j] + a[l].0[1][i] * a[l].0[1][j] + a[l].0[2][i] * a[l].0[2][j]
+                aa[0][i][l] * aa[0][j][l] + aa[1][i][l] * aa[1][j][l] + aa[2][i][l] * aa[2][j][l]
             });
         }
     }
@@ -192,14 +215,14 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     let mut b: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
-            b[i][j] =
-                map(|l| a[l].0[i][0] * v[0][j][l] + a[l].0[i][1] * v[1][j][l] + a[l].0[i][2] * v[2][j][l]);
+            b[i][j] = map(|l| aa[i][0][l] * v[0][j][l] + aa[i][1][l] * v[1][j][l] + aa[i][2][l] * v[2][j][l]);
         }
     }
     // Sort columns by decreasing norm, negating the moved column to keep det V = +1.
-    let norm2 = |b: &[[L<T, W>; 3]; 3], j: usize| -> L<T, W> {
+    #[inline(always)]
+    fn norm2<T: Real, const W: usize>(b: &[[L<T, W>; 3]; 3], j: usize) -> L<T, W> {
         map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
-    };
+    }
     let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
     for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
         let mut c = [false; W];
@@ -218,7 +241,12 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
         rho[j] = map(|l| if c[l] { x[l] } else { y[l] });
     }
     // QR of B by three Givens rotations (McAdams' listing).
-    let qr_givens = |a1: L<T, W>, a2: L<T, W>| -> (L<T, W>, L<T, W>) {
+    // A nested function, not a closure: a closure the compiler declines to inline runs without
+    // the caller's AVX-512 (it did: 10 % of the decomposition in SSE).
+    #[inline(always)]
+    fn qr_givens<T: Real, const W: usize>(a1: L<T, W>, a2: L<T, W>) -> (L<T, W>, L<T, W>) {
+        let (zero, one) = (T::ZERO, T::ONE);
+        let qr_eps = T::from_f64(QR_EPS);
         let mut ch = [zero; W];
         let mut sh = [zero; W];
         for l in 0..W {
@@ -234,7 +262,7 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
             sh[l] = s1 * w;
         }
         (ch, sh)
-    };
+    }
     let (ch1, sh1) = qr_givens(b[0][0], b[1][0]);
     let a1: L<T, W> = map(|l| one - two * sh1[l] * sh1[l]);
     let b1: L<T, W> = map(|l| two * ch1[l] * sh1[l]);
@@ -257,8 +285,9 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
     let m1 = -one;
     // Plain loops again (see `map`): a `from_fn` here was inlined or not depending on unrelated
     // code (cell-group G2P moved the material pass 0.84 → 0.98 ms through it).
-    let mut out = [Svd { u: M3::zero(), sigma: V3::zero(), v: M3::zero() }; W];
-    for (l, o) in out.iter_mut().enumerate() {
+    let mut uu: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
+    let mut ss: [L<T, W>; 3] = [[zero; W]; 3];
+    for l in 0..W {
         let (ch1, sh1, ch2, sh2, ch3, sh3) = (ch1[l], sh1[l], ch2[l], sh2[l], ch3[l], sh3[l]);
         let (a3, b3) = (one - two * sh3 * sh3, two * ch3 * sh3);
         let s11 = r2[0][0][l];
@@ -278,15 +307,74 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
             ],
             [two * ch2 * sh2, two * ch3 * (one - two * sh22) * sh3, (m1 + two * sh22) * (m1 + two * sh32)],
         ]);
-        let mut vm = M3::zero();
         for i in 0..3 {
             for j in 0..3 {
-                vm.0[i][j] = v[i][j][l];
+                uu[i][j][l] = u.0[i][j];
             }
         }
-        *o = Svd { u, sigma: V3([s11, s22, s33]), v: vm };
+        (ss[0][l], ss[1][l], ss[2][l]) = (s11, s22, s33);
     }
-    out
+    SvdSoa { u: uu, sigma: ss, v }
+}
+
+/// Matrices to structure-of-arrays form (`out[i][j][l] = a[l][i][j]`). Not inlined, so that it
+/// compiles without the caller's AVX features: in the caller, the compiler made these copies
+/// gathers (stride 36 B), which cost more than the arithmetic.
+#[inline(never)]
+fn soa_in<T: Real, const W: usize>(a: &[M3<T>; W], out: &mut [[[T; W]; 3]; 3]) {
+    for (l, m) in a.iter().enumerate() {
+        for i in 0..3 {
+            for j in 0..3 {
+                out[i][j][l] = m.0[i][j];
+            }
+        }
+    }
+}
+
+/// Row-major matrices `src` (at most `W`) to structure-of-arrays form, lanes past `src.len()` set
+/// to `pad` (not inlined, see [`soa_in`]).
+#[inline(never)]
+pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], out: &mut [[[T; W]; 3]; 3]) {
+    for l in 0..W {
+        let m = src.get(l).unwrap_or(&pad);
+        for i in 0..3 {
+            for j in 0..3 {
+                out[i][j][l] = m[3 * i + j];
+            }
+        }
+    }
+}
+
+/// The first `out.len()` lanes of structure-of-arrays matrices back to matrices (not inlined, see
+/// [`soa_in`]).
+#[inline(never)]
+pub(crate) fn soa_to_m3<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &mut [M3<T>]) {
+    for (l, o) in out.iter_mut().enumerate() {
+        for i in 0..3 {
+            for j in 0..3 {
+                o.0[i][j] = src[i][j][l];
+            }
+        }
+    }
+}
+
+/// The decompositions back from structure-of-arrays form (not inlined, see [`soa_in`]).
+#[inline(never)]
+fn soa_out<T: Real, const W: usize>(
+    u: &[[[T; W]; 3]; 3],
+    sigma: &[[T; W]; 3],
+    v: &[[[T; W]; 3]; 3],
+    out: &mut [Svd<T>; W],
+) {
+    for (l, o) in out.iter_mut().enumerate() {
+        for i in 0..3 {
+            for j in 0..3 {
+                o.u.0[i][j] = u[i][j][l];
+                o.v.0[i][j] = v[i][j][l];
+            }
+            o.sigma.0[i] = sigma[i][l];
+        }
+    }
 }
 
 /// Decompose `a`: one lane of [`svd3_lanes`], so scalar and batched paths agree bitwise.
