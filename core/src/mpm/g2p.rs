@@ -4,7 +4,10 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
-use super::grid::{for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, LOCAL_NODES};
+use super::grid::{
+    for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, CellGroup, CellKernel, CELL_LANES,
+    LOCAL_NODES,
+};
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
@@ -140,6 +143,18 @@ pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
     out
 }
 
+/// G2P's gather as a [`for_cell_groups`] kernel.
+struct GatherKernel<T> {
+    four_inv_dx: T,
+}
+
+impl<T: Real> CellKernel<T, [T; 3], Gathered<T>> for GatherKernel<T> {
+    #[inline(always)]
+    fn run(&self, g: &CellGroup<T>, win: &[[T; 3]; LOCAL_NODES]) -> [Gathered<T>; CELL_LANES] {
+        gather_stencil_lanes(&g.st, win, g.off, self.four_inv_dx)
+    }
+}
+
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Gather and advect every particle in place: first, in block order, velocity and `C` from
     /// each particle block's node window ([`gather_window`]), for the particles of one cell at a
@@ -162,7 +177,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &mut self.gathered,
             [T::ZERO; 3],
             get,
-            |g, win| gather_stencil_lanes(&g.st, win, g.off, four_inv_dx),
+            &GatherKernel { four_inv_dx },
         );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         let State { x: xs, v: vs, f: fs, c: cs } = state;

@@ -312,6 +312,14 @@ pub struct CellGroup<T> {
     pub particle: [usize; CELL_LANES],
 }
 
+/// The per-group computation of a [`for_cell_groups`] pass. A trait with an always-inlined method
+/// rather than a closure: the pass body is compiled for AVX2, and a closure the compiler left out
+/// of line (as it did with both kernels) ran in baseline SSE instead.
+pub trait CellKernel<T, V, O>: Sync {
+    /// One result per lane of `g`, from the block's node window `win`.
+    fn run(&self, g: &CellGroup<T>, win: &[V; LOCAL_NODES]) -> [O; CELL_LANES];
+}
+
 /// A block-ordered pass that hands `each` up to [`CELL_LANES`] particles at a time that share one
 /// base node (so the same 27 window nodes), as a [`CellGroup`]. Lanes then read every node value
 /// once for all of them instead of once per particle. `each` returns one entry per lane; the real
@@ -325,7 +333,7 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
     out: &mut [O],
     zero: V,
     get: impl Fn(usize) -> V + Sync + Send,
-    each: impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES] + Sync + Send,
+    each: &impl CellKernel<T, V, O>,
 ) {
     for_chunks(out, chunk, |ci, out| {
         // Same code compiled for wider registers when the CPU has them; nothing is fused, so the
@@ -342,17 +350,17 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
                 out: &mut [O],
                 zero: V,
                 get: &impl Fn(usize) -> V,
-                each: &impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES],
+                each: &impl CellKernel<T, V, O>,
             ) {
                 cell_groups_chunk(blocks, xs, inv_dx, first, out, zero, get, each)
             }
             if std::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU supports AVX2 (checked just above).
-                unsafe { avx2(blocks, xs, inv_dx, ci * chunk, out, zero, &get, &each) };
+                unsafe { avx2(blocks, xs, inv_dx, ci * chunk, out, zero, &get, each) };
                 return None::<()>;
             }
         }
-        cell_groups_chunk(blocks, xs, inv_dx, ci * chunk, out, zero, &get, &each);
+        cell_groups_chunk(blocks, xs, inv_dx, ci * chunk, out, zero, &get, each);
         None::<()>
     });
 }
@@ -371,7 +379,7 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
     out: &mut [O],
     zero: V,
     get: &impl Fn(usize) -> V,
-    each: &impl Fn(&CellGroup<T>, &[V; LOCAL_NODES]) -> [O; CELL_LANES],
+    each: &impl CellKernel<T, V, O>,
 ) {
     assert!(
         out.len() <= MAX_CELL_CHUNK,
@@ -427,7 +435,7 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
             let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
             let base = [0, 1, 2].map(|a| (BLOCK * bc[a] + off[a]) as i32);
             let group = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle };
-            let res = each(&group, &win);
+            let res = each.run(&group, &win);
             for l in 0..n {
                 out[j0 + sorted[g0 + l] as usize - first] = res[l];
             }

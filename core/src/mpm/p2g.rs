@@ -9,7 +9,8 @@ use super::constitutive::{
     MaterialRecord,
 };
 use super::grid::{
-    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CELL_LANES,
+    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
+    CELL_LANES,
     LOCAL_NODES,
 };
 use super::kernel::Stencil;
@@ -156,6 +157,23 @@ pub(crate) fn scatter_adj_lanes<T: Real>(
     out
 }
 
+/// The P2G adjoint's grid side as a [`for_cell_groups`] kernel ([`scatter_adj_lanes`]).
+struct ScatterAdjKernel<'a, T> {
+    v: &'a [[T; 3]],
+    affine: &'a [M3<T>],
+    gp: &'a [V3<T>],
+    mass: T,
+    dx: T,
+    inv_dx: T,
+}
+
+impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
+    #[inline(always)]
+    fn run(&self, g: &CellGroup<T>, win: &[[T; 4]; LOCAL_NODES]) -> [ScatterAdj<T>; CELL_LANES] {
+        scatter_adj_lanes(g, win, self.v, self.affine, self.gp, self.mass, self.dx, self.inv_dx)
+    }
+}
+
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint),
     /// [`LANES`] particles at a time in SIMD lanes ([`material_lanes`]).
@@ -288,7 +306,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &mut self.scatter_adj,
             [T::ZERO; 4],
             get,
-            |g, win| scatter_adj_lanes(g, win, &state.v, affine, gp, mass, dx, inv_dx),
+            &ScatterAdjKernel { v: &state.v, affine, gp, mass, dx, inv_dx },
         );
         self.times.p2g_backward += watch.lap();
         // Material side, in particle order.
