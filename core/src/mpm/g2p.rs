@@ -5,8 +5,8 @@
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
 use super::grid::{
-    for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, CellGroup, CellKernel, CELL_LANES,
-    LOCAL_NODES,
+    for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, CellGroup, CellKernel,
+    CELL_LANES, LOCAL_NODES,
 };
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
@@ -143,6 +143,9 @@ pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
     out
 }
 
+/// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
+const GATHER: usize = 32;
+
 /// G2P's gather as a [`for_cell_groups`] kernel.
 struct GatherKernel<T> {
     four_inv_dx: T,
@@ -235,64 +238,76 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
             let bc = blocks.coords(blocks.pblocks[slot]);
             let first = blocks.start[slot] as usize;
-            for (i, out) in gxs.iter_mut().enumerate() {
-                let p = blocks.order[first + i] as usize;
-                let x = V3(state.x[p]);
-                let st = Stencil::new(x, k.inv_dx);
-                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                let (w, dw) = (&st.w, &st.dw);
-                let v = V3(v_out[p]);
-                let moved = x + v.scale(k.dt);
-                let gx_out = V3(g.x[p]);
-                let mut gxm = V3::zero();
-                for a in 0..3 {
-                    if moved.0[a] > k.lo && moved.0[a] < k.hi {
-                        gxm.0[a] = gx_out.0[a];
-                    }
+            // The particles' inputs are first copied in groups (independent loads that overlap),
+            // as in P2G: the loop below would stall on each, the arrays having been written in
+            // particle order, partly by the other core.
+            let z3 = [T::ZERO; 3];
+            let (mut xs, mut vs, mut gxo, mut gvs) = ([z3; GATHER], [z3; GATHER], [z3; GATHER], [z3; GATHER]);
+            let mut gcs = [[T::ZERO; 9]; GATHER];
+            for (gi, outs) in gxs.chunks_mut(GATHER).enumerate() {
+                let j0 = first + gi * GATHER;
+                for (q, &p) in blocks.order[j0..j0 + outs.len()].iter().enumerate() {
+                    let p = p as usize;
+                    (xs[q], vs[q], gxo[q], gvs[q], gcs[q]) = (state.x[p], v_out[p], g.x[p], g.v[p], g.c[p]);
                 }
-                let g_v = V3(g.v[p]) + gxm.scale(k.dt);
-                let g_c = M3::from_array(g.c[p]);
-                // qᵢ = dL/dv + (4/dx) dL/dC (i − fx) = q0 + gc4 (i, j, k), built by adds; it is both
-                // what node i's velocity adjoint receives (times wᵢ) and what dL/dx sees through ∇wᵢ
-                // (Σ ∇wᵢ (vᵢ·qᵢ), summed separably: per row along k, per plane along j, then along
-                // i); Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
-                let gc4 = g_c.scale(four_inv_dx);
-                let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
-                let q0 = g_v - gc4.mulv(st.fx);
-                let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
-                let mut gs = [T::ZERO; 3];
-                for ii in 0..3 {
-                    let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
-                    let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
-                    for jj in 0..3 {
-                        let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
-                        let q1j = q0j + gcols[2];
-                        let q2j = q1j + gcols[2];
-                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                        let s0 = V3(win[row]).dot(q0j);
-                        let s1 = V3(win[row + 1]).dot(q1j);
-                        let s2 = V3(win[row + 2]).dot(q2j);
-                        let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
-                        let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
-                        p_ww += t_w * w[1][jj];
-                        p_dw += t_w * dw[1][jj];
-                        p_wd += t_d * w[1][jj];
-                        let wij = w[0][ii] * w[1][jj];
-                        for kk in 0..3 {
-                            // (Rounds like the separate scatter pass this replaced: golden bits.)
-                            let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
-                            let val = q.scale(wij * w[2][kk]);
-                            let d = &mut buf[row + kk];
-                            d[0] += val.0[0];
-                            d[1] += val.0[1];
-                            d[2] += val.0[2];
+                for (q, out) in outs.iter_mut().enumerate() {
+                    let x = V3(xs[q]);
+                    let st = Stencil::new(x, k.inv_dx);
+                    let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                    let (w, dw) = (&st.w, &st.dw);
+                    let v = V3(vs[q]);
+                    let moved = x + v.scale(k.dt);
+                    let gx_out = V3(gxo[q]);
+                    let mut gxm = V3::zero();
+                    for a in 0..3 {
+                        if moved.0[a] > k.lo && moved.0[a] < k.hi {
+                            gxm.0[a] = gx_out.0[a];
                         }
                     }
-                    gs[0] += p_ww * dw[0][ii];
-                    gs[1] += p_dw * w[0][ii];
-                    gs[2] += p_wd * w[0][ii];
+                    let g_v = V3(gvs[q]) + gxm.scale(k.dt);
+                    let g_c = M3::from_array(gcs[q]);
+                    // qᵢ = dL/dv + (4/dx) dL/dC (i − fx) = q0 + gc4 (i, j, k), built by adds; it is both
+                    // what node i's velocity adjoint receives (times wᵢ) and what dL/dx sees through ∇wᵢ
+                    // (Σ ∇wᵢ (vᵢ·qᵢ), summed separably: per row along k, per plane along j, then along
+                    // i); Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
+                    let gc4 = g_c.scale(four_inv_dx);
+                    let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
+                    let q0 = g_v - gc4.mulv(st.fx);
+                    let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
+                    let mut gs = [T::ZERO; 3];
+                    for ii in 0..3 {
+                        let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
+                        let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
+                        for jj in 0..3 {
+                            let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
+                            let q1j = q0j + gcols[2];
+                            let q2j = q1j + gcols[2];
+                            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                            let s0 = V3(win[row]).dot(q0j);
+                            let s1 = V3(win[row + 1]).dot(q1j);
+                            let s2 = V3(win[row + 2]).dot(q2j);
+                            let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
+                            let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
+                            p_ww += t_w * w[1][jj];
+                            p_dw += t_w * dw[1][jj];
+                            p_wd += t_d * w[1][jj];
+                            let wij = w[0][ii] * w[1][jj];
+                            for kk in 0..3 {
+                                // (Rounds like the separate scatter pass this replaced: golden bits.)
+                                let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
+                                let val = q.scale(wij * w[2][kk]);
+                                let d = &mut buf[row + kk];
+                                d[0] += val.0[0];
+                                d[1] += val.0[1];
+                                d[2] += val.0[2];
+                            }
+                        }
+                        gs[0] += p_ww * dw[0][ii];
+                        gs[1] += p_dw * w[0][ii];
+                        gs[2] += p_wd * w[0][ii];
+                    }
+                    *out = g_x0 + V3(gs).scale(k.inv_dx);
                 }
-                *out = g_x0 + V3(gs).scale(k.inv_dx);
             }
         });
     }

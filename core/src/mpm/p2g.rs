@@ -10,8 +10,7 @@ use super::constitutive::{
 };
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
-    CELL_LANES,
-    LOCAL_NODES,
+    CELL_LANES, LOCAL_NODES,
 };
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};

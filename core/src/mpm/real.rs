@@ -653,8 +653,20 @@ mod tests {
             ln_lanes_f32(&mut l);
             exp_lanes_f32(&mut e);
             for i in 0..W {
-                assert_eq!(l[i].to_bits(), libm::logf(a[i]).to_bits(), "ln({:e}) [{:#x}]", a[i], a[i].to_bits());
-                assert_eq!(e[i].to_bits(), libm::expf(a[i]).to_bits(), "exp({:e}) [{:#x}]", a[i], a[i].to_bits());
+                assert_eq!(
+                    l[i].to_bits(),
+                    libm::logf(a[i]).to_bits(),
+                    "ln({:e}) [{:#x}]",
+                    a[i],
+                    a[i].to_bits()
+                );
+                assert_eq!(
+                    e[i].to_bits(),
+                    libm::expf(a[i]).to_bits(),
+                    "exp({:e}) [{:#x}]",
+                    a[i],
+                    a[i].to_bits()
+                );
             }
         }
     }

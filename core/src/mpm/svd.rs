@@ -139,9 +139,8 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
     let mut s: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
-            s[i][j] = map(|l| {
-                aa[0][i][l] * aa[0][j][l] + aa[1][i][l] * aa[1][j][l] + aa[2][i][l] * aa[2][j][l]
-            });
+            s[i][j] =
+                map(|l| aa[0][i][l] * aa[0][j][l] + aa[1][i][l] * aa[1][j][l] + aa[2][i][l] * aa[2][j][l]);
         }
     }
     let mut v: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
