@@ -247,13 +247,11 @@ impl<T: Real, const W: usize> LameLanes<T, W> {
     }
 }
 
-/// What [`material_lanes`] computes for `W` particles, in structure-of-arrays form.
-#[derive(Clone, Copy)]
-pub(crate) struct MaterialLanes<T, const W: usize> {
-    /// Deformation gradient after plasticity, `[row][col][lane]`.
-    pub f_new: [[[T; W]; 3]; 3],
-    /// APIC affine term `stress_scale·τ + mass·C`.
-    pub affine: [[[T; W]; 3]; 3],
+/// What the adjoint needs from the material points of `W` particles (one group of the material
+/// pass, in particle order), in structure-of-arrays form: the tape's record
+/// ([`MaterialRecord`]'s fields, lane by lane).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct MaterialTape<T, const W: usize> {
     /// SVD of the trial `F*`.
     pub svd: SvdSoa<T, W>,
     pub yielded: [bool; W],
@@ -262,20 +260,57 @@ pub(crate) struct MaterialLanes<T, const W: usize> {
     pub eps_hat_norm: [T; W],
 }
 
-impl<T: Real, const W: usize> MaterialLanes<T, W> {
-    /// All zeros (an output buffer).
+impl<T: Real, const W: usize> MaterialTape<T, W> {
+    /// All zeros.
     pub(crate) fn zeroed() -> Self {
         let m = [[[T::ZERO; W]; 3]; 3];
         let v = [[T::ZERO; W]; 3];
         Self {
-            f_new: m,
-            affine: m,
             svd: SvdSoa { u: m, sigma: v, v: m },
             yielded: [false; W],
             sigma_new: v,
             eps_hat: v,
             eps_hat_norm: [T::ZERO; W],
         }
+    }
+
+    /// From per-particle records.
+    #[cfg(test)]
+    pub(crate) fn from_records(r: &[MaterialRecord<T>; W]) -> Self {
+        let mut t = Self::zeroed();
+        for (l, r) in r.iter().enumerate() {
+            for i in 0..3 {
+                for j in 0..3 {
+                    t.svd.u[i][j][l] = r.svd.u.0[i][j];
+                    t.svd.v[i][j][l] = r.svd.v.0[i][j];
+                }
+                t.svd.sigma[i][l] = r.svd.sigma.0[i];
+                t.sigma_new[i][l] = r.sigma_new.0[i];
+                t.eps_hat[i][l] = r.eps_hat.0[i];
+            }
+            t.yielded[l] = r.yielded;
+            t.eps_hat_norm[l] = r.eps_hat_norm;
+        }
+        t
+    }
+}
+
+/// What [`material_lanes`] computes for `W` particles, in structure-of-arrays form.
+#[derive(Clone, Copy)]
+pub(crate) struct MaterialLanes<T, const W: usize> {
+    /// Deformation gradient after plasticity, `[row][col][lane]`.
+    pub f_new: [[[T; W]; 3]; 3],
+    /// APIC affine term `stress_scale·τ + mass·C`.
+    pub affine: [[[T; W]; 3]; 3],
+    /// The adjoint's record.
+    pub tape: MaterialTape<T, W>,
+}
+
+impl<T: Real, const W: usize> MaterialLanes<T, W> {
+    /// All zeros (an output buffer).
+    pub(crate) fn zeroed() -> Self {
+        let m = [[[T::ZERO; W]; 3]; 3];
+        Self { f_new: m, affine: m, tape: MaterialTape::zeroed() }
     }
 }
 
@@ -379,39 +414,7 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     MaterialLanes {
         f_new: f_new.0,
         affine: affine.0,
-        svd,
-        yielded,
-        sigma_new: sn,
-        eps_hat: hat,
-        eps_hat_norm: norm,
-    }
-}
-
-impl<T: Real, const W: usize> MaterialLanes<T, W> {
-    /// The adjoint's records of the first `out.len()` lanes (not inlined, so that these scattered
-    /// stores do not compile to the slow vector scatters of the caller's SIMD features).
-    #[inline(never)]
-    pub(crate) fn records(&self, out: &mut [MaterialRecord<T>]) {
-        for (l, o) in out.iter_mut().enumerate() {
-            let mut svd = Svd { u: M3::zero(), sigma: V3::zero(), v: M3::zero() };
-            let (mut sn, mut hat) = (V3::zero(), V3::zero());
-            for i in 0..3 {
-                for j in 0..3 {
-                    svd.u.0[i][j] = self.svd.u[i][j][l];
-                    svd.v.0[i][j] = self.svd.v[i][j][l];
-                }
-                svd.sigma.0[i] = self.svd.sigma[i][l];
-                sn.0[i] = self.sigma_new[i][l];
-                hat.0[i] = self.eps_hat[i][l];
-            }
-            *o = MaterialRecord {
-                svd,
-                yielded: self.yielded[l],
-                sigma_new: sn,
-                eps_hat: hat,
-                eps_hat_norm: self.eps_hat_norm[l],
-            };
-        }
+        tape: MaterialTape { svd, yielded, sigma_new: sn, eps_hat: hat, eps_hat_norm: norm },
     }
 }
 
@@ -477,7 +480,7 @@ impl<T: Real, const L: usize> LM<T, L> {
     fn zero() -> Self {
         LM([[[T::ZERO; L]; 3]; 3])
     }
-    #[inline(always)]
+    #[cfg(test)]
     fn load(m: &[M3<T>; L]) -> Self {
         let mut r = Self::zero();
         for i in 0..3 {
@@ -489,7 +492,7 @@ impl<T: Real, const L: usize> LM<T, L> {
         }
         r
     }
-    #[inline(always)]
+    #[cfg(test)]
     fn store(&self, out: &mut [M3<T>; L]) {
         for i in 0..3 {
             for j in 0..3 {
@@ -590,37 +593,28 @@ impl<T: Real, const L: usize> LM<T, L> {
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn material_point_backward_lanes_impl<T: Real, const L: usize>(
-    f: &[M3<T>; L],
-    c: &[M3<T>; L],
+    f: &[[[T; L]; 3]; 3],
+    c: &[[[T; L]; 3]; 3],
     dt: T,
-    lame: &[&Lame; L],
-    mp: &[MaterialRecord<T>; L],
-    g_f_new: &[M3<T>; L],
-    g_stress: &[M3<T>; L],
-    g_f: &mut [M3<T>; L],
-    g_c: &mut [M3<T>; L],
+    m: &LameLanes<T, L>,
+    tape: &MaterialTape<T, L>,
+    g_f_new: &[[[T; L]; 3]; 3],
+    g_stress: &[[[T; L]; 3]; 3],
+    g_f: &mut [[[T; L]; 3]; 3],
+    g_c: &mut [[[T; L]; 3]; 3],
 ) {
     let (one, two, three) = (T::ONE, T::from_f64(2.0), T::from_f64(3.0));
     let z = [T::ZERO; L];
-    let mut two_mu = z;
-    let mut lambda = z;
-    let mut cy = z;
-    let mut yielded = [false; L];
-    for l in 0..L {
-        let m = LameT::<T>::new(lame[l]);
-        two_mu[l] = m.two_mu;
-        lambda[l] = m.lambda;
-        cy[l] = m.cy;
-        yielded[l] = mp[l].yielded;
-    }
-    let u = LM::load(&core::array::from_fn(|l| mp[l].svd.u));
-    let v = LM::load(&core::array::from_fn(|l| mp[l].svd.v));
-    let sn: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].sigma_new.0[i])));
-    let sigma: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].svd.sigma.0[i])));
-    let hat: LV<T, L> = LV(core::array::from_fn(|i| core::array::from_fn(|l| mp[l].eps_hat.0[i])));
-    let n: [T; L] = core::array::from_fn(|l| mp[l].eps_hat_norm);
-    let gs_m = LM::load(g_stress);
-    let gfn = LM::load(g_f_new);
+    let (two_mu, lambda, cy) = (m.two_mu, m.lambda, m.cy);
+    let yielded = tape.yielded;
+    let u = LM(tape.svd.u);
+    let v = LM(tape.svd.v);
+    let sn: LV<T, L> = LV(tape.sigma_new);
+    let sigma: LV<T, L> = LV(tape.svd.sigma);
+    let hat: LV<T, L> = LV(tape.eps_hat);
+    let n: [T; L] = tape.eps_hat_norm;
+    let gs_m = LM(*g_stress);
+    let gfn = LM(*g_f_new);
     // stress_diag.
     let mut j = z;
     let mut k = LV([z; 3]);
@@ -719,7 +713,7 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
             }
         }
     }
-    let mut a = LM::load(c).scale(dt);
+    let mut a = LM(*c).scale(dt);
     for i in 0..3 {
         for l in 0..L {
             a.0[i][i][l] = one + a.0[i][i][l];
@@ -735,13 +729,53 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
             }
         }
     }
-    a.t().mul(g_trial).store(g_f);
-    g_trial.mul(LM::load(f).t()).scale(dt).store(g_c);
+    *g_f = a.t().mul(g_trial).0;
+    *g_c = g_trial.mul(LM(*f).t()).scale(dt).0;
 }
 
 /// [`material_point_backward_lanes_impl`] compiled for the widest SIMD the CPU has (IEEE add, mul,
-/// div give the same bits at any width and nothing is fused, so the path does not change results).
+/// div give the same bits at any width and nothing is fused, so the path does not change results),
+/// on structure-of-arrays inputs and outputs (`[row][col][lane]`) and the material pass's tape.
 #[inline]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn material_backward_lanes<T: Real, const L: usize>(
+    f: &[[[T; L]; 3]; 3],
+    c: &[[[T; L]; 3]; 3],
+    dt: T,
+    m: &LameLanes<T, L>,
+    tape: &MaterialTape<T, L>,
+    g_f_new: &[[[T; L]; 3]; 3],
+    g_stress: &[[[T; L]; 3]; 3],
+    g_f: &mut [[[T; L]; 3]; 3],
+    g_c: &mut [[[T; L]; 3]; 3],
+) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        #[target_feature(enable = "avx512f")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx512<T: Real, const L: usize>(
+            f: &[[[T; L]; 3]; 3],
+            c: &[[[T; L]; 3]; 3],
+            dt: T,
+            m: &LameLanes<T, L>,
+            tape: &MaterialTape<T, L>,
+            g_f_new: &[[[T; L]; 3]; 3],
+            g_stress: &[[[T; L]; 3]; 3],
+            g_f: &mut [[[T; L]; 3]; 3],
+            g_c: &mut [[[T; L]; 3]; 3],
+        ) {
+            material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { avx512(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c) };
+        }
+    }
+    material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
+}
+
+/// [`material_backward_lanes`] on per-particle matrices and records (for tests).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn material_point_backward_lanes<T: Real, const L: usize>(
     f: &[M3<T>; L],
@@ -754,29 +788,13 @@ pub(crate) fn material_point_backward_lanes<T: Real, const L: usize>(
     g_f: &mut [M3<T>; L],
     g_c: &mut [M3<T>; L],
 ) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    {
-        #[target_feature(enable = "avx512f")]
-        #[allow(clippy::too_many_arguments)]
-        unsafe fn avx512<T: Real, const L: usize>(
-            f: &[M3<T>; L],
-            c: &[M3<T>; L],
-            dt: T,
-            lame: &[&Lame; L],
-            mp: &[MaterialRecord<T>; L],
-            g_f_new: &[M3<T>; L],
-            g_stress: &[M3<T>; L],
-            g_f: &mut [M3<T>; L],
-            g_c: &mut [M3<T>; L],
-        ) {
-            material_point_backward_lanes_impl(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c)
-        }
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { avx512(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c) };
-        }
-    }
-    material_point_backward_lanes_impl(f, c, dt, lame, mp, g_f_new, g_stress, g_f, g_c)
+    let soa = |m: &[M3<T>; L]| LM::load(m).0;
+    let tape = MaterialTape::from_records(mp);
+    let (mut gf, mut gc) = ([[[T::ZERO; L]; 3]; 3], [[[T::ZERO; L]; 3]; 3]);
+    let m = LameLanes::new(|l| lame[l]);
+    material_backward_lanes(&soa(f), &soa(c), dt, &m, &tape, &soa(g_f_new), &soa(g_stress), &mut gf, &mut gc);
+    LM(gf).store(g_f);
+    LM(gc).store(g_c);
 }
 
 #[cfg(test)]

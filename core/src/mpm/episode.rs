@@ -118,7 +118,9 @@ impl<T: Real> Episode<T> {
         let mut g_poses = alloc::vec![alloc::vec![ColliderPose::<T>::default(); nc]; self.poses.len().max(1)];
         let mut g = State::zeros(n);
         let ns = sim.params().substeps;
-        let mut scratch: Vec<State<T>> = Vec::new();
+        // The recompute buffer lives in the simulator between calls: allocated anew, its pages were
+        // faulted in on every call (a 40-substep step holds 41 states).
+        let mut scratch = core::mem::take(&mut sim.recompute);
         for k in (0..=steps).rev() {
             for (sk, s) in seeds {
                 if *sk == k {
@@ -144,6 +146,7 @@ impl<T: Real> Episode<T> {
                 sim.substep_backward(&scratch[s], &scratch[s + 1], &mut g, start, end, s, g_start, g_end);
             }
         }
+        sim.recompute = scratch;
         if self.poses.is_empty() {
             g_poses.clear();
         }

@@ -525,13 +525,14 @@ where
     }
 }
 
-/// Like [`for_chunks`] over three arrays chunked in lock-step.
+/// Like [`for_chunks`] over three arrays chunked in lock-step (`a` and `b` by `n`, `c` by `nc`).
 #[inline]
 pub fn for_chunks3<A: Send, B: Send, C: Send, E: Send + Ord, F>(
     a: &mut [A],
     b: &mut [B],
     c: &mut [C],
     n: usize,
+    nc: usize,
     f: F,
 ) -> Option<E>
 where
@@ -541,7 +542,7 @@ where
     {
         use rayon::prelude::*;
         a.par_chunks_mut(n)
-            .zip(b.par_chunks_mut(n).zip(c.par_chunks_mut(n)))
+            .zip(b.par_chunks_mut(n).zip(c.par_chunks_mut(nc)))
             .enumerate()
             .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
             .min()
@@ -549,7 +550,7 @@ where
     #[cfg(not(feature = "rayon"))]
     {
         a.chunks_mut(n)
-            .zip(b.chunks_mut(n).zip(c.chunks_mut(n)))
+            .zip(b.chunks_mut(n).zip(c.chunks_mut(nc)))
             .enumerate()
             .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
             .min()

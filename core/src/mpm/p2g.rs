@@ -5,8 +5,7 @@
 //! `mᵢ += wᵢ m`, `(mv)ᵢ += wᵢ (m v + A (xᵢ − x))`.
 
 use super::constitutive::{
-    material_lanes_simd, material_point, material_point_backward_lanes, Lame, LameLanes, MaterialLanes,
-    MaterialRecord,
+    material_backward_lanes, material_lanes_simd, LameLanes, MaterialLanes, MaterialTape,
 };
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
@@ -15,7 +14,7 @@ use super::grid::{
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
-use super::svd::{rows_to_soa, soa_to_m3, LANES};
+use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
 use super::State;
 
 /// The grid side of one particle's P2G adjoint (block order, see [`Simulator::p2g_backward`]).
@@ -29,8 +28,8 @@ pub(crate) struct ScatterAdj<T> {
     pub g_a: M3<T>,
 }
 
-/// Particles per group of the batched material adjoint (one AVX-512 register of `f32`).
-const MATERIAL_LANES: usize = 16;
+// The material tape holds one record per group of LANES particles of a chunk.
+const _: () = assert!(PARTICLE_CHUNK.is_multiple_of(LANES));
 
 /// Particles whose P2G inputs are copied at once (see [`Simulator::p2g`]).
 const P2G_GATHER: usize = 32;
@@ -182,40 +181,41 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
         let (lame, objects) = (&self.lame, &self.objects);
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
-        let run =
-            |first: usize, fo: &mut [M3<T>], ao: &mut [M3<T>], mut keep: Option<&mut [MaterialRecord<T>]>| {
-                let identity = M3::<T>::identity().to_array();
-                let mut fs = [[[T::ZERO; LANES]; 3]; 3];
-                let mut cs = [[[T::ZERO; LANES]; 3]; 3];
-                let mut out = MaterialLanes::<T, LANES>::zeroed();
-                let mut g = 0;
-                while g < fo.len() {
-                    let w = (fo.len() - g).min(LANES);
-                    let p0 = first + g;
-                    rows_to_soa(&state.f[p0..p0 + w], identity, &mut fs);
-                    rows_to_soa(&state.c[p0..p0 + w], [T::ZERO; 9], &mut cs);
-                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                    material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out);
-                    soa_to_m3(&out.f_new, &mut fo[g..g + w]);
-                    soa_to_m3(&out.affine, &mut ao[g..g + w]);
-                    if let Some(k) = keep.as_deref_mut() {
-                        out.records(&mut k[g..g + w]);
-                    }
-                    g += w;
+        let run = |first: usize,
+                   fo: &mut [M3<T>],
+                   ao: &mut [M3<T>],
+                   mut keep: Option<&mut [MaterialTape<T, LANES>]>| {
+            let identity = M3::<T>::identity().to_array();
+            let mut fs = [[[T::ZERO; LANES]; 3]; 3];
+            let mut cs = [[[T::ZERO; LANES]; 3]; 3];
+            let mut out = MaterialLanes::<T, LANES>::zeroed();
+            let mut g = 0;
+            while g < fo.len() {
+                let w = (fo.len() - g).min(LANES);
+                let p0 = first + g;
+                rows_to_soa(&state.f[p0..p0 + w], identity, &mut fs);
+                rows_to_soa(&state.c[p0..p0 + w], [T::ZERO; 9], &mut cs);
+                let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out);
+                soa_to_m3(&out.f_new, &mut fo[g..g + w]);
+                soa_to_m3(&out.affine, &mut ao[g..g + w]);
+                if let Some(k) = keep.as_deref_mut() {
+                    k[g / LANES] = out.tape;
                 }
-            };
+                g += w;
+            }
+        };
         self.f_new.resize(n, M3::zero());
         self.affine.resize(n, M3::zero());
         if cache {
-            if self.mp.len() != n {
-                let filler = material_point(M3::<T>::identity(), M3::zero(), T::ZERO, &lame[0]).record();
-                self.mp.resize(n, filler);
-            }
+            // One record per group of LANES particles (PARTICLE_CHUNK is a multiple of LANES).
+            self.mp.resize(n.div_ceil(LANES), MaterialTape::zeroed());
             for_chunks3(
                 &mut self.f_new,
                 &mut self.affine,
                 &mut self.mp,
                 PARTICLE_CHUNK,
+                PARTICLE_CHUNK / LANES,
                 |ci, fo, ao, mps| {
                     run(ci * PARTICLE_CHUNK, fo, ao, Some(mps));
                     None::<Issue>
@@ -311,34 +311,45 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // Material side, in particle order.
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
         let State { x: gx, v: gv, f: gf, c: gc } = g;
-        // In groups of MATERIAL_LANES particles, one per SIMD lane (a short group repeats its first
-        // particle in the spare lanes and ignores them).
+        // In the material pass's groups of LANES particles, one per SIMD lane, with its tape (the
+        // spare lanes of a short group hold F = I, C = 0 and are ignored).
         for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
+            let identity = M3::<T>::identity().to_array();
+            let z9 = [T::ZERO; 9];
+            let soa = || [[[T::ZERO; LANES]; 3]; 3];
+            let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
+            let (mut g_f, mut g_c) = (soa(), soa());
+            let mut g_a = [M3::zero(); LANES];
             let mut i = 0;
             while i < gx.len() {
-                let w = (gx.len() - i).min(MATERIAL_LANES);
-                let at = |l: usize| i + if l < w { l } else { 0 };
-                let adj: [ScatterAdj<T>; MATERIAL_LANES] =
-                    core::array::from_fn(|l| sa[rank[ci * PARTICLE_CHUNK + at(l)] as usize]);
-                let f: [M3<T>; MATERIAL_LANES] =
-                    core::array::from_fn(|l| M3::from_array(state.f[ci * PARTICLE_CHUNK + at(l)]));
-                let c: [M3<T>; MATERIAL_LANES] =
-                    core::array::from_fn(|l| M3::from_array(state.c[ci * PARTICLE_CHUNK + at(l)]));
-                let lm: [&Lame; MATERIAL_LANES] =
-                    core::array::from_fn(|l| &lame[objects[ci * PARTICLE_CHUNK + at(l)] as usize]);
-                let rec: [MaterialRecord<T>; MATERIAL_LANES] =
-                    core::array::from_fn(|l| mps[ci * PARTICLE_CHUNK + at(l)]);
-                let g_fnew: [M3<T>; MATERIAL_LANES] = core::array::from_fn(|l| M3::from_array(gf[at(l)]));
-                let g_stress: [M3<T>; MATERIAL_LANES] = core::array::from_fn(|l| adj[l].g_a.scale(ss));
-                let mut g_f = [M3::zero(); MATERIAL_LANES];
-                let mut g_c = [M3::zero(); MATERIAL_LANES];
-                material_point_backward_lanes(&f, &c, dt, &lm, &rec, &g_fnew, &g_stress, &mut g_f, &mut g_c);
+                let w = (gx.len() - i).min(LANES);
+                let p0 = ci * PARTICLE_CHUNK + i;
                 for l in 0..w {
-                    let ScatterAdj { g_x, g_v, g_a } = adj[l];
+                    let ScatterAdj { g_x, g_v, g_a: ga } = sa[rank[p0 + l] as usize];
                     gx[i + l] = g_x.0;
                     gv[i + l] = g_v.0;
-                    gf[i + l] = g_f[l].to_array();
-                    gc[i + l] = (g_a.scale(mass) + g_c[l]).to_array();
+                    g_a[l] = ga;
+                }
+                for (l, ga) in g_a.iter().enumerate() {
+                    for r in 0..3 {
+                        for col in 0..3 {
+                            g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                        }
+                    }
+                }
+                rows_to_soa(&state.f[p0..p0 + w], identity, &mut f);
+                rows_to_soa(&state.c[p0..p0 + w], z9, &mut c);
+                rows_to_soa(&gf[i..i + w], z9, &mut g_fnew);
+                let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                let tape = &mps[p0 / LANES];
+                material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
+                soa_to_rows(&g_f, &mut gf[i..i + w]);
+                for l in 0..w {
+                    for r in 0..3 {
+                        for col in 0..3 {
+                            gc[i + l][3 * r + col] = g_a[l].0[r][col] * mass + g_c[r][col][l];
+                        }
+                    }
                 }
                 i += w;
             }

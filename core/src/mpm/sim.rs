@@ -4,13 +4,14 @@
 
 use alloc::vec::Vec;
 
-use super::constitutive::{Lame, MaterialRecord};
+use super::constitutive::{Lame, MaterialTape};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
 use super::grid::Blocks;
 use super::kernel::base_node;
 use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
+use super::svd::LANES;
 use super::{Collider, ColliderPose, Material, MpmError, Params, State};
 
 /// Most colliders one simulator takes (candidate sets are 64-bit masks).
@@ -78,7 +79,7 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// Material pass: APIC affine term `−dt·V·4/dx²·stress + m·C`.
     pub(crate) affine: Vec<M3<T>>,
     /// Material pass: what the adjoint needs (filled only when taping).
-    pub(crate) mp: Vec<MaterialRecord<T>>,
+    pub(crate) mp: Vec<MaterialTape<T, LANES>>,
     pub(crate) local: Vec<[T; 4]>,
     pub(crate) nodes: Vec<Node<T>>,
     pub(crate) cur: Vec<RigidPose<T>>,
@@ -97,11 +98,14 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
     /// the affine terms and the adjoint records (`F_new` is not needed backwards).
     pub(crate) tape_affine: Vec<Vec<M3<T>>>,
-    pub(crate) tape_mp: Vec<Vec<MaterialRecord<T>>>,
+    pub(crate) tape_mp: Vec<Vec<MaterialTape<T, LANES>>>,
     /// The grid after the update (P2G, contact, boundaries) of every taped substep, and its binning
     /// (so the adjoint neither re-bins nor redoes P2G and the grid update).
     pub(crate) tape_nodes: Vec<Vec<Node<T>>>,
     pub(crate) tape_blocks: Vec<Blocks>,
+    /// [`super::Episode::backward`]'s recompute buffer (the state before every substep of the
+    /// environment step being reversed), kept between calls.
+    pub(crate) recompute: Vec<State<T>>,
 }
 
 /// How a substep treats the material tape.
@@ -284,6 +288,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             tape_mp: Vec::new(),
             tape_nodes: Vec::new(),
             tape_blocks: Vec::new(),
+            recompute: Vec::new(),
         })
     }
 
@@ -473,7 +478,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             + self
                 .tape_mp
                 .iter()
-                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialRecord<T>>()))
+                .map(|v| cap(v.capacity(), core::mem::size_of::<MaterialTape<T, LANES>>()))
                 .sum::<usize>()
             + self
                 .tape_nodes

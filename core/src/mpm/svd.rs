@@ -107,7 +107,7 @@ fn svd3_lanes_impl<T: Real, const W: usize>(a: &[M3<T>; W]) -> [Svd<T>; W] {
 
 /// `W` decompositions in structure-of-arrays form: entry `[row][col][lane]`, singular values
 /// `[i][lane]`.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug)]
 pub(crate) struct SvdSoa<T, const W: usize> {
     pub u: [[[T; W]; 3]; 3],
     pub sigma: [[T; W]; 3],
@@ -352,6 +352,19 @@ pub(crate) fn soa_to_m3<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &m
         for i in 0..3 {
             for j in 0..3 {
                 o.0[i][j] = src[i][j][l];
+            }
+        }
+    }
+}
+
+/// The first `out.len()` lanes of structure-of-arrays matrices back to row-major arrays (not
+/// inlined, see [`soa_in`]).
+#[inline(never)]
+pub(crate) fn soa_to_rows<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &mut [[T; 9]]) {
+    for (l, o) in out.iter_mut().enumerate() {
+        for i in 0..3 {
+            for j in 0..3 {
+                o[3 * i + j] = src[i][j][l];
             }
         }
     }

@@ -6,6 +6,7 @@ use alloc::vec::Vec;
 
 use glam::{Quat, Vec3};
 
+use super::svd::LANES;
 use super::*;
 use crate::geom::{Pose, Shape};
 use crate::rng::Pcg32;
@@ -435,7 +436,7 @@ fn rollout_gradient_with_contact_and_plasticity_matches_central_differences() {
         g.poses.iter().flatten().map(|p| p.position.iter().map(|e| e * e).sum::<f64>()).sum();
     assert!(pose_norm > 0.0, "the collider touches the dough");
     // The last reverse substep (the first substep) cached its material points: both regimes occur.
-    let yielded = scene.sim.mp.iter().filter(|m| m.yielded).count();
+    let yielded = (0..n).filter(|&p| scene.sim.mp[p / LANES].yielded[p % LANES]).count();
     assert!(yielded > 0 && yielded < n, "{yielded} of {n} particles yield");
     check_gradients(&mut scene, &inputs, 1e-4);
 }
