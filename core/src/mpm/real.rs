@@ -204,12 +204,13 @@ impl Real for f64 {
 /// (which `logf` returns early) take `logf` itself.
 #[inline(always)]
 pub fn ln_lanes_f32<const W: usize>(x: &mut [f32; W]) {
-    const LN2_HI: f32 = 6.9313812256e-01;
-    const LN2_LO: f32 = 9.0580006145e-06;
-    const LG1: f32 = 0.66666662693;
-    const LG2: f32 = 0.40000972152;
-    const LG3: f32 = 0.28498786688;
-    const LG4: f32 = 0.24279078841;
+    // libm's constants, by their bits.
+    const LN2_HI: f32 = f32::from_bits(0x3f31_7180);
+    const LN2_LO: f32 = f32::from_bits(0x3717_f7d1);
+    const LG1: f32 = f32::from_bits(0x3f2a_aaaa);
+    const LG2: f32 = f32::from_bits(0x3ecc_ce13);
+    const LG3: f32 = f32::from_bits(0x3e91_e9ee);
+    const LG4: f32 = f32::from_bits(0x3e78_9e26);
     let mut out = [0f32; W];
     let mut special = false;
     for l in 0..W {
@@ -246,11 +247,12 @@ pub fn ln_lanes_f32<const W: usize>(x: &mut [f32; W]) {
 /// vectorises; other lanes take `expf` itself.
 #[inline(always)]
 pub fn exp_lanes_f32<const W: usize>(x: &mut [f32; W]) {
-    const LN2_HI: f32 = 6.9314575195e-01;
-    const LN2_LO: f32 = 1.4286067653e-06;
-    const INV_LN2: f32 = 1.4426950216e+00;
-    const P1: f32 = 1.6666625440e-1;
-    const P2: f32 = -2.7667332906e-3;
+    // libm's constants, by their bits.
+    const LN2_HI: f32 = f32::from_bits(0x3f31_7200);
+    const LN2_LO: f32 = f32::from_bits(0x35bf_be8e);
+    const INV_LN2: f32 = f32::from_bits(0x3fb8_aa3b);
+    const P1: f32 = f32::from_bits(0x3e2a_aa8f);
+    const P2: f32 = f32::from_bits(0xbb35_5215);
     let mut out = [0f32; W];
     let mut special = false;
     for l in 0..W {
