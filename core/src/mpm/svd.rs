@@ -132,7 +132,6 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
     }
     let (zero, one) = (T::ZERO, T::ONE);
     let two = T::from_f64(2.0);
-    let half = T::from_f64(0.5);
     let (four, eight) = (T::from_f64(4.0), T::from_f64(8.0));
     let tiny = jacobi_tiny::<T>();
     // s[i][j] = (AᵀA)ᵢⱼ, v = I.
@@ -157,58 +156,79 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
             tiny
         }
     });
-    for _ in 0..SWEEPS {
-        for (p, q) in [(0usize, 1usize), (1, 2), (0, 2)] {
-            let r = 3 - p - q;
-            let apq = s[p][q];
-            // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
-            // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
-            // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
-            // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
-            // roots and one division per rotation. A negligible a_pq gives the identity (selected).
-            let mut c: L<T, W> = [one; W];
-            let mut sn: L<T, W> = [zero; W];
-            let mut shift: L<T, W> = [zero; W];
+    // Each rotation with constant indices (a const-generic function, not a loop over the pairs):
+    // indexed by loop variables, `s` and `v` lived on the stack, and the decomposition ran twice
+    // the instructions it needs. Same operations, same order.
+    #[inline(always)]
+    fn rotate<T: Real, const W: usize, const P: usize, const Q: usize>(
+        s: &mut [[[T; W]; 3]; 3],
+        v: &mut [[[T; W]; 3]; 3],
+        thr: &[T; W],
+        flush: bool,
+    ) {
+        let (zero, one) = (T::ZERO, T::ONE);
+        let (two, half) = (T::from_f64(2.0), T::from_f64(0.5));
+        let (p, q) = (P, Q);
+        let r = 3 - p - q;
+        let apq = s[p][q];
+        // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
+        // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
+        // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
+        // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
+        // roots and one division per rotation. A negligible a_pq gives the identity (selected).
+        let mut c = [one; W];
+        let mut sn = [zero; W];
+        let mut shift = [zero; W];
+        for l in 0..W {
+            let d = s[q][q][l] - s[p][p][l];
+            let a2 = two * apq[l];
+            let rr = (d * d + a2 * a2).sqrt();
+            let den = d.abs() + rr;
+            let g = one / (two * rr * den).sqrt();
+            let sgn = if (d >= zero) == (apq[l] >= zero) { one } else { -one };
+            let small = apq[l].abs() < thr[l];
+            c[l] = if small { one } else { den * g };
+            sn[l] = if small { zero } else { sgn * a2.abs() * g };
+            let h = half * (rr - d.abs());
+            shift[l] = if small {
+                zero
+            } else if d >= zero {
+                h
+            } else {
+                -h
+            };
+        }
+        let (arp, arq) = (s[r][p], s[r][q]);
+        for l in 0..W {
+            s[p][p][l] = s[p][p][l] - shift[l];
+            s[q][q][l] = s[q][q][l] + shift[l];
+            s[p][q][l] = zero;
+            s[q][p][l] = zero;
+            s[r][p][l] = c[l] * arp[l] - sn[l] * arq[l];
+            s[r][q][l] = sn[l] * arp[l] + c[l] * arq[l];
+        }
+        if flush {
             for l in 0..W {
-                let d = s[q][q][l] - s[p][p][l];
-                let a2 = two * apq[l];
-                let rr = (d * d + a2 * a2).sqrt();
-                let den = d.abs() + rr;
-                let g = one / (two * rr * den).sqrt();
-                let sgn = if (d >= zero) == (apq[l] >= zero) { one } else { -one };
-                let small = apq[l].abs() < thr[l];
-                c[l] = if small { one } else { den * g };
-                sn[l] = if small { zero } else { sgn * a2.abs() * g };
-                let h = half * (rr - d.abs());
-                shift[l] = if small {
-                    zero
-                } else if d >= zero {
-                    h
-                } else {
-                    -h
-                };
-            }
-            let (arp, arq) = (s[r][p], s[r][q]);
-            s[p][p] = map(|l| s[p][p][l] - shift[l]);
-            s[q][q] = map(|l| s[q][q][l] + shift[l]);
-            s[p][q] = [zero; W];
-            s[q][p] = [zero; W];
-            s[r][p] = map(|l| c[l] * arp[l] - sn[l] * arq[l]);
-            s[r][q] = map(|l| sn[l] * arp[l] + c[l] * arq[l]);
-            if flush {
-                for e in [r * 3 + p, r * 3 + q] {
-                    let x = &mut s[e / 3][e % 3];
-                    *x = map(|l| if x[l].abs() < thr[l] { zero } else { x[l] });
+                for (i, j) in [(r, p), (r, q)] {
+                    let x = s[i][j][l];
+                    s[i][j][l] = if x.abs() < thr[l] { zero } else { x };
                 }
             }
-            s[p][r] = s[r][p];
-            s[q][r] = s[r][q];
-            for row in v.iter_mut() {
-                let (vp, vq) = (row[p], row[q]);
-                row[p] = map(|l| c[l] * vp[l] - sn[l] * vq[l]);
-                row[q] = map(|l| sn[l] * vp[l] + c[l] * vq[l]);
+        }
+        s[p][r] = s[r][p];
+        s[q][r] = s[r][q];
+        for row in v.iter_mut() {
+            let (vp, vq) = (row[p], row[q]);
+            for l in 0..W {
+                row[p][l] = c[l] * vp[l] - sn[l] * vq[l];
+                row[q][l] = sn[l] * vp[l] + c[l] * vq[l];
             }
         }
+    }
+    for _ in 0..SWEEPS {
+        rotate::<T, W, 0, 1>(&mut s, &mut v, &thr, flush);
+        rotate::<T, W, 1, 2>(&mut s, &mut v, &thr, flush);
+        rotate::<T, W, 0, 2>(&mut s, &mut v, &thr, flush);
     }
     // B = A V.
     let mut b: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
