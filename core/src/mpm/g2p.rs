@@ -143,6 +143,12 @@ pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
     out
 }
 
+/// Whether every entry is finite (all tested, no early exit).
+#[inline(always)]
+fn all_finite<T: Real>(a: &[T]) -> bool {
+    a.iter().fold(true, |acc, e| acc & e.is_finite())
+}
+
 /// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
 const GATHER: usize = 32;
 
@@ -195,12 +201,14 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let f = f_new[p];
                 let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
                 if first.is_none() {
-                    if !(xn.is_finite()
-                        && v.is_finite()
-                        && c.is_finite()
-                        && f.is_finite()
-                        && moved.is_finite())
-                    {
+                    // Every entry tested, without branches (so it vectorises): the same verdict
+                    // as the short-circuit chain.
+                    let finite = all_finite(&xn.0)
+                        & all_finite(&v.0)
+                        & all_finite(c.0.as_flattened())
+                        & all_finite(f.0.as_flattened())
+                        & all_finite(&moved.0);
+                    if !finite {
                         first = Some(Issue { particle: p, cfl_bits: None });
                     } else if cells > limit {
                         first =
