@@ -484,6 +484,19 @@ pub fn for_blocks<L: Send, O: Send>(
     split(blocks, (0, blocks.pblocks.len()), local, out, f);
 }
 
+/// `(a(), b())`, the two run side by side with `rayon` (one after the other without it).
+#[inline]
+pub fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    #[cfg(feature = "rayon")]
+    {
+        rayon::join(a, b)
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        (a(), b())
+    }
+}
+
 /// Run `f(chunk_index, a_chunk)` over chunks of `a` of size `n`, in parallel with `rayon`.
 /// Returns the smallest error any chunk reported (by `key`), so errors are deterministic too.
 #[inline]

@@ -7,7 +7,7 @@ use alloc::vec::Vec;
 use super::constitutive::{Lame, MaterialTape};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
-use super::grid::Blocks;
+use super::grid::{join, Blocks};
 use super::kernel::base_node;
 use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
@@ -123,9 +123,9 @@ pub(crate) enum Tape {
 /// in seconds. Measured only with the `std` feature off wasm (zeros otherwise). For profiling.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct StageTimes {
-    /// Binning particles into blocks.
+    /// Binning particles into blocks (its own time: it runs beside the material pass).
     pub bin: f64,
-    /// Trial F, SVD, plasticity, stress.
+    /// Trial F, SVD, plasticity, stress: wall time of the material pass and the binning beside it.
     pub material: f64,
     /// P2G block scatter.
     pub p2g: f64,
@@ -412,9 +412,18 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         }
         let inv_dx = self.k.inv_dx;
         let mut w = Watch::start();
-        self.blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
-        self.times.bin += w.lap();
-        self.material_pass(state, tape != Tape::Off);
+        // Binning (serial) runs beside the material pass (parallel): they read different fields.
+        let mut blocks = core::mem::take(&mut self.blocks);
+        let (bin, ()) = join(
+            || {
+                let mut w = Watch::start();
+                blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
+                w.lap()
+            },
+            || self.material_pass(state, tape != Tape::Off),
+        );
+        self.blocks = blocks;
+        self.times.bin += bin;
         self.times.material += w.lap();
         self.p2g(state);
         self.times.p2g += w.lap();
