@@ -182,7 +182,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             blocks,
             xs,
             k.inv_dx,
-            2 * PARTICLE_CHUNK,
+            4 * PARTICLE_CHUNK,
             &mut self.gathered,
             [T::ZERO; 3],
             get,

@@ -366,7 +366,7 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
 }
 
 /// Most entries of one [`for_cell_groups`] chunk.
-const MAX_CELL_CHUNK: usize = 512;
+const MAX_CELL_CHUNK: usize = 1024;
 
 /// One chunk of [`for_cell_groups`]: entries `first..first + out.len()` in block order.
 #[inline(always)]

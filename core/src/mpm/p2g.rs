@@ -301,7 +301,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             blocks,
             xs,
             inv_dx,
-            2 * PARTICLE_CHUNK,
+            4 * PARTICLE_CHUNK,
             &mut self.scatter_adj,
             [T::ZERO; 4],
             get,
