@@ -200,8 +200,8 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         }
         let (arp, arq) = (s[r][p], s[r][q]);
         for l in 0..W {
-            s[p][p][l] = s[p][p][l] - shift[l];
-            s[q][q][l] = s[q][q][l] + shift[l];
+            s[p][p][l] -= shift[l];
+            s[q][q][l] += shift[l];
             s[p][q][l] = zero;
             s[q][p][l] = zero;
             s[r][p][l] = c[l] * arp[l] - sn[l] * arq[l];
