@@ -276,7 +276,8 @@ pub fn exp_lanes_f32<const W: usize>(x: &mut [f32; W]) {
         let xx = xr * xr;
         let c = xr - xx * (P1 + xx * P2);
         let y = 1. + (xr * c / (2. - c) - lo + hi);
-        out[l] = y * f32::from_bits(((0x7f + k) as u32) << 23);
+        // Wrapping: lanes on the special path can carry any k (their result is replaced below).
+        out[l] = y * f32::from_bits((0x7f_i32.wrapping_add(k) as u32) << 23);
     }
     if special {
         for l in 0..W {
