@@ -52,7 +52,9 @@ portable_test! {
     }
 }
 
-const GOLDEN_MPM_PRESS: u64 = 0x45af6596b2189ebe;
+// Changed deliberately when environment steps began running their particles in spatial order
+// (P2G's per-node sums add in that order; was 0x45af6596b2189ebe).
+const GOLDEN_MPM_PRESS: u64 = 0x6dc0a9086cd864b4;
 
 portable_test! {
     /// The Sinkhorn score of two seeded 700-point clouds is the same f64 bits natively (AVX-512 or

@@ -8,7 +8,7 @@ use alloc::vec::Vec;
 
 use super::contact::ColliderPose;
 use super::real::Real;
-use super::sim::{Simulator, Tape};
+use super::sim::{Simulator, Tape, Watch};
 use super::{MpmError, State};
 
 /// An episode: initial state, collider poses at every environment-step boundary, and the checkpoints.
@@ -117,11 +117,35 @@ impl<T: Real> Episode<T> {
         let nc = sim.colliders().len();
         let mut g_poses = alloc::vec![alloc::vec![ColliderPose::<T>::default(); nc]; self.poses.len().max(1)];
         let mut g = State::zeros(n);
-        let ns = sim.params().substeps;
         // The recompute buffer lives in the simulator between calls: allocated anew, its pages were
         // faulted in on every call (a 40-substep step holds 41 states).
         let mut scratch = core::mem::take(&mut sim.recompute);
-        for k in (0..=steps).rev() {
+        let mut g_run = core::mem::take(&mut sim.run_state);
+        let r = self.reverse(sim, seeds, &mut g, &mut g_poses, &mut scratch, &mut g_run);
+        sim.recompute = scratch;
+        sim.run_state = g_run;
+        sim.leave_order();
+        r?;
+        if self.poses.is_empty() {
+            g_poses.clear();
+        }
+        Ok(EpisodeGrad { initial: g, poses: g_poses })
+    }
+
+    /// The environment steps in reverse, each in the spatial order its forward ran in (recomputed
+    /// from its checkpoint, as [`Simulator::step`] did): `g` enters and leaves every step in the
+    /// caller's order, `g_run` is it in run order.
+    fn reverse<const N: usize>(
+        &self,
+        sim: &mut Simulator<N, T>,
+        seeds: &[(usize, State<T>)],
+        g: &mut State<T>,
+        g_poses: &mut [Vec<ColliderPose<T>>],
+        scratch: &mut Vec<State<T>>,
+        g_run: &mut State<T>,
+    ) -> Result<(), MpmError> {
+        let ns = sim.params().substeps;
+        for k in (0..=self.steps()).rev() {
             for (sk, s) in seeds {
                 if *sk == k {
                     g.add_assign(s);
@@ -133,8 +157,12 @@ impl<T: Real> Episode<T> {
             // Recompute step k − 1: the state at the start of every substep, and the material points
             // of every substep on the simulator's tape (the last substep's output is not needed).
             let (start, end) = (&self.poses[k - 1], &self.poses[k]);
+            let x0 = &self.checkpoints[k - 1];
+            let mut w = Watch::start();
+            sim.enter_order(&x0.x);
             scratch.resize(ns + 1, State::default());
-            scratch[0].clone_from(&self.checkpoints[k - 1]);
+            sim.order.gather(x0, &mut scratch[0]);
+            sim.times.order += w.lap();
             for s in 0..ns {
                 let (done, rest) = scratch.split_at_mut(s + 1);
                 rest[0].clone_from(&done[s]);
@@ -142,14 +170,16 @@ impl<T: Real> Episode<T> {
             }
             let (lo, hi) = g_poses.split_at_mut(k);
             let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);
+            let mut w = Watch::start();
+            sim.order.gather(g, g_run);
+            sim.times.order += w.lap();
             for s in (0..ns).rev() {
-                sim.substep_backward(&scratch[s], &scratch[s + 1], &mut g, start, end, s, g_start, g_end);
+                sim.substep_backward(&scratch[s], &scratch[s + 1], g_run, start, end, s, g_start, g_end);
             }
+            let mut w = Watch::start();
+            sim.order.scatter(g_run, g);
+            sim.times.order += w.lap();
         }
-        sim.recompute = scratch;
-        if self.poses.is_empty() {
-            g_poses.clear();
-        }
-        Ok(EpisodeGrad { initial: g, poses: g_poses })
+        Ok(())
     }
 }

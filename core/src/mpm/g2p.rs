@@ -189,6 +189,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             &GatherKernel { four_inv_dx },
         );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
+        // Issues name the caller's particle index (the run order is the caller's when `perm` is
+        // empty), the lowest one of the substep.
+        let perm = &self.order.perm[..];
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
             let mut first: Option<Issue> = None;
@@ -200,19 +203,22 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
                 let f = f_new[p];
                 let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
-                if first.is_none() {
-                    // Every entry tested, without branches (so it vectorises): the same verdict
-                    // as the short-circuit chain.
-                    let finite = all_finite(&xn.0)
-                        & all_finite(&v.0)
-                        & all_finite(c.0.as_flattened())
-                        & all_finite(f.0.as_flattened())
-                        & all_finite(&moved.0);
-                    if !finite {
-                        first = Some(Issue { particle: p, cfl_bits: None });
-                    } else if cells > limit {
-                        first =
-                            Some(Issue { particle: p, cfl_bits: Some((cells.to_f64() as f32).to_bits()) });
+                // Every entry tested, without branches (so it vectorises): the same verdict as
+                // the short-circuit chain.
+                let finite = all_finite(&xn.0)
+                    & all_finite(&v.0)
+                    & all_finite(c.0.as_flattened())
+                    & all_finite(f.0.as_flattened())
+                    & all_finite(&moved.0);
+                if !finite || cells > limit {
+                    let q = perm.get(p).map_or(p, |&q| q as usize);
+                    let is = if finite {
+                        Issue { particle: q, cfl_bits: Some((cells.to_f64() as f32).to_bits()) }
+                    } else {
+                        Issue { particle: q, cfl_bits: None }
+                    };
+                    if first.is_none_or(|f| is < f) {
+                        first = Some(is);
                     }
                 }
                 xs[i] = xn.0;

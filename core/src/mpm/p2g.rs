@@ -179,7 +179,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let n = state.len();
         let dt = self.k.dt;
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
-        let (lame, objects) = (&self.lame, &self.objects);
+        let (lame, objects) = (&self.lame, &self.run_objects);
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
         let run = |first: usize,
                    fo: &mut [M3<T>],
@@ -286,7 +286,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     pub(crate) fn p2g_backward(&mut self, state: &State<T>, g: &mut State<T>) {
         let blocks = &self.blocks;
         let (affine, mps, gn, gp) = (&self.affine, &self.mp, &self.g_nodes, &self.g_particles);
-        let (lame, objects) = (&self.lame, &self.objects);
+        let (lame, objects) = (&self.lame, &self.run_objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
         let dt = self.k.dt;
         let mut watch = Watch::start();

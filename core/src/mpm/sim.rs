@@ -70,7 +70,15 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// Bounding radius plus the contact cut-off distance, per collider.
     pub(crate) reach: Vec<T>,
     pub(crate) lame: Vec<Lame>,
+    /// Object id per particle, in the caller's order.
     pub(crate) objects: Vec<u32>,
+    /// Object id per particle in the order the stages run in ([`Simulator::step`] sorts the
+    /// particles spatially for the length of a step; equal to `objects` otherwise).
+    pub(crate) run_objects: Vec<u32>,
+    /// The spatial order of the environment step being run.
+    pub(crate) order: Order,
+    /// The particle state (or adjoint) of the environment step being run, in that order.
+    pub(crate) run_state: State<T>,
     pub(crate) k: Consts<T>,
     // Scratch, reused every substep.
     pub(crate) blocks: Blocks,
@@ -108,6 +116,111 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) recompute: Vec<State<T>>,
 }
 
+/// The order the particles of an environment step run in: by grid block (the binning's order),
+/// then by cell inside the block, stably; recomputed from the positions at the start of every
+/// environment step. Particles that share cells and blocks then sit together in memory, and a
+/// thread's share of the particle loops is its share of the block loops: on two cores the passes
+/// read far less of what the other core wrote (Folding, same session A/B, 2 threads: forward
+/// 1.001 → 0.896 ms/substep with the scene's particles sorted this way; 1 thread 1.69 → 1.66). The
+/// physics does not depend on the order; P2G's sums per node add in it, so bits do.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Order {
+    /// `perm[i]` is the caller's index of the particle at run position `i`.
+    pub perm: Vec<u32>,
+    keys: Vec<u32>,
+    tmp: Vec<u32>,
+    tmp_keys: Vec<u32>,
+    counts: Vec<u32>,
+}
+
+impl Order {
+    /// Stable LSD radix sort (11-bit digits) of the particles by `block id · 64 + cell in block`.
+    fn sort<const N: usize, T: Real>(&mut self, x: &[[T; 3]], inv_dx: T) {
+        let nb = N / super::grid::BLOCK;
+        let b = super::grid::BLOCK as u32;
+        self.keys.clear();
+        self.keys.extend(x.iter().map(|x| {
+            let c = base_node(V3(*x), inv_dx).map(|c| c.max(0) as u32);
+            let id = ((c[0] / b) as usize * nb + (c[1] / b) as usize) * nb + (c[2] / b) as usize;
+            let cell = ((c[0] % b) * b + c[1] % b) * b + c[2] % b;
+            id as u32 * (b * b * b) + cell
+        }));
+        self.perm.clear();
+        self.perm.extend(0..x.len() as u32);
+        let max = (nb * nb * nb) as u64 * u64::from(b * b * b);
+        const BITS: u32 = 11;
+        let mut shift = 0;
+        while shift < 32 && (max >> shift) > 1 {
+            self.counts.clear();
+            self.counts.resize(1 << BITS, 0);
+            let digit = |k: u32| ((k >> shift) & ((1 << BITS) - 1)) as usize;
+            for &k in &self.keys {
+                self.counts[digit(k)] += 1;
+            }
+            let mut acc = 0;
+            for c in self.counts.iter_mut() {
+                let n = *c;
+                *c = acc;
+                acc += n;
+            }
+            self.tmp.clear();
+            self.tmp.resize(x.len(), 0);
+            self.tmp_keys.clear();
+            self.tmp_keys.resize(x.len(), 0);
+            for (&k, &p) in self.keys.iter().zip(&self.perm) {
+                let c = &mut self.counts[digit(k)];
+                self.tmp[*c as usize] = p;
+                self.tmp_keys[*c as usize] = k;
+                *c += 1;
+            }
+            core::mem::swap(&mut self.perm, &mut self.tmp);
+            core::mem::swap(&mut self.keys, &mut self.tmp_keys);
+            shift += BITS;
+        }
+    }
+
+    /// `out` = `src` in run order (positions and deformation gradients beside velocities and `C`).
+    pub(crate) fn gather<T: Real>(&self, src: &State<T>, out: &mut State<T>) {
+        fn g<E: Copy>(perm: &[u32], src: &[E], out: &mut Vec<E>) {
+            out.clear();
+            out.extend(perm.iter().map(|&p| src[p as usize]));
+        }
+        let p = &self.perm[..];
+        let (x, v, f, c) = (&mut out.x, &mut out.v, &mut out.f, &mut out.c);
+        join(
+            || {
+                g(p, &src.x, x);
+                g(p, &src.f, f);
+            },
+            || {
+                g(p, &src.v, v);
+                g(p, &src.c, c);
+            },
+        );
+    }
+
+    /// `out` (same length) = `src` from run order back in the caller's order.
+    pub(crate) fn scatter<T: Real>(&self, src: &State<T>, out: &mut State<T>) {
+        fn s<E: Copy>(perm: &[u32], src: &[E], out: &mut [E]) {
+            for (&p, e) in perm.iter().zip(src) {
+                out[p as usize] = *e;
+            }
+        }
+        let p = &self.perm[..];
+        let (x, v, f, c) = (&mut out.x, &mut out.v, &mut out.f, &mut out.c);
+        join(
+            || {
+                s(p, &src.x, x);
+                s(p, &src.f, f);
+            },
+            || {
+                s(p, &src.v, v);
+                s(p, &src.c, c);
+            },
+        );
+    }
+}
+
 /// How a substep treats the material tape.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Tape {
@@ -123,6 +236,8 @@ pub(crate) enum Tape {
 /// in seconds. Measured only with the `std` feature off wasm (zeros otherwise). For profiling.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct StageTimes {
+    /// Sorting the particles into run order at every environment step, and back.
+    pub order: f64,
     /// Binning particles into blocks (its own time: it runs beside the material pass).
     pub bin: f64,
     /// Trial F, SVD, plasticity, stress: wall time of the material pass and the binning beside it.
@@ -267,7 +382,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             friction,
             reach,
             lame,
+            run_objects: objects.clone(),
             objects,
+            order: Order::default(),
+            run_state: State::default(),
             k,
             blocks: Blocks::new(N),
             f_new: alloc::vec![M3::zero(); n],
@@ -376,10 +494,45 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.validate(state)?;
         self.check_poses(start)?;
         self.check_poses(end)?;
+        // The substeps run on the particles sorted by grid block and cell (see `Order`); the
+        // caller's state goes back in its own order, also when a substep fails.
+        let mut w = Watch::start();
+        self.enter_order(&state.x);
+        let mut run = core::mem::take(&mut self.run_state);
+        self.order.gather(state, &mut run);
+        self.times.order += w.lap();
+        let mut r = Ok(());
         for s in 0..self.params.substeps {
-            self.substep(state, start, end, s, first_substep + s)?;
+            r = self.substep(&mut run, start, end, s, first_substep + s);
+            if r.is_err() {
+                break;
+            }
         }
-        Ok(())
+        let mut w = Watch::start();
+        self.order.scatter(&run, state);
+        self.run_state = run;
+        self.times.order += w.lap();
+        self.leave_order();
+        r
+    }
+
+    /// Sort the particles at `x` for the environment step about to run (the order lasts until
+    /// [`Simulator::leave_order`]).
+    pub(crate) fn enter_order(&mut self, x: &[[T; 3]]) {
+        let inv_dx = self.k.inv_dx;
+        self.order.sort::<N, T>(x, inv_dx);
+        if self.objects.iter().all(|&o| o == self.objects[0]) {
+            return; // one object: nothing to permute
+        }
+        for (r, &p) in self.run_objects.iter_mut().zip(&self.order.perm) {
+            *r = self.objects[p as usize];
+        }
+    }
+
+    /// Back to the caller's particle order (for direct substep calls).
+    pub(crate) fn leave_order(&mut self) {
+        self.run_objects.clone_from(&self.objects);
+        self.order.perm.clear();
     }
 
     /// Pose of every collider at substep fraction `alpha`.

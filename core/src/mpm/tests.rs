@@ -440,3 +440,92 @@ fn rollout_gradient_with_contact_and_plasticity_matches_central_differences() {
     assert!(yielded > 0 && yielded < n, "{yielded} of {n} particles yield");
     check_gradients(&mut scene, &inputs, 1e-4);
 }
+
+/// The caller's particle order is only a labelling: [`Simulator::step`] and [`Episode::backward`]
+/// run the particles sorted by block and cell, in an order of their own. A shuffled state, with two
+/// very different materials interleaved, gives the same motion and gradients particle for particle,
+/// to f64 rounding (P2G's sums add in another order). A step that kept the caller's object ids
+/// against the sorted particles, or an adjoint that mixed the orders, fails this: the check that
+/// mislabelled materials move the particles far more than the tolerance guards it.
+#[test]
+fn caller_particle_order_is_only_a_labelling() {
+    let params = Params { substeps: 10, dt: 1e-4, ..Params::default() };
+    let a = block_particles::<f64>([0.42, 0.2, 0.5], [0.12, 0.1, 0.16], 300, 21);
+    let b = block_particles::<f64>([0.58, 0.2, 0.5], [0.12, 0.1, 0.16], 300, 22);
+    let x: Vec<[f64; 3]> = a.iter().chain(&b).copied().collect();
+    let n = x.len();
+    let objects: Vec<u32> = (0..n).map(|p| u32::from(p >= a.len())).collect();
+    let soft = Material { youngs_modulus: 2000.0, poisson_ratio: 0.2, yield_stress: 60.0 };
+    let stiff = Material { youngs_modulus: 20000.0, poisson_ratio: 0.3, yield_stress: 1e4 };
+    let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.15, 0.02, 0.05) }, friction: 0.9 };
+    let poses: Vec<Vec<ColliderPose<f64>>> = (0..=3)
+        .map(|k| alloc::vec![pose([0.5, 0.272 - 0.012 * k as f32, 0.5], Quat::from_rotation_z(0.1))])
+        .collect();
+    // perm[p]: where the shuffled state keeps particle p.
+    let mut perm: Vec<usize> = (0..n).collect();
+    let mut rng = Pcg32::new(5, 0);
+    for i in (1..n).rev() {
+        perm.swap(i, rng.below(i as u32 + 1) as usize);
+    }
+    let shuffle = |s: &State<f64>| {
+        let mut o = s.clone();
+        for (p, &q) in perm.iter().enumerate() {
+            (o.x[q], o.v[q], o.f[q], o.c[q]) = (s.x[p], s.v[p], s.f[p], s.c[p]);
+        }
+        o
+    };
+    let mut seed = State::zeros(n);
+    for p in 0..n {
+        seed.x[p] = core::array::from_fn(|i| ((p * 3 + i) % 7) as f64 - 3.0);
+        seed.f[p][4] = 0.1;
+    }
+    let run = |s0: State<f64>, objects: Vec<u32>, seed: State<f64>| {
+        let mut sim =
+            Simulator::<16, f64>::new(params, alloc::vec![soft, stiff], alloc::vec![tool], objects).unwrap();
+        let mut ep = Episode::new_with_poses(s0, poses[0].clone());
+        for p in &poses[1..] {
+            ep.advance(&mut sim, p).unwrap();
+        }
+        let g = ep.backward(&mut sim, &[(3, seed)]).unwrap();
+        (ep.last().clone(), g)
+    };
+    let shuffled_objects = {
+        let mut o = objects.clone();
+        for (p, &q) in perm.iter().enumerate() {
+            o[q] = objects[p];
+        }
+        o
+    };
+    let s0 = State::at_rest(x);
+    let (end, g) = run(s0.clone(), objects.clone(), seed.clone());
+    let (end_s, g_s) = run(shuffle(&s0), shuffled_objects, shuffle(&seed));
+    let back = |v: &[[f64; 3]]| perm.iter().map(|&q| v[q]).collect::<Vec<_>>();
+    let worst = |a: &[[f64; 3]], b: &[[f64; 3]]| {
+        a.iter().zip(b).flat_map(|(a, b)| (0..3).map(move |i| (a[i] - b[i]).abs())).fold(0.0, f64::max)
+    };
+    let moved = worst(&end.x, &s0.x);
+    let dx = worst(&end.x, &back(&end_s.x));
+    assert!(moved > 1e-3, "the box pressed the dough ({moved})");
+    assert!(dx < 1e-12, "positions differ by {dx} after shuffling");
+    let gmax = g.initial.x.iter().flatten().fold(0.0f64, |m, e| m.max(e.abs()));
+    let dg = worst(&g.initial.x, &back(&g_s.initial.x));
+    assert!(dg < 1e-9 * gmax, "dL/dx0 differs by {dg} (largest {gmax})");
+    let dgf = perm
+        .iter()
+        .enumerate()
+        .flat_map(|(p, &q)| (0..9).map(move |i| (p, q, i)))
+        .map(|(p, q, i)| (g.initial.f[p][i] - g_s.initial.f[q][i]).abs())
+        .fold(0.0, f64::max);
+    assert!(dgf < 1e-9 * gmax.max(1.0), "dL/dF0 differs by {dgf}");
+    for (pa, pb) in g.poses.iter().flatten().zip(g_s.poses.iter().flatten()) {
+        for i in 0..3 {
+            let d = (pa.position[i] - pb.position[i]).abs();
+            assert!(d <= 1e-9 * pa.position[i].abs().max(1.0), "pose gradient differs by {d}");
+        }
+    }
+    // Guard: with the materials swapped between the objects the motion differs far beyond that.
+    let swapped: Vec<u32> = objects.iter().map(|&o| 1 - o).collect();
+    let (end_w, _) = run(s0.clone(), swapped, seed);
+    let dw = worst(&end.x, &end_w.x);
+    assert!(dw > 1e-6, "materials matter: {dw}");
+}
