@@ -226,6 +226,18 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         }
     }
     for _ in 0..SWEEPS {
+        // Once every lane's off-diagonal is below its threshold, the remaining rotations are all
+        // the identity (selected above: c = 1, sn = 0, no shift), which leave `v` bit for bit as
+        // it is (`v` holds no −0: rotations with c > 0 do not make one from +0), so stopping
+        // changes no bits. Near rest, most groups stop after one or two sweeps.
+        let mut done = true;
+        for l in 0..W {
+            let t = thr[l];
+            done &= (s[0][1][l].abs() < t) & (s[1][2][l].abs() < t) & (s[0][2][l].abs() < t);
+        }
+        if done {
+            break;
+        }
         rotate::<T, W, 0, 1>(&mut s, &mut v, &thr, flush);
         rotate::<T, W, 1, 2>(&mut s, &mut v, &thr, flush);
         rotate::<T, W, 0, 2>(&mut s, &mut v, &thr, flush);
