@@ -363,9 +363,18 @@ fn soa_in<T: Real, const W: usize>(a: &[M3<T>; W], out: &mut [[[T; W]; 3]; 3]) {
 }
 
 /// Row-major matrices `src` (at most `W`) to structure-of-arrays form, lanes past `src.len()` set
-/// to `pad` (not inlined, see [`soa_in`]).
+/// to `pad` (not inlined, see [`soa_in`]). A full group of 32 four-byte matrices goes through
+/// AVX-512 permutes where the CPU has them (the scalar copy was 6 % of the simulator's time).
 #[inline(never)]
 pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], out: &mut [[[T; W]; 3]; 3]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::mem::size_of::<T>() == 4 && W == 32 && src.len() == W && std::is_x86_feature_detected!("avx512f")
+    {
+        // SAFETY: AVX-512F is present; `src` holds 32 × 9 and `out` 9 × 32 four-byte words, and
+        // the permutes move bits without reading them as numbers.
+        unsafe { transpose512::rows_to_soa32(src.as_ptr().cast(), (out as *mut [[[T; W]; 3]; 3]).cast()) };
+        return;
+    }
     for l in 0..W {
         let m = src.get(l).unwrap_or(&pad);
         for i in 0..3 {
@@ -377,9 +386,18 @@ pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], 
 }
 
 /// The first `out.len()` lanes of structure-of-arrays matrices back to matrices (not inlined, see
-/// [`soa_in`]).
+/// [`soa_in`]; AVX-512 for a full group of 32, as [`rows_to_soa`]).
 #[inline(never)]
 pub(crate) fn soa_to_m3<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &mut [M3<T>]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::mem::size_of::<T>() == 4 && W == 32 && out.len() == W && std::is_x86_feature_detected!("avx512f")
+    {
+        // SAFETY: as in `rows_to_soa` (an `M3` is 9 words, row-major).
+        unsafe {
+            transpose512::soa_to_rows32((src as *const [[[T; W]; 3]; 3]).cast(), out.as_mut_ptr().cast())
+        };
+        return;
+    }
     for (l, o) in out.iter_mut().enumerate() {
         for i in 0..3 {
             for j in 0..3 {
@@ -390,13 +408,118 @@ pub(crate) fn soa_to_m3<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &m
 }
 
 /// The first `out.len()` lanes of structure-of-arrays matrices back to row-major arrays (not
-/// inlined, see [`soa_in`]).
+/// inlined, see [`soa_in`]; AVX-512 for a full group of 32, as [`rows_to_soa`]).
 #[inline(never)]
 pub(crate) fn soa_to_rows<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &mut [[T; 9]]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::mem::size_of::<T>() == 4 && W == 32 && out.len() == W && std::is_x86_feature_detected!("avx512f")
+    {
+        // SAFETY: as in `rows_to_soa`.
+        unsafe {
+            transpose512::soa_to_rows32((src as *const [[[T; W]; 3]; 3]).cast(), out.as_mut_ptr().cast())
+        };
+        return;
+    }
     for (l, o) in out.iter_mut().enumerate() {
         for i in 0..3 {
             for j in 0..3 {
                 o[3 * i + j] = src[i][j][l];
+            }
+        }
+    }
+}
+
+/// 32 row-major 3×3 matrices of four-byte words to and from structure-of-arrays form (9 rows of 32
+/// lanes) with AVX-512 two-source permutes: per 16 matrices, each of the 9 output registers takes
+/// its lanes from the 9 input registers in 5 pairs (5 permutes, 4 masked blends) instead of 144
+/// scalar loads and stores. The words are moved, never computed on.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod transpose512 {
+    use core::arch::x86_64::*;
+
+    /// Rows → SoA: output row `k`, lane `l` is input word `9l + k` of the half; its register is
+    /// `(9l + k) / 16`, so pair `(9l + k) / 32`, and the permute index its low 5 bits.
+    const fn fwd() -> ([[i32; 16]; 9], [[u16; 5]; 9]) {
+        let mut idx = [[0i32; 16]; 9];
+        let mut mask = [[0u16; 5]; 9];
+        let mut k = 0;
+        while k < 9 {
+            let mut l = 0;
+            while l < 16 {
+                let w = 9 * l + k;
+                idx[k][l] = (w % 32) as i32;
+                mask[k][w / 32] |= 1 << l;
+                l += 1;
+            }
+            k += 1;
+        }
+        (idx, mask)
+    }
+    /// SoA → rows: output register `j`, lane `i` is word `w = 16j + i`, that is row `w % 9`, lane
+    /// `w / 9`; rows pair up as (0, 1), (2, 3), …, (8).
+    const fn inv() -> ([[i32; 16]; 9], [[u16; 5]; 9]) {
+        let mut idx = [[0i32; 16]; 9];
+        let mut mask = [[0u16; 5]; 9];
+        let mut j = 0;
+        while j < 9 {
+            let mut i = 0;
+            while i < 16 {
+                let w = 16 * j + i;
+                let (k, l) = (w % 9, w / 9);
+                idx[j][i] = (((k % 2) << 4) | l) as i32;
+                mask[j][k / 2] |= 1 << i;
+                i += 1;
+            }
+            j += 1;
+        }
+        (idx, mask)
+    }
+    const FWD: ([[i32; 16]; 9], [[u16; 5]; 9]) = fwd();
+    const INV: ([[i32; 16]; 9], [[u16; 5]; 9]) = inv();
+
+    /// Pick each lane of the output from five register pairs.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn combine(r: &[__m512; 9], idx: &[i32; 16], mask: &[u16; 5]) -> __m512 {
+        // SAFETY: `idx` holds 16 words.
+        let ix = unsafe { _mm512_loadu_si512(idx.as_ptr().cast()) };
+        let mut o = _mm512_permutex2var_ps(r[0], ix, r[1]);
+        o = _mm512_mask_blend_ps(mask[1], o, _mm512_permutex2var_ps(r[2], ix, r[3]));
+        o = _mm512_mask_blend_ps(mask[2], o, _mm512_permutex2var_ps(r[4], ix, r[5]));
+        o = _mm512_mask_blend_ps(mask[3], o, _mm512_permutex2var_ps(r[6], ix, r[7]));
+        _mm512_mask_blend_ps(mask[4], o, _mm512_permutex2var_ps(r[8], ix, r[8]))
+    }
+
+    /// `src`: 32 × 9 words (row-major matrices); `out`: 9 rows of 32 lanes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn rows_to_soa32(src: *const f32, out: *mut f32) {
+        for h in 0..2 {
+            // SAFETY: the caller gives 288 words at `src` and at `out`.
+            unsafe {
+                let mut r = [_mm512_setzero_ps(); 9];
+                for (j, r) in r.iter_mut().enumerate() {
+                    *r = _mm512_loadu_ps(src.add(144 * h + 16 * j));
+                }
+                for k in 0..9 {
+                    _mm512_storeu_ps(out.add(32 * k + 16 * h), combine(&r, &FWD.0[k], &FWD.1[k]));
+                }
+            }
+        }
+    }
+
+    /// `src`: 9 rows of 32 lanes; `out`: 32 × 9 words (row-major matrices).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn soa_to_rows32(src: *const f32, out: *mut f32) {
+        for h in 0..2 {
+            // SAFETY: as above.
+            unsafe {
+                let mut r = [_mm512_setzero_ps(); 9];
+                for (k, r) in r.iter_mut().enumerate() {
+                    *r = _mm512_loadu_ps(src.add(32 * k + 16 * h));
+                }
+                for j in 0..9 {
+                    _mm512_storeu_ps(out.add(144 * h + 16 * j), combine(&r, &INV.0[j], &INV.1[j]));
+                }
             }
         }
     }
@@ -473,6 +596,37 @@ pub fn svd3_backward<T: Real>(s: &Svd<T>, gu: M3<T>, gsigma: V3<T>, gv: M3<T>) -
 mod tests {
     use super::*;
     use crate::rng::Pcg32;
+
+    /// The transpositions (AVX-512 for full groups of 32 f32 matrices where the CPU has it, scalar
+    /// otherwise) move every word, NaN payloads included, to where the definition puts it, for
+    /// full and partial groups.
+    #[test]
+    fn soa_transpositions_move_every_word() {
+        let mut rng = Pcg32::new(77, 3);
+        for w in [32usize, 31, 17, 16, 1] {
+            let src: Vec<[f32; 9]> =
+                (0..w).map(|_| core::array::from_fn(|_| f32::from_bits(rng.next_u32()))).collect();
+            let pad: [f32; 9] = core::array::from_fn(|k| k as f32 + 0.5);
+            let mut soa = [[[0f32; 32]; 3]; 3];
+            rows_to_soa::<f32, 32>(&src, pad, &mut soa);
+            for l in 0..32 {
+                let m = src.get(l).unwrap_or(&pad);
+                for k in 0..9 {
+                    assert_eq!(soa[k / 3][k % 3][l].to_bits(), m[k].to_bits(), "w {w} lane {l} entry {k}");
+                }
+            }
+            let mut rows = alloc::vec![[0f32; 9]; w];
+            soa_to_rows::<f32, 32>(&soa, &mut rows);
+            let mut m3 = alloc::vec![M3([[0f32; 3]; 3]); w];
+            soa_to_m3::<f32, 32>(&soa, &mut m3);
+            for l in 0..w {
+                for k in 0..9 {
+                    assert_eq!(rows[l][k].to_bits(), src[l][k].to_bits());
+                    assert_eq!(m3[l].0[k / 3][k % 3].to_bits(), src[l][k].to_bits());
+                }
+            }
+        }
+    }
 
     fn random_m(rng: &mut Pcg32, scale: f64) -> M3<f64> {
         let mut m = M3::identity();
