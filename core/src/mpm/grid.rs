@@ -141,12 +141,22 @@ impl Blocks {
         self.counts.iter_mut().for_each(|c| *c = 0);
         self.block_of.clear();
         let nb = self.nb;
+        // Counts by runs of equal blocks (the particles arrive sorted by block at the start of an
+        // environment step, and mostly stay so): incrementing `counts[id]` per particle chained
+        // every increment through memory.
+        let (mut run_id, mut run_n) = (0usize, 0u32);
         for base in bases {
             let b = [base[0] as usize / BLOCK, base[1] as usize / BLOCK, base[2] as usize / BLOCK];
             let id = (b[0] * nb + b[1]) * nb + b[2];
             self.block_of.push(id as u32);
-            self.counts[id] += 1;
+            if id == run_id {
+                run_n += 1;
+            } else {
+                self.counts[run_id] += run_n;
+                (run_id, run_n) = (id, 1);
+            }
         }
+        self.counts[run_id] += run_n;
         self.pblocks.clear();
         self.start.clear();
         let mut acc = 0u32;
@@ -165,11 +175,18 @@ impl Blocks {
         self.order.resize(self.block_of.len(), 0);
         self.rank.clear();
         self.rank.resize(self.block_of.len(), 0);
+        // The write cursor of a run of equal blocks lives in a register (as the counts above).
+        let (mut cur_id, mut cur) = (NONE, 0u32);
         for (p, &id) in self.block_of.iter().enumerate() {
-            let c = &mut self.counts[id as usize];
-            self.order[*c as usize] = p as u32;
-            self.rank[p] = *c;
-            *c += 1;
+            if id != cur_id {
+                if cur_id != NONE {
+                    self.counts[cur_id as usize] = cur;
+                }
+                (cur_id, cur) = (id, self.counts[id as usize]);
+            }
+            self.order[cur as usize] = p as u32;
+            self.rank[p] = cur;
+            cur += 1;
         }
         // Node blocks: each particle block reaches itself and its +1 neighbours.
         for &id in &self.pblocks {
