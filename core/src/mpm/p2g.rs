@@ -255,23 +255,31 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
                     let mv = V3(vs[q]).scale(mass);
                     // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
+                    // Node values as four lanes (mass, momentum): lane 0 carries `m + 0·i + 0·j +
+                    // 0·k = m` through the same operations, so `(m)·w` is the `m·w` it was and the
+                    // bits do not change; the node update is one 4-wide add.
                     let adx = afs[q].scale(dx);
-                    let cols = [adx.col(0), adx.col(1), adx.col(2)];
                     let b0 = mv - adx.mulv(st.fx);
+                    let lanes = |v: V3<T>, m: T| [m, v.0[0], v.0[1], v.0[2]];
+                    let b0 = lanes(b0, mass);
+                    let cols = [0, 1, 2].map(|c| lanes(adx.col(c), T::ZERO));
+                    #[inline(always)]
+                    fn axpy<T: Real>(b: [T; 4], c: [T; 4], s: T) -> [T; 4] {
+                        [b[0] + c[0] * s, b[1] + c[1] * s, b[2] + c[2] * s, b[3] + c[3] * s]
+                    }
                     for i in 0..3 {
-                        let bi = b0 + cols[0].scale(T::from_i32(i as i32));
+                        let bi = axpy(b0, cols[0], T::from_i32(i as i32));
                         for j in 0..3 {
-                            let bij = bi + cols[1].scale(T::from_i32(j as i32));
+                            let bij = axpy(bi, cols[1], T::from_i32(j as i32));
                             let wij = st.w[0][i] * st.w[1][j];
                             let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
                             for k in 0..3 {
                                 let w = wij * st.w[2][k];
-                                let val = (bij + cols[2].scale(T::from_i32(k as i32))).scale(w);
+                                let v = axpy(bij, cols[2], T::from_i32(k as i32));
                                 let d = &mut buf[row + k];
-                                d[0] += mass * w;
-                                d[1] += val.0[0];
-                                d[2] += val.0[1];
-                                d[3] += val.0[2];
+                                for c in 0..4 {
+                                    d[c] += v[c] * w;
+                                }
                             }
                         }
                     }
