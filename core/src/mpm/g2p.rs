@@ -170,7 +170,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping, the
     /// plastic F and the checks.
     pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
-        let (blocks, nodes, f_new) = (&self.blocks, &self.nodes, &self.f_new);
+        let (blocks, nodes) = (&self.blocks, &self.nodes);
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
@@ -201,7 +201,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let x = V3(xs[i]);
                 let moved = x + v.scale(k.dt);
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
-                let f = f_new[p];
+                // The material pass left the new F in place.
+                let f = M3::from_array(fs[i]);
                 let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
                 // Every entry tested, without branches (so it vectorises): the same verdict as
                 // the short-circuit chain.
@@ -224,7 +225,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 xs[i] = xn.0;
                 vs[i] = v.0;
                 cs[i] = c.to_array();
-                fs[i] = f.to_array();
             }
             first
         });

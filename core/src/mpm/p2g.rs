@@ -174,15 +174,16 @@ impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
 
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint),
-    /// [`LANES`] particles at a time in SIMD lanes ([`material_lanes`]).
-    pub(crate) fn material_pass(&mut self, state: &State<T>, cache: bool) {
-        let n = state.len();
+    /// [`LANES`] particles at a time in SIMD lanes ([`material_lanes`]): `f` holds each particle's
+    /// deformation gradient and becomes the new one (after plasticity) in place; `c` is `C`.
+    pub(crate) fn material_pass(&mut self, f: &mut [[T; 9]], c: &[[T; 9]], cache: bool) {
+        let n = f.len();
         let dt = self.k.dt;
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
         let (lame, objects) = (&self.lame, &self.run_objects);
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
         let run = |first: usize,
-                   fo: &mut [M3<T>],
+                   fo: &mut [[T; 9]],
                    ao: &mut [M3<T>],
                    mut keep: Option<&mut [MaterialTape<T, LANES>]>| {
             let identity = M3::<T>::identity().to_array();
@@ -193,11 +194,11 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             while g < fo.len() {
                 let w = (fo.len() - g).min(LANES);
                 let p0 = first + g;
-                rows_to_soa(&state.f[p0..p0 + w], identity, &mut fs);
-                rows_to_soa(&state.c[p0..p0 + w], [T::ZERO; 9], &mut cs);
+                rows_to_soa(&fo[g..g + w], identity, &mut fs);
+                rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
                 let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
                 material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out);
-                soa_to_m3(&out.f_new, &mut fo[g..g + w]);
+                soa_to_rows(&out.f_new, &mut fo[g..g + w]);
                 soa_to_m3(&out.affine, &mut ao[g..g + w]);
                 if let Some(k) = keep.as_deref_mut() {
                     k[g / LANES] = out.tape;
@@ -205,13 +206,12 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 g += w;
             }
         };
-        self.f_new.resize(n, M3::zero());
         self.affine.resize(n, M3::zero());
         if cache {
             // One record per group of LANES particles (PARTICLE_CHUNK is a multiple of LANES).
             self.mp.resize(n.div_ceil(LANES), MaterialTape::zeroed());
             for_chunks3(
-                &mut self.f_new,
+                f,
                 &mut self.affine,
                 &mut self.mp,
                 PARTICLE_CHUNK,
@@ -222,7 +222,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 },
             );
         } else {
-            for_chunks2(&mut self.f_new, PARTICLE_CHUNK, &mut self.affine, PARTICLE_CHUNK, |ci, fo, ao| {
+            for_chunks2(f, PARTICLE_CHUNK, &mut self.affine, PARTICLE_CHUNK, |ci, fo, ao| {
                 run(ci * PARTICLE_CHUNK, fo, ao, None);
                 None::<Issue>
             });

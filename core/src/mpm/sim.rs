@@ -82,8 +82,6 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) k: Consts<T>,
     // Scratch, reused every substep.
     pub(crate) blocks: Blocks,
-    /// Material pass: deformation gradient after plasticity (becomes the particle's F).
-    pub(crate) f_new: Vec<M3<T>>,
     /// Material pass: APIC affine term `−dt·V·4/dx²·stress + m·C`.
     pub(crate) affine: Vec<M3<T>>,
     /// Material pass: what the adjoint needs (filled only when taping).
@@ -226,10 +224,9 @@ impl Order {
 pub(crate) enum Tape {
     /// Plain forward.
     Off,
-    /// Forward, keeping the material points of substep `s`.
+    /// Forward, keeping the material points of substep `s` (the adjoint of substep `s` swaps
+    /// them back in).
     Record(usize),
-    /// Adjoint: reuse the material points recorded for substep `s`.
-    Replay(usize),
 }
 
 /// Wall time spent in each stage since the simulator was made (or [`Simulator::reset_stage_times`]),
@@ -388,7 +385,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             run_state: State::default(),
             k,
             blocks: Blocks::new(N),
-            f_new: alloc::vec![M3::zero(); n],
             affine: alloc::vec![M3::zero(); n],
             mp: Vec::new(),
             local: Vec::new(),
@@ -548,32 +544,28 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         }
     }
 
-    /// Everything of a substep up to (not including) G2P.
+    /// Everything of a substep up to (not including) G2P; the particles' F becomes the new one (after
+    /// plasticity) in place.
     fn prepare(
         &mut self,
-        state: &State<T>,
+        state: &mut State<T>,
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
         s: usize,
         tape: Tape,
     ) {
-        if let Tape::Replay(t) = tape {
-            // The recorded binning, material points and grid of this substep: nothing to redo.
-            self.swap_tape(t);
-            self.set_poses(start, end, s);
-            return;
-        }
         let inv_dx = self.k.inv_dx;
         let mut w = Watch::start();
         // Binning (serial) runs beside the material pass (parallel): they read different fields.
         let mut blocks = core::mem::take(&mut self.blocks);
+        let State { x, f, c, .. } = state;
         let (bin, ()) = join(
             || {
                 let mut w = Watch::start();
-                blocks.rebuild(state.x.iter().map(|x| base_node(V3(*x), inv_dx)));
+                blocks.rebuild(x.iter().map(|x| base_node(V3(*x), inv_dx)));
                 w.lap()
             },
-            || self.material_pass(state, tape != Tape::Off),
+            || self.material_pass(f, c, tape != Tape::Off),
         );
         self.blocks = blocks;
         self.times.bin += bin;
@@ -664,7 +656,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         g_start: &mut [ColliderPose<T>],
         g_end: &mut [ColliderPose<T>],
     ) {
-        self.prepare(state_in, start, end, s, Tape::Replay(s));
+        // The recorded binning, material points and grid of this substep: nothing to redo.
+        self.swap_tape(s);
+        self.set_poses(start, end, s);
         let mut w = Watch::start();
         self.g2p_backward(state_in, &state_out.v, g);
         self.times.g2p_backward += w.lap();
