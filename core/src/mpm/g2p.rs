@@ -6,7 +6,7 @@
 
 use super::grid::{
     for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, CellGroup, CellKernel,
-    CELL_LANES, LOCAL_NODES,
+    LOCAL_NODES,
 };
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
@@ -159,7 +159,7 @@ struct GatherKernel<T> {
 
 impl<T: Real> CellKernel<T, [T; 3], Gathered<T>> for GatherKernel<T> {
     #[inline(always)]
-    fn run(&self, g: &CellGroup<T>, win: &[[T; 3]; LOCAL_NODES]) -> [Gathered<T>; CELL_LANES] {
+    fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [Gathered<T>; L] {
         gather_stencil_lanes(&g.st, win, g.off, self.four_inv_dx)
     }
 }

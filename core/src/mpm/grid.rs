@@ -314,27 +314,33 @@ pub fn gather_window<V: Copy>(
 /// Particles per lane group of [`for_cell_groups`] (one AVX2 register of `f32`).
 pub const CELL_LANES: usize = 8;
 
-/// Up to [`CELL_LANES`] particles of one block that share a base node, one per lane
-/// ([`for_cell_groups`]); lanes from `n` on repeat lane 0.
-pub struct CellGroup<T> {
+/// Particles per lane group of [`for_cell_groups`] for a cell's last few particles (one SSE
+/// register of `f32`).
+pub const CELL_LANES_HALF: usize = CELL_LANES / 2;
+
+/// Up to `L` ([`CELL_LANES`], or [`CELL_LANES_HALF`] for the last few of a cell) particles of one
+/// block that share a base node, one per lane ([`for_cell_groups`]); lanes from `n` on repeat
+/// lane 0.
+pub struct CellGroup<T, const L: usize = CELL_LANES> {
     /// The lanes' stencils.
-    pub st: LaneStencil<T, CELL_LANES>,
+    pub st: LaneStencil<T, L>,
     /// Real lanes.
     pub n: usize,
     /// The common base node in the block's node window ([`node_in_local`] coordinates).
     pub off: [usize; 3],
     /// Rank of each lane's particle in block order.
-    pub rank: [usize; CELL_LANES],
+    pub rank: [usize; L],
     /// Index of each lane's particle.
-    pub particle: [usize; CELL_LANES],
+    pub particle: [usize; L],
 }
 
 /// The per-group computation of a [`for_cell_groups`] pass. A trait with an always-inlined method
 /// rather than a closure: the pass body is compiled for AVX2, and a closure the compiler left out
 /// of line (as it did with both kernels) ran in baseline SSE instead.
 pub trait CellKernel<T, V, O>: Sync {
-    /// One result per lane of `g`, from the block's node window `win`.
-    fn run(&self, g: &CellGroup<T>, win: &[V; LOCAL_NODES]) -> [O; CELL_LANES];
+    /// One result per lane of `g`, from the block's node window `win` (lanes compute
+    /// independently, so the lane count changes no bits).
+    fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[V; LOCAL_NODES]) -> [O; L];
 }
 
 /// A block-ordered pass that hands `each` up to [`CELL_LANES`] particles at a time that share one
@@ -439,27 +445,52 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
             let run_end = counts[c] as usize;
             let g1 = run_end.min(g0 + CELL_LANES);
             let n = g1 - g0;
-            let mut x = [[T::ZERO; CELL_LANES]; 3];
-            let (mut rank, mut particle) = ([0; CELL_LANES], [0; CELL_LANES]);
-            for l in 0..CELL_LANES {
-                let j = j0 + sorted[g0 + if l < n { l } else { 0 }] as usize;
-                let p = blocks.order[j] as usize;
-                (rank[l], particle[l]) = (j, p);
-                for a in 0..3 {
-                    x[a][l] = xs[p][a];
-                }
-            }
             let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
             let base = [0, 1, 2].map(|a| (BLOCK * bc[a] + off[a]) as i32);
-            let group = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle };
-            let res = each.run(&group, &win);
-            for l in 0..n {
-                out[j0 + sorted[g0 + l] as usize - first] = res[l];
+            // A cell's last few particles run in half as many lanes (a third of the groups hold
+            // at most half a register's worth): same lanes, same bits, half the work.
+            let pos = |l: usize| j0 + sorted[g0 + if l < n { l } else { 0 }] as usize;
+            if n <= CELL_LANES_HALF {
+                let group = lane_group::<T, CELL_LANES_HALF>(blocks, xs, inv_dx, base, off, n, pos);
+                let res = each.run(&group, &win);
+                for l in 0..n {
+                    out[j0 + sorted[g0 + l] as usize - first] = res[l];
+                }
+            } else {
+                let group = lane_group::<T, CELL_LANES>(blocks, xs, inv_dx, base, off, n, pos);
+                let res = each.run(&group, &win);
+                for l in 0..n {
+                    out[j0 + sorted[g0 + l] as usize - first] = res[l];
+                }
             }
             g0 = g1;
         }
         j0 = j1;
     }
+}
+
+/// The [`CellGroup`] of the particles at block-order positions `pos(0..L)` with base node `base`.
+#[inline(always)]
+fn lane_group<T: Real, const L: usize>(
+    blocks: &Blocks,
+    xs: &[[T; 3]],
+    inv_dx: T,
+    base: [i32; 3],
+    off: [usize; 3],
+    n: usize,
+    pos: impl Fn(usize) -> usize,
+) -> CellGroup<T, L> {
+    let mut x = [[T::ZERO; L]; 3];
+    let (mut rank, mut particle) = ([0; L], [0; L]);
+    for l in 0..L {
+        let j = pos(l);
+        let p = blocks.order[j] as usize;
+        (rank[l], particle[l]) = (j, p);
+        for a in 0..3 {
+            x[a][l] = xs[p][a];
+        }
+    }
+    CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle }
 }
 
 /// Runs `f(slot, buffer, entries)` for every particle block slot, in parallel with `rayon`: `buffer`

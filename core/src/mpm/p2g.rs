@@ -9,7 +9,7 @@ use super::constitutive::{
 };
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
-    CELL_LANES, LOCAL_NODES,
+    LOCAL_NODES,
 };
 use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
@@ -44,8 +44,8 @@ const P2G_GATHER: usize = 32;
 /// separate chains, taken one after the other), so the grouping changes no bits.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn scatter_adj_lanes<T: Real>(
-    g: &CellGroup<T>,
+pub(crate) fn scatter_adj_lanes<T: Real, const L: usize>(
+    g: &CellGroup<T, L>,
     win: &[[T; 4]; LOCAL_NODES],
     v: &[[T; 3]],
     affine: &[M3<T>],
@@ -53,8 +53,7 @@ pub(crate) fn scatter_adj_lanes<T: Real>(
     mass: T,
     dx: T,
     inv_dx: T,
-) -> [ScatterAdj<T>; CELL_LANES] {
-    const L: usize = CELL_LANES;
+) -> [ScatterAdj<T>; L] {
     let (st, off) = (&g.st, g.off);
     let (w, dw) = (&st.w, &st.dw);
     let two = T::from_f64(2.0);
@@ -167,7 +166,7 @@ struct ScatterAdjKernel<'a, T> {
 
 impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
     #[inline(always)]
-    fn run(&self, g: &CellGroup<T>, win: &[[T; 4]; LOCAL_NODES]) -> [ScatterAdj<T>; CELL_LANES] {
+    fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 4]; LOCAL_NODES]) -> [ScatterAdj<T>; L] {
         scatter_adj_lanes(g, win, self.v, self.affine, self.gp, self.mass, self.dx, self.inv_dx)
     }
 }
@@ -370,6 +369,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mpm::grid::CELL_LANES;
     use crate::mpm::kernel::LaneStencil;
     use crate::rng::Pcg32;
     use alloc::vec::Vec;
