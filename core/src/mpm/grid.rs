@@ -450,18 +450,13 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
             // A cell's last few particles run in half as many lanes (a third of the groups hold
             // at most half a register's worth): same lanes, same bits, half the work.
             let pos = |l: usize| j0 + sorted[g0 + if l < n { l } else { 0 }] as usize;
+            let store = |l: usize, r: O| out[j0 + sorted[g0 + l] as usize - first] = r;
             if n <= CELL_LANES_HALF {
-                let group = lane_group::<T, CELL_LANES_HALF>(blocks, xs, inv_dx, base, off, n, pos);
-                let res = each.run(&group, &win);
-                for l in 0..n {
-                    out[j0 + sorted[g0 + l] as usize - first] = res[l];
-                }
+                run_group::<T, V, O, CELL_LANES_HALF>(
+                    blocks, xs, inv_dx, base, off, n, pos, &win, each, store,
+                );
             } else {
-                let group = lane_group::<T, CELL_LANES>(blocks, xs, inv_dx, base, off, n, pos);
-                let res = each.run(&group, &win);
-                for l in 0..n {
-                    out[j0 + sorted[g0 + l] as usize - first] = res[l];
-                }
+                run_group::<T, V, O, CELL_LANES>(blocks, xs, inv_dx, base, off, n, pos, &win, each, store);
             }
             g0 = g1;
         }
@@ -469,9 +464,11 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
     }
 }
 
-/// The [`CellGroup`] of the particles at block-order positions `pos(0..L)` with base node `base`.
+/// `each` on the [`CellGroup`] of the particles at block-order positions `pos(0..L)` with base node
+/// `base`; `store(l, result)` for the `n` real lanes.
 #[inline(always)]
-fn lane_group<T: Real, const L: usize>(
+#[allow(clippy::too_many_arguments)]
+fn run_group<T: Real, V: Copy, O: Copy, const L: usize>(
     blocks: &Blocks,
     xs: &[[T; 3]],
     inv_dx: T,
@@ -479,7 +476,10 @@ fn lane_group<T: Real, const L: usize>(
     off: [usize; 3],
     n: usize,
     pos: impl Fn(usize) -> usize,
-) -> CellGroup<T, L> {
+    win: &[V; LOCAL_NODES],
+    each: &impl CellKernel<T, V, O>,
+    mut store: impl FnMut(usize, O),
+) {
     let mut x = [[T::ZERO; L]; 3];
     let (mut rank, mut particle) = ([0; L], [0; L]);
     for l in 0..L {
@@ -490,7 +490,11 @@ fn lane_group<T: Real, const L: usize>(
             x[a][l] = xs[p][a];
         }
     }
-    CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle }
+    let group = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n, off, rank, particle };
+    let res = each.run(&group, win);
+    for (l, r) in res.into_iter().enumerate().take(n) {
+        store(l, r);
+    }
 }
 
 /// Runs `f(slot, buffer, entries)` for every particle block slot, in parallel with `rayon`: `buffer`

@@ -294,8 +294,10 @@ pub fn exp_lanes_f32<const W: usize>(x: &mut [f32; W]) {
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct V3<T>(pub [T; 3]);
 
-/// A 3×3 matrix, row-major: `m.0[r][c]`.
+/// A 3×3 matrix, row-major: `m.0[r][c]` (laid out as its nine entries, so a slice of them can be
+/// read as row-major `[T; 9]` arrays: the SoA transpositions rely on it).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(transparent)]
 pub struct M3<T>(pub [[T; 3]; 3]);
 
 /// A quaternion `(x, y, z, w)` (glam's component order); rotations use unit ones.

@@ -385,26 +385,12 @@ pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], 
     }
 }
 
-/// The first `out.len()` lanes of structure-of-arrays matrices back to matrices (not inlined, see
-/// [`soa_in`]; AVX-512 for a full group of 32, as [`rows_to_soa`]).
-#[inline(never)]
+/// The first `out.len()` lanes of structure-of-arrays matrices back to matrices: [`soa_to_rows`]
+/// on the same words.
 pub(crate) fn soa_to_m3<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: &mut [M3<T>]) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if core::mem::size_of::<T>() == 4 && W == 32 && out.len() == W && std::is_x86_feature_detected!("avx512f")
-    {
-        // SAFETY: as in `rows_to_soa` (an `M3` is 9 words, row-major).
-        unsafe {
-            transpose512::soa_to_rows32((src as *const [[[T; W]; 3]; 3]).cast(), out.as_mut_ptr().cast())
-        };
-        return;
-    }
-    for (l, o) in out.iter_mut().enumerate() {
-        for i in 0..3 {
-            for j in 0..3 {
-                o.0[i][j] = src[i][j][l];
-            }
-        }
-    }
+    // SAFETY: `M3<T>` is `repr(transparent)` over `[[T; 3]; 3]`, which has the layout of `[T; 9]`.
+    let rows = unsafe { core::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<[T; 9]>(), out.len()) };
+    soa_to_rows(src, rows);
 }
 
 /// The first `out.len()` lanes of structure-of-arrays matrices back to row-major arrays (not
