@@ -146,8 +146,7 @@ impl Blocks {
         // every increment through memory.
         let (mut run_id, mut run_n) = (0usize, 0u32);
         for base in bases {
-            let b = [base[0] as usize / BLOCK, base[1] as usize / BLOCK, base[2] as usize / BLOCK];
-            let id = (b[0] * nb + b[1]) * nb + b[2];
+            let id = self.id(base.map(|c| c as usize / BLOCK));
             self.block_of.push(id as u32);
             if id == run_id {
                 run_n += 1;

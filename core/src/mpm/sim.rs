@@ -7,7 +7,7 @@ use alloc::vec::Vec;
 use super::constitutive::{Lame, MaterialTape};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
-use super::grid::{join, Blocks};
+use super::grid::{join, node_in_block, Blocks, BLOCK, BLOCK_NODES};
 use super::kernel::base_node;
 use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
@@ -132,20 +132,19 @@ pub(crate) struct Order {
 }
 
 impl Order {
-    /// Stable LSD radix sort (11-bit digits) of the particles by `block id · 64 + cell in block`.
-    fn sort<const N: usize, T: Real>(&mut self, x: &[[T; 3]], inv_dx: T) {
-        let nb = N / super::grid::BLOCK;
-        let b = super::grid::BLOCK as u32;
+    /// Stable LSD radix sort (11-bit digits) of the particles by `block id · 64 + cell in block`,
+    /// block ids and cells as the binning numbers them.
+    fn sort<T: Real>(&mut self, blocks: &Blocks, x: &[[T; 3]], inv_dx: T) {
+        let b = BLOCK;
         self.keys.clear();
         self.keys.extend(x.iter().map(|x| {
-            let c = base_node(V3(*x), inv_dx).map(|c| c.max(0) as u32);
-            let id = ((c[0] / b) as usize * nb + (c[1] / b) as usize) * nb + (c[2] / b) as usize;
-            let cell = ((c[0] % b) * b + c[1] % b) * b + c[2] % b;
-            id as u32 * (b * b * b) + cell
+            let c = base_node(V3(*x), inv_dx).map(|c| c.max(0) as usize);
+            let id = blocks.id(c.map(|c| c / b));
+            (id * BLOCK_NODES + node_in_block(c.map(|c| c % b))) as u32
         }));
         self.perm.clear();
         self.perm.extend(0..x.len() as u32);
-        let max = (nb * nb * nb) as u64 * u64::from(b * b * b);
+        let max = (blocks.nb * blocks.nb * blocks.nb * BLOCK_NODES) as u64;
         const BITS: u32 = 11;
         let mut shift = 0;
         while shift < 32 && (max >> shift) > 1 {
@@ -516,7 +515,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// [`Simulator::leave_order`]).
     pub(crate) fn enter_order(&mut self, x: &[[T; 3]]) {
         let inv_dx = self.k.inv_dx;
-        self.order.sort::<N, T>(x, inv_dx);
+        self.order.sort(&self.blocks, x, inv_dx);
         if self.objects.iter().all(|&o| o == self.objects[0]) {
             return; // one object: nothing to permute
         }
