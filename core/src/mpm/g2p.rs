@@ -167,8 +167,8 @@ impl<T: Real> CellKernel<T, [T; 3], Gathered<T>> for GatherKernel<T> {
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Gather and advect every particle in place: first, in block order, velocity and `C` from
     /// each particle block's node window ([`gather_window`]), for the particles of one cell at a
-    /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping, the
-    /// plastic F and the checks.
+    /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping and the
+    /// checks (the material pass left the plastic F in place).
     pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
         let (blocks, nodes) = (&self.blocks, &self.nodes);
         let k = self.k;
