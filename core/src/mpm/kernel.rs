@@ -49,15 +49,20 @@ impl<T: Real, const L: usize> LaneStencil<T, L> {
     /// The stencils of particles at `x[axis][lane]`, all with base node `base`.
     #[inline(always)]
     pub fn new(x: &[[T; L]; 3], base: [i32; 3], inv_dx: T) -> Self {
+        Self::new_with_base(x, &base.map(|b| [b; L]), inv_dx)
+    }
+
+    /// The stencils of particles at `x[axis][lane]` with base nodes `base[axis][lane]`.
+    #[inline(always)]
+    pub fn new_with_base(x: &[[T; L]; 3], base: &[[i32; L]; 3], inv_dx: T) -> Self {
         let c = |a: f64| T::from_f64(a);
         let mut fx = [[T::ZERO; L]; 3];
         let mut w = [[[T::ZERO; L]; 3]; 3];
         let mut dw = [[[T::ZERO; L]; 3]; 3];
         for a in 0..3 {
-            let b = T::from_i32(base[a]);
             for l in 0..L {
                 // The operations of `Stencil::new`, lane by lane.
-                let f = x[a][l] * inv_dx - b;
+                let f = x[a][l] * inv_dx - T::from_i32(base[a][l]);
                 fx[a][l] = f;
                 let t0 = c(1.5) - f;
                 let t1 = f - c(1.0);

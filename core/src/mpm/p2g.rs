@@ -11,7 +11,7 @@ use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
     LOCAL_NODES,
 };
-use super::kernel::Stencil;
+use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
@@ -33,6 +33,236 @@ const _: () = assert!(PARTICLE_CHUNK.is_multiple_of(LANES));
 
 /// Particles whose P2G inputs are copied at once (see [`Simulator::p2g`]).
 const P2G_GATHER: usize = 32;
+
+/// P2G of one particle block slot: the particles `order` (block order) of block `bc` into the
+/// slot's local buffer `buf` ([`LOCAL_NODES`] nodes: mass, momentum), zeroed first.
+#[allow(clippy::too_many_arguments)]
+fn p2g_slot<T: Real>(
+    buf: &mut [[T; 4]],
+    order: &[u32],
+    bc: [usize; 3],
+    x: &[[T; 3]],
+    v: &[[T; 3]],
+    affine: &[M3<T>],
+    mass: T,
+    dx: T,
+    inv_dx: T,
+) {
+    assert_eq!(buf.len(), LOCAL_NODES, "P2G buffer of {} nodes", buf.len());
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+        && std::is_x86_feature_detected!("avx512f")
+    {
+        // SAFETY: T is f32 (checked just above), so the casts only rename the element type;
+        // `buf` holds LOCAL_NODES nodes (asserted above); the CPU supports AVX-512F.
+        unsafe {
+            let f = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
+            p2g_block_avx512(
+                &mut *buf.as_mut_ptr().cast::<[[f32; 4]; LOCAL_NODES]>(),
+                order,
+                bc,
+                f(x),
+                f(v),
+                core::slice::from_raw_parts(affine.as_ptr().cast::<M3<f32>>(), affine.len()),
+                *(&mass as *const T).cast::<f32>(),
+                *(&dx as *const T).cast::<f32>(),
+                *(&inv_dx as *const T).cast::<f32>(),
+            )
+        };
+        return;
+    }
+    p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx);
+}
+
+/// [`p2g_slot`] in plain code: per particle, per stencil node.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn p2g_block<T: Real>(
+    buf: &mut [[T; 4]],
+    order: &[u32],
+    bc: [usize; 3],
+    x: &[[T; 3]],
+    v: &[[T; 3]],
+    affine: &[M3<T>],
+    mass: T,
+    dx: T,
+    inv_dx: T,
+) {
+    buf.iter_mut().for_each(|b| *b = [T::ZERO; 4]);
+    // The particles' inputs are first copied in groups of P2G_GATHER: those independent loads
+    // overlap, while the scatter loop below would stall on each (x and v were last written by
+    // G2P, often on the other core). Forward 1.25 → 1.07 ms/substep at 2 threads; same bits.
+    let mut xs = [[T::ZERO; 3]; P2G_GATHER];
+    let mut vs = [[T::ZERO; 3]; P2G_GATHER];
+    let mut afs = [M3::<T>::zero(); P2G_GATHER];
+    for group in order.chunks(P2G_GATHER) {
+        for (i, &p) in group.iter().enumerate() {
+            let p = p as usize;
+            (xs[i], vs[i], afs[i]) = (x[p], v[p], affine[p]);
+        }
+        for q in 0..group.len() {
+            let st = Stencil::new(V3(xs[q]), inv_dx);
+            let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+            let mv = V3(vs[q]).scale(mass);
+            // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
+            // Node values as four lanes (mass, momentum): lane 0 carries `m + 0·i + 0·j +
+            // 0·k = m` through the same operations, so `(m)·w` is the `m·w` it was and the
+            // bits do not change; the node update is one 4-wide add.
+            let adx = afs[q].scale(dx);
+            let b0 = mv - adx.mulv(st.fx);
+            let lanes = |v: V3<T>, m: T| [m, v.0[0], v.0[1], v.0[2]];
+            let b0 = lanes(b0, mass);
+            let cols = [0, 1, 2].map(|c| lanes(adx.col(c), T::ZERO));
+            #[inline(always)]
+            fn axpy<T: Real>(b: [T; 4], c: [T; 4], s: T) -> [T; 4] {
+                [b[0] + c[0] * s, b[1] + c[1] * s, b[2] + c[2] * s, b[3] + c[3] * s]
+            }
+            for i in 0..3 {
+                let bi = axpy(b0, cols[0], T::from_i32(i as i32));
+                for j in 0..3 {
+                    let bij = axpy(bi, cols[1], T::from_i32(j as i32));
+                    let wij = st.w[0][i] * st.w[1][j];
+                    let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
+                    for k in 0..3 {
+                        let w = wij * st.w[2][k];
+                        let v = axpy(bij, cols[2], T::from_i32(k as i32));
+                        let d = &mut buf[row + k];
+                        for c in 0..4 {
+                            d[c] += v[c] * w;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// P2G of one particle block (the particles `order`, in block order) into its local buffer `buf`
+/// (block `bc`'s window, zeroed here), in AVX-512 registers: the operations of
+/// [`Simulator::p2g`]'s loop, so the same bits. The 27 nodes a particle touches are nine rows of
+/// three consecutive nodes (twelve floats: mass and momentum per node); a row's values are one
+/// register, `w·(b0 + (A dx)·(i, j, k))` for its three nodes at once. The current cell's rows stay
+/// in registers and go back to `buf` only when the next particle has another base node (the run
+/// order keeps a cell's particles together). Every node still receives the same products in the
+/// same order as from the loop over particles and nodes.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn p2g_block_avx512(
+    buf: &mut [[f32; 4]; LOCAL_NODES],
+    order: &[u32],
+    bc: [usize; 3],
+    x: &[[f32; 3]],
+    v: &[[f32; 3]],
+    affine: &[M3<f32>],
+    mass: f32,
+    dx: f32,
+    inv_dx: f32,
+) {
+    use core::arch::x86_64::*;
+    *buf = [[0.0; 4]; LOCAL_NODES];
+    let nodes = buf.as_mut_ptr().cast::<f32>();
+    // The twelve lanes of a row; the top four are computed on but never loaded or stored.
+    const ROW: __mmask16 = 0x0fff;
+    // First float of stencil row r = 3i + j (nodes (i, j, 0..3)) of the cell at offset `off`; the
+    // row's twelve floats lie inside `buf` since every stencil node is in the window.
+    let row = |off: [usize; 3], r: usize| 4 * node_in_local([off[0] + r / 3, off[1] + r % 3, off[2]]);
+    // k of each lane's node, as the loop's `T::from_i32(k)`.
+    let kk = _mm512_setr_ps(0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0, 0.0);
+    // Lane e of a row takes w₂[e / 4] (lanes 12..16, the spare ones, take the 0 in slot 3).
+    let wpat = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+    let mut acc = [_mm512_setzero_ps(); 9];
+    let (mut cur, mut cur_key) = ([0; 3], usize::MAX);
+    const G: usize = P2G_GATHER;
+    for group in order.chunks(G) {
+        // Per group, in lanes (particle l of the group in lane l; spare lanes repeat particle 0):
+        // the stencil (`LaneStencil`'s and `base_node`'s operations) and b0 = mv − A dx fx, A dx,
+        // each the scalar recipe's operations in its order.
+        let mut xl = [[0.0f32; G]; 3];
+        let mut vl = [[0.0f32; G]; 3];
+        let mut al = [[[0.0f32; G]; 3]; 3];
+        for l in 0..G {
+            let p = group[if l < group.len() { l } else { 0 }] as usize;
+            for a in 0..3 {
+                (xl[a][l], vl[a][l]) = (x[p][a], v[p][a]);
+                for b in 0..3 {
+                    al[a][b][l] = affine[p].0[a][b];
+                }
+            }
+        }
+        let mut base = [[0i32; G]; 3];
+        for a in 0..3 {
+            for l in 0..G {
+                let t = xl[a][l] * inv_dx - 0.5;
+                // `base_node`'s floor: truncate, then step down for negative non-integers.
+                let i = t as i32;
+                base[a][l] = if (i as f32) > t { i - 1 } else { i };
+            }
+        }
+        let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+        // Row vectors per particle: [m, b0], [0, (A dx) column c] (broadcast to the row's three
+        // nodes), and [w₂₀, w₂₁, w₂₂, 0].
+        let mut quads = [[[0.0f32; 4]; 4]; G];
+        let mut w2 = [[0.0f32; 4]; G];
+        for l in 0..G {
+            let mut adx = [[0.0f32; 3]; 3];
+            for a in 0..3 {
+                for b in 0..3 {
+                    adx[a][b] = al[a][b][l] * dx;
+                }
+            }
+            let fx = [st.fx[0][l], st.fx[1][l], st.fx[2][l]];
+            let mut b0 = [0.0f32; 3];
+            for a in 0..3 {
+                b0[a] = vl[a][l] * mass - (adx[a][0] * fx[0] + adx[a][1] * fx[1] + adx[a][2] * fx[2]);
+            }
+            quads[l][0] = [mass, b0[0], b0[1], b0[2]];
+            for c in 0..3 {
+                quads[l][c + 1] = [0.0, adx[0][c], adx[1][c], adx[2][c]];
+            }
+            w2[l] = [st.w[2][0][l], st.w[2][1][l], st.w[2][2][l], 0.0];
+        }
+        for q in 0..group.len() {
+            let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+            // One integer per cell (an array compare went through memory and stalled on it).
+            let key = node_in_local(off);
+            if key != cur_key {
+                if cur_key != usize::MAX {
+                    for (r, a) in acc.iter().enumerate() {
+                        // SAFETY: twelve floats inside `buf` (see `row`).
+                        unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+                    }
+                }
+                for (r, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: twelve floats inside `buf` (see `row`).
+                    *a = unsafe { _mm512_maskz_loadu_ps(ROW, nodes.add(row(off, r))) };
+                }
+                (cur, cur_key) = (off, key);
+            }
+            // SAFETY (the loads): four floats from a `[f32; 4]`.
+            let [b0, c0, c1, c2] =
+                quads[q].map(|v| _mm512_broadcast_f32x4(unsafe { _mm_loadu_ps(v.as_ptr()) }));
+            let ck = _mm512_mul_ps(c2, kk);
+            let w2 =
+                _mm512_permutexvar_ps(wpat, _mm512_castps128_ps512(unsafe { _mm_loadu_ps(w2[q].as_ptr()) }));
+            let c1j = [0.0, 1.0, 2.0].map(|j| _mm512_mul_ps(c1, _mm512_set1_ps(j)));
+            for i in 0..3 {
+                let bi = _mm512_add_ps(b0, _mm512_mul_ps(c0, _mm512_set1_ps(i as f32)));
+                for j in 0..3 {
+                    let val = _mm512_add_ps(_mm512_add_ps(bi, c1j[j]), ck);
+                    let w = _mm512_mul_ps(_mm512_set1_ps(st.w[0][i][q] * st.w[1][j][q]), w2);
+                    acc[3 * i + j] = _mm512_add_ps(acc[3 * i + j], _mm512_mul_ps(val, w));
+                }
+            }
+        }
+    }
+    if cur_key != usize::MAX {
+        for (r, a) in acc.iter().enumerate() {
+            // SAFETY: twelve floats inside `buf` (see `row`).
+            unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+        }
+    }
+}
 
 /// The grid side of the P2G adjoint for the particles of one cell ([`for_cell_groups`]), one per
 /// lane, from the window of node adjoints `[dL/dmᵢ, dL/d(mv)ᵢ]`: with dposᵢ = (i − fx) dx,
@@ -235,55 +465,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (mass, dx, inv_dx) = (self.k.mass, self.k.dx, self.k.inv_dx);
         self.local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 4]);
         for_chunks(&mut self.local, LOCAL_NODES, |slot, buf| {
-            buf.iter_mut().for_each(|b| *b = [T::ZERO; 4]);
             let bc = blocks.coords(blocks.pblocks[slot]);
-            let (s, e) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
-            // The particles' inputs are first copied in groups of P2G_GATHER: those independent loads
-            // overlap, while the scatter loop below would stall on each (x and v were last written by
-            // G2P, often on the other core). Forward 1.25 → 1.07 ms/substep at 2 threads; same bits.
-            let mut xs = [[T::ZERO; 3]; P2G_GATHER];
-            let mut vs = [[T::ZERO; 3]; P2G_GATHER];
-            let mut afs = [M3::<T>::zero(); P2G_GATHER];
-            for group in blocks.order[s..e].chunks(P2G_GATHER) {
-                for (i, &p) in group.iter().enumerate() {
-                    let p = p as usize;
-                    (xs[i], vs[i], afs[i]) = (state.x[p], state.v[p], affine[p]);
-                }
-                for q in 0..group.len() {
-                    let st = Stencil::new(V3(xs[q]), inv_dx);
-                    let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                    let mv = V3(vs[q]).scale(mass);
-                    // mv + A (i − fx) dx = (mv − A dx fx) + A dx (i, j, k): adds only in the loop.
-                    // Node values as four lanes (mass, momentum): lane 0 carries `m + 0·i + 0·j +
-                    // 0·k = m` through the same operations, so `(m)·w` is the `m·w` it was and the
-                    // bits do not change; the node update is one 4-wide add.
-                    let adx = afs[q].scale(dx);
-                    let b0 = mv - adx.mulv(st.fx);
-                    let lanes = |v: V3<T>, m: T| [m, v.0[0], v.0[1], v.0[2]];
-                    let b0 = lanes(b0, mass);
-                    let cols = [0, 1, 2].map(|c| lanes(adx.col(c), T::ZERO));
-                    #[inline(always)]
-                    fn axpy<T: Real>(b: [T; 4], c: [T; 4], s: T) -> [T; 4] {
-                        [b[0] + c[0] * s, b[1] + c[1] * s, b[2] + c[2] * s, b[3] + c[3] * s]
-                    }
-                    for i in 0..3 {
-                        let bi = axpy(b0, cols[0], T::from_i32(i as i32));
-                        for j in 0..3 {
-                            let bij = axpy(bi, cols[1], T::from_i32(j as i32));
-                            let wij = st.w[0][i] * st.w[1][j];
-                            let row = node_in_local([off[0] + i, off[1] + j, off[2]]);
-                            for k in 0..3 {
-                                let w = wij * st.w[2][k];
-                                let v = axpy(bij, cols[2], T::from_i32(k as i32));
-                                let d = &mut buf[row + k];
-                                for c in 0..4 {
-                                    d[c] += v[c] * w;
-                                }
-                            }
-                        }
-                    }
-                }
-            }
+            let order = &blocks.order[blocks.start[slot] as usize..blocks.start[slot + 1] as usize];
+            p2g_slot(buf, order, bc, &state.x, &state.v, affine, mass, dx, inv_dx);
             None::<Issue>
         });
     }
@@ -486,6 +670,45 @@ mod tests {
                     (s.g_x.0.map(f32::to_bits), s.g_v.0.map(f32::to_bits), s.g_a.to_array().map(f32::to_bits))
                 };
                 assert_eq!(bits(&got[l]), bits(&want), "lane {l}, off {off:?}");
+            }
+        }
+    }
+
+    /// The AVX-512 P2G of a block gives every node the plain loop's bits: particles of several
+    /// cells, mostly grouped by cell but with interleaved stragglers (so the register rows go back
+    /// to the buffer and come again), more than one gather group, large and tiny affine terms.
+    #[test]
+    fn p2g_block_avx512_matches_plain_bits() {
+        let mut rng = Pcg32::new(5, 3);
+        let (inv_dx, dx, mass) = (64.0f32, 1.0 / 64.0f32, 1.3e-5f32);
+        let bc = [2usize, 1, 3];
+        let (mut x, mut v, mut affine) = (Vec::new(), Vec::new(), Vec::new());
+        for n in 0..150 {
+            // Cells of the block in runs, every seventh particle in a random cell.
+            let cell = if n % 7 == 3 { rng.below(64) as usize } else { (n / 11 * 13) % 64 };
+            let off = [cell / 16, (cell / 4) % 4, cell % 4];
+            x.push(
+                [0, 1, 2].map(|a| ((4 * bc[a] + off[a]) as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx),
+            );
+            v.push([0, 1, 2].map(|_| rng.range_f32(-3.0, 3.0)));
+            let scale = if n % 5 == 0 { 1e-6 } else { 40.0 };
+            affine.push(M3([0, 1, 2].map(|_| [0, 1, 2].map(|_| rng.range_f32(-scale, scale)))));
+        }
+        let mut order: Vec<u32> = (0..150).collect();
+        // A few swaps, so that block order is not particle order.
+        for k in 0..20 {
+            order.swap(k * 7 % 150, (k * 31 + 5) % 150);
+        }
+        let mut want = alloc::vec![[f32::NAN; 4]; LOCAL_NODES];
+        p2g_block(&mut want, &order, bc, &x, &v, &affine, mass, dx, inv_dx);
+        assert!(want.iter().flatten().any(|&m| m != 0.0), "the scene scattered nothing");
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx512f") {
+            let mut got = [[f32::NAN; 4]; LOCAL_NODES];
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { p2g_block_avx512(&mut got, &order, bc, &x, &v, &affine, mass, dx, inv_dx) };
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "node {i}");
             }
         }
     }
