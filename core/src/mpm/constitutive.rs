@@ -314,6 +314,33 @@ impl<T: Real, const W: usize> MaterialLanes<T, W> {
     }
 }
 
+/// Whether no lane of a material group can yield, judged from the singular values alone: then
+/// the group skips the logarithms, the return mapping and the exponentials, whose results it would
+/// discard (its lanes keep σ and F*, the bits the full path gives them). For three strains with
+/// range R = ln(c_max/c_min) (c = max(σ, clip)), ‖ε̂‖² ≤ (2/3)R², and R ≤ c_max/c_min − 1; a lane is
+/// calm when (2/3)(c_max/c_min − 1)² + NORM_EPS ≤ (0.9·c_Y)². The 10 % margin of c_Y (≥ 1e-3 here,
+/// else no lane is calm) is far above the rounding of the computed ‖ε̂‖ (about 1e-6·(1 + max|ε|),
+/// and |ε| < 89 in `f32`), so a calm lane's computed Δγ is negative: skipping changes no bits.
+/// NaN or infinite σ is never calm. In the tape, a calm group's ε̂ is 0 and its ‖ε̂‖ 1 (read only
+/// by the yielded branch of the adjoint, which no lane of it takes).
+#[inline(always)]
+fn calm<T: Real, const W: usize>(sigma: &[[T; W]; 3], cy: &[T; W]) -> bool {
+    let clip = T::from_f64(SIGMA_CLIP);
+    let (two_thirds, norm_eps) = (T::from_f64(2.0 / 3.0), T::from_f64(NORM_EPS));
+    let (margin, min_cy) = (T::from_f64(0.9), T::from_f64(1e-3));
+    let mut all = true;
+    for l in 0..W {
+        let c = [sigma[0][l].max(clip), sigma[1][l].max(clip), sigma[2][l].max(clip)];
+        let hi = c[0].max(c[1]).max(c[2]);
+        let lo = if c[1] < c[0] { c[1] } else { c[0] };
+        let lo = if c[2] < lo { c[2] } else { lo };
+        let q = hi / lo - T::ONE;
+        let lim = margin * cy[l];
+        all &= (two_thirds * q * q + norm_eps <= lim * lim) & (cy[l] >= min_cy);
+    }
+    all
+}
+
 /// [`material_point`] for `W` particles at once, one per lane, inputs `F`, `C` in
 /// structure-of-arrays form (`[row][col][lane]`), and the APIC affine term
 /// `stress_scale·τ + mass·C` with it. Each lane runs the scalar recipe's operations in its order (the
@@ -344,42 +371,57 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     let clip = T::from_f64(SIGMA_CLIP);
     let norm_eps = T::from_f64(NORM_EPS);
     // Hencky strain ε = ln max(σ, clip), its deviatoric part ε̂ and norm; where Δγ = ‖ε̂‖ − c > 0,
-    // σn = exp(ε − (Δγ/‖ε̂‖) ε̂) (lanes that do not yield take exp(1), on the fast path, and keep σ).
-    let mut eps = [[zero; W]; 3];
-    for i in 0..3 {
-        for l in 0..W {
-            eps[i][l] = svd.sigma[i][l].max(clip);
-        }
-        T::ln_lanes(&mut eps[i]);
-    }
+    // σn = exp(ε − (Δγ/‖ε̂‖) ε̂) (lanes that do not yield take exp(1), on the fast path, and keep σ),
+    // F_new = U diag(σn) Vᵀ; elsewhere σn = σ and F_new = F*.
     let mut hat = [[zero; W]; 3];
-    let mut norm = [zero; W];
+    let mut norm = [one; W];
     let mut yielded = [false; W];
-    let mut en = [[zero; W]; 3];
-    for l in 0..W {
-        let mean = (eps[0][l] + eps[1][l] + eps[2][l]) / three;
-        let h = [eps[0][l] - mean, eps[1][l] - mean, eps[2][l] - mean];
-        let n = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] + norm_eps).sqrt();
-        let dg = n - m.cy[l];
-        yielded[l] = dg > zero;
-        let r = dg / n;
-        for i in 0..3 {
-            en[i][l] = if yielded[l] { eps[i][l] - h[i] * r } else { one };
-            hat[i][l] = h[i];
-        }
-        norm[l] = n;
-    }
     let mut sn = svd.sigma;
-    for i in 0..3 {
-        T::exp_lanes(&mut en[i]);
+    let mut f_new = ft;
+    if !calm(&svd.sigma, &m.cy) {
+        let mut eps = [[zero; W]; 3];
+        for i in 0..3 {
+            for l in 0..W {
+                eps[i][l] = svd.sigma[i][l].max(clip);
+            }
+            T::ln_lanes(&mut eps[i]);
+        }
+        let mut en = [[zero; W]; 3];
         for l in 0..W {
-            if yielded[l] {
-                sn[i][l] = en[i][l];
+            let mean = (eps[0][l] + eps[1][l] + eps[2][l]) / three;
+            let h = [eps[0][l] - mean, eps[1][l] - mean, eps[2][l] - mean];
+            let n = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] + norm_eps).sqrt();
+            let dg = n - m.cy[l];
+            yielded[l] = dg > zero;
+            let r = dg / n;
+            for i in 0..3 {
+                en[i][l] = if yielded[l] { eps[i][l] - h[i] * r } else { one };
+                hat[i][l] = h[i];
+            }
+            norm[l] = n;
+        }
+        for i in 0..3 {
+            T::exp_lanes(&mut en[i]);
+            for l in 0..W {
+                if yielded[l] {
+                    sn[i][l] = en[i][l];
+                }
+            }
+        }
+        let projected = LM(svd.u).mul(diag(&sn)).mul(LM(svd.v).t());
+        for i in 0..3 {
+            for j in 0..3 {
+                for l in 0..W {
+                    if yielded[l] {
+                        f_new.0[i][j][l] = projected.0[i][j][l];
+                    }
+                }
             }
         }
     }
-    // F_new = U diag(σn) Vᵀ where the mapping projected, else F*. (Nested functions rather than
-    // closures here: a closure left out of line would run without the caller's SIMD features.)
+    let u = LM(svd.u);
+    // (Nested functions rather than closures here: a closure left out of line would run without
+    // the caller's SIMD features.)
     #[inline(always)]
     fn diag<T: Real, const W: usize>(d: &[[T; W]; 3]) -> LM<T, W> {
         let mut r = LM::zero();
@@ -387,18 +429,6 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
             r.0[i][i] = d[i];
         }
         r
-    }
-    let u = LM(svd.u);
-    let projected = u.mul(diag(&sn)).mul(LM(svd.v).t());
-    let mut f_new = ft;
-    for i in 0..3 {
-        for j in 0..3 {
-            for l in 0..W {
-                if yielded[l] {
-                    f_new.0[i][j][l] = projected.0[i][j][l];
-                }
-            }
-        }
     }
     // τ = U diag(k) Uᵀ, k from σn ([`stress_diag`]).
     let mut k = [[zero; W]; 3];
@@ -636,39 +666,43 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
             g_sn.0[i][l] = g_k.0[i][l] * two_mu[l] * (two * sn.0[i][l] - one) + g_vol * dj[i];
         }
     }
-    // Yielded lanes: F_new = U diag(σn) Vᵀ and the return mapping.
-    let gfv = gfn.mul(v);
-    let g_u_y = g_u.add(gfv.mul_diag(&sn));
-    let g_v_y = gfn.t().mul(u).mul_diag(&sn);
-    let d_sn = u.tmul_diagonal(&gfv);
-    let clip = T::from_f64(SIGMA_CLIP);
-    let mut g_sigma = LV([z; 3]);
-    for l in 0..L {
-        let g_sn_y = [g_sn.0[0][l] + d_sn.0[0][l], g_sn.0[1][l] + d_sn.0[1][l], g_sn.0[2][l] + d_sn.0[2][l]];
-        let g_en = [g_sn_y[0] * sn.0[0][l], g_sn_y[1] * sn.0[1][l], g_sn_y[2] * sn.0[2][l]];
-        let h = [hat.0[0][l], hat.0[1][l], hat.0[2][l]];
-        let nl = n[l];
-        let f_hat = cy[l] / nl - one;
-        let mut g_hat = [g_en[0] * f_hat, g_en[1] * f_hat, g_en[2] * f_hat];
-        let g_n = -cy[l] / (nl * nl) * (h[0] * g_en[0] + h[1] * g_en[1] + h[2] * g_en[2]);
-        let s = g_n / nl;
-        for i in 0..3 {
-            g_hat[i] += h[i] * s;
-        }
-        let mean = (g_hat[0] + g_hat[1] + g_hat[2]) / three;
-        for i in 0..3 {
-            let g_eps = g_en[i] + (g_hat[i] - mean);
-            let gs = if sigma.0[i][l] >= clip { g_eps / sigma.0[i][l] } else { T::ZERO };
-            g_sigma.0[i][l] = if yielded[l] { gs } else { g_sn.0[i][l] };
-        }
-    }
+    // Yielded lanes: F_new = U diag(σn) Vᵀ and the return mapping; a group where no lane yielded
+    // skips them (the selects below would discard all of it: same bits).
+    let mut g_sigma = g_sn;
     let mut g_v = LM::zero();
-    for r in 0..3 {
-        for cc in 0..3 {
-            for l in 0..L {
-                if yielded[l] {
-                    g_u.0[r][cc][l] = g_u_y.0[r][cc][l];
-                    g_v.0[r][cc][l] = g_v_y.0[r][cc][l];
+    if yielded.iter().any(|&y| y) {
+        let gfv = gfn.mul(v);
+        let g_u_y = g_u.add(gfv.mul_diag(&sn));
+        let g_v_y = gfn.t().mul(u).mul_diag(&sn);
+        let d_sn = u.tmul_diagonal(&gfv);
+        let clip = T::from_f64(SIGMA_CLIP);
+        for l in 0..L {
+            let g_sn_y =
+                [g_sn.0[0][l] + d_sn.0[0][l], g_sn.0[1][l] + d_sn.0[1][l], g_sn.0[2][l] + d_sn.0[2][l]];
+            let g_en = [g_sn_y[0] * sn.0[0][l], g_sn_y[1] * sn.0[1][l], g_sn_y[2] * sn.0[2][l]];
+            let h = [hat.0[0][l], hat.0[1][l], hat.0[2][l]];
+            let nl = n[l];
+            let f_hat = cy[l] / nl - one;
+            let mut g_hat = [g_en[0] * f_hat, g_en[1] * f_hat, g_en[2] * f_hat];
+            let g_n = -cy[l] / (nl * nl) * (h[0] * g_en[0] + h[1] * g_en[1] + h[2] * g_en[2]);
+            let s = g_n / nl;
+            for i in 0..3 {
+                g_hat[i] += h[i] * s;
+            }
+            let mean = (g_hat[0] + g_hat[1] + g_hat[2]) / three;
+            for i in 0..3 {
+                let g_eps = g_en[i] + (g_hat[i] - mean);
+                let gs = if sigma.0[i][l] >= clip { g_eps / sigma.0[i][l] } else { T::ZERO };
+                g_sigma.0[i][l] = if yielded[l] { gs } else { g_sn.0[i][l] };
+            }
+        }
+        for r in 0..3 {
+            for cc in 0..3 {
+                for l in 0..L {
+                    if yielded[l] {
+                        g_u.0[r][cc][l] = g_u_y.0[r][cc][l];
+                        g_v.0[r][cc][l] = g_v_y.0[r][cc][l];
+                    }
                 }
             }
         }
@@ -905,5 +939,107 @@ mod tests {
         // Undeformed: no stress.
         let rest = material_point(M3::<f64>::identity(), M3::zero(), 0.0, &m);
         assert!(rest.stress.to_array().iter().all(|e| e.abs() < 1e-9));
+    }
+
+    /// The batched material pass against the scalar recipe, bit for bit, forward (F_new, the
+    /// affine term, the tape's SVD, σn and yield flags) and through the adjoint from the lanes'
+    /// own tape: for groups that take the calm path (no lane can yield: near rest, a uniform
+    /// stretch) and groups that do not (some lanes yield; lanes just inside the yield surface; an
+    /// inverted element), in f32 and f64.
+    #[test]
+    fn material_lanes_match_scalar_bits_calm_or_not() {
+        fn check<T: Real>(rng: &mut Pcg32, kind: usize) -> bool {
+            const W: usize = 32;
+            let hard = Lame::from_young(4000.0, 0.2, 50.0);
+            let soft = Lame::from_young(5000.0, 0.3, 80.0);
+            let cy = hard.yield_stress / (2.0 * hard.mu);
+            let m = |r: &mut Pcg32, s: f64| {
+                M3::<T>::from_array(core::array::from_fn(|_| T::from_f64(s * (2.0 * r.uniform_f64() - 1.0))))
+            };
+            let f: [M3<T>; W] = core::array::from_fn(|l| match kind {
+                // Near rest.
+                0 => M3::identity() + m(rng, 1e-4),
+                // A uniform stretch of 3 (large strains, no deviator).
+                1 => M3::<T>::identity().scale(T::from_f64(3.0)) + m(rng, 1e-6),
+                // Stretched along x by just under the yield strain: ‖ε̂‖ = sqrt(2/3)·ln s.
+                2 => {
+                    let s = (0.97 * cy / (2.0f64 / 3.0).sqrt()).exp();
+                    M3::<T>::diag(V3([T::from_f64(s), T::ONE, T::ONE])) + m(rng, 1e-7)
+                }
+                // Large random deformations in odd lanes (one inverted), near rest in even ones.
+                _ => {
+                    let a = M3::identity() + m(rng, if l % 2 == 1 { 0.25 } else { 1e-4 });
+                    if l == 5 {
+                        M3::<T>::diag(V3([T::ONE, T::ONE, -T::ONE])).mul(a)
+                    } else {
+                        a
+                    }
+                }
+            });
+            let c: [M3<T>; W] = core::array::from_fn(|_| m(rng, if kind == 3 { 20.0 } else { 1e-3 }));
+            let lame: [&Lame; W] = core::array::from_fn(|l| if l % 4 == 1 { &soft } else { &hard });
+            let (dt, mass, ss) = (T::from_f64(5e-5), T::from_f64(1.3e-5), T::from_f64(-0.7));
+            let soa = |a: &[M3<T>; W]| LM::load(a).0;
+            let ml = LameLanes::<T, W>::new(|l| lame[l]);
+            let mut out = MaterialLanes::<T, W>::zeroed();
+            material_lanes_simd(&soa(&f), &soa(&c), dt, mass, ss, &ml, &mut out);
+            let took_calm = calm(&out.tape.svd.sigma, &ml.cy);
+            let bits = |m: M3<T>| m.to_array().map(|e| e.to_f64().to_bits());
+            let (mut f_new, mut affine) = ([M3::zero(); W], [M3::zero(); W]);
+            LM(out.f_new).store(&mut f_new);
+            LM(out.affine).store(&mut affine);
+            let ga: [M3<T>; W] = core::array::from_fn(|_| m(rng, 1.0));
+            let gb: [M3<T>; W] = core::array::from_fn(|_| m(rng, 1e-3));
+            let (mut gf, mut gc) = ([[[T::ZERO; W]; 3]; 3], [[[T::ZERO; W]; 3]; 3]);
+            material_backward_lanes(
+                &soa(&f),
+                &soa(&c),
+                dt,
+                &ml,
+                &out.tape,
+                &soa(&ga),
+                &soa(&gb),
+                &mut gf,
+                &mut gc,
+            );
+            let (mut gfl, mut gcl) = ([M3::zero(); W], [M3::zero(); W]);
+            LM(gf).store(&mut gfl);
+            LM(gc).store(&mut gcl);
+            for l in 0..W {
+                let mp = material_point(f[l], c[l], dt, lame[l]);
+                assert_eq!(bits(mp.f_new), bits(f_new[l]), "F_new, kind {kind}, lane {l}");
+                let want = mp.stress.scale(ss) + c[l].scale(mass);
+                assert_eq!(bits(want), bits(affine[l]), "affine, kind {kind}, lane {l}");
+                assert_eq!(mp.yielded, out.tape.yielded[l], "yield, kind {kind}, lane {l}");
+                for i in 0..3 {
+                    assert_eq!(
+                        mp.sigma_new.0[i].to_f64().to_bits(),
+                        out.tape.sigma_new[i][l].to_f64().to_bits()
+                    );
+                    assert_eq!(
+                        mp.svd.sigma.0[i].to_f64().to_bits(),
+                        out.tape.svd.sigma[i][l].to_f64().to_bits()
+                    );
+                }
+                let (sf, sc) = material_point_backward(f[l], c[l], dt, lame[l], &mp.record(), ga[l], gb[l]);
+                assert_eq!(bits(sf), bits(gfl[l]), "dL/dF, kind {kind}, lane {l}");
+                assert_eq!(bits(sc), bits(gcl[l]), "dL/dC, kind {kind}, lane {l}");
+            }
+            if kind == 3 {
+                assert!(out.tape.yielded.iter().any(|&y| y) && out.tape.yielded.iter().any(|&y| !y));
+            }
+            if kind == 2 {
+                // Close to the surface: the full path ran, and nothing yielded.
+                assert!(out.tape.yielded.iter().all(|&y| !y));
+            }
+            took_calm
+        }
+        let mut rng = Pcg32::new(9, 4);
+        for _ in 0..3 {
+            for (kind, calm_expected) in [(0, true), (1, true), (2, false), (3, false)] {
+                assert_eq!(check::<f32>(&mut rng, kind), calm_expected, "f32 group kind {kind}");
+                assert_eq!(check::<f64>(&mut rng, kind), calm_expected, "f64 group kind {kind}");
+            }
+        }
     }
 }
