@@ -116,6 +116,13 @@ fn log_strain<T: Real>(sigma: V3<T>) -> (V3<T>, V3<T>, T) {
     (eps, hat, n)
 }
 
+/// Whether a material point with trial singular values `sigma` yields (the scalar test).
+#[cfg(test)]
+pub(crate) fn yields<T: Real>(sigma: V3<T>, m: &Lame) -> bool {
+    let (_, _, n) = log_strain(sigma);
+    n - LameT::<T>::new(m).cy > T::ZERO
+}
+
 #[inline(always)]
 fn stress_diag<T: Real>(m: &LameT<T>, sn: V3<T>) -> (V3<T>, T) {
     let one = T::ONE;
@@ -248,30 +255,19 @@ impl<T: Real, const W: usize> LameLanes<T, W> {
 }
 
 /// What the adjoint needs from the material points of `W` particles (one group of the material
-/// pass, in particle order), in structure-of-arrays form: the tape's record
-/// ([`MaterialRecord`]'s fields, lane by lane).
+/// pass, in particle order), in structure-of-arrays form: the SVD of the trial `F*` (the return
+/// mapping is recomputed from its σ, [`return_map_lanes`]).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct MaterialTape<T, const W: usize> {
     /// SVD of the trial `F*`.
     pub svd: SvdSoa<T, W>,
-    pub yielded: [bool; W],
-    pub sigma_new: [[T; W]; 3],
-    pub eps_hat: [[T; W]; 3],
-    pub eps_hat_norm: [T; W],
 }
 
 impl<T: Real, const W: usize> MaterialTape<T, W> {
     /// All zeros.
     pub(crate) fn zeroed() -> Self {
         let m = [[[T::ZERO; W]; 3]; 3];
-        let v = [[T::ZERO; W]; 3];
-        Self {
-            svd: SvdSoa { u: m, sigma: v, v: m },
-            yielded: [false; W],
-            sigma_new: v,
-            eps_hat: v,
-            eps_hat_norm: [T::ZERO; W],
-        }
+        Self { svd: SvdSoa { u: m, sigma: [[T::ZERO; W]; 3], v: m } }
     }
 
     /// From per-particle records.
@@ -285,32 +281,27 @@ impl<T: Real, const W: usize> MaterialTape<T, W> {
                     t.svd.v[i][j][l] = r.svd.v.0[i][j];
                 }
                 t.svd.sigma[i][l] = r.svd.sigma.0[i];
-                t.sigma_new[i][l] = r.sigma_new.0[i];
-                t.eps_hat[i][l] = r.eps_hat.0[i];
             }
-            t.yielded[l] = r.yielded;
-            t.eps_hat_norm[l] = r.eps_hat_norm;
         }
         t
     }
 }
 
-/// What [`material_lanes`] computes for `W` particles, in structure-of-arrays form.
+/// What [`material_lanes`] computes for `W` particles, in structure-of-arrays form (the tape goes
+/// to its own slot).
 #[derive(Clone, Copy)]
 pub(crate) struct MaterialLanes<T, const W: usize> {
     /// Deformation gradient after plasticity, `[row][col][lane]`.
     pub f_new: [[[T; W]; 3]; 3],
     /// APIC affine term `stress_scale·τ + mass·C`.
     pub affine: [[[T; W]; 3]; 3],
-    /// The adjoint's record.
-    pub tape: MaterialTape<T, W>,
 }
 
 impl<T: Real, const W: usize> MaterialLanes<T, W> {
     /// All zeros (an output buffer).
     pub(crate) fn zeroed() -> Self {
         let m = [[[T::ZERO; W]; 3]; 3];
-        Self { f_new: m, affine: m, tape: MaterialTape::zeroed() }
+        Self { f_new: m, affine: m }
     }
 }
 
@@ -341,12 +332,70 @@ fn calm<T: Real, const W: usize>(sigma: &[[T; W]; 3], cy: &[T; W]) -> bool {
     all
 }
 
+/// The von Mises return mapping of `W` lanes in Hencky strain, from the singular values of the
+/// trial `F*`: ε = ln max(σ, clip), its deviatoric part ε̂ and norm; where Δγ = ‖ε̂‖ − c_Y > 0,
+/// σn = exp(ε − (Δγ/‖ε̂‖) ε̂), elsewhere σn = σ. [`calm`] groups skip the logarithms (ε̂ = 0,
+/// ‖ε̂‖ = 1 there, read by nobody). The forward and the adjoint both call it, so the adjoint
+/// recomputes it from the tape's σ with the forward's bits instead of storing 28 B per particle.
+pub(crate) struct ReturnMap<T, const W: usize> {
+    pub yielded: [bool; W],
+    pub sn: [[T; W]; 3],
+    pub hat: [[T; W]; 3],
+    pub norm: [T; W],
+}
+
+#[inline(always)]
+fn return_map_lanes<T: Real, const W: usize>(sigma: &[[T; W]; 3], cy: &[T; W]) -> ReturnMap<T, W> {
+    let (zero, one, three) = (T::ZERO, T::ONE, T::from_f64(3.0));
+    let clip = T::from_f64(SIGMA_CLIP);
+    let norm_eps = T::from_f64(NORM_EPS);
+    let mut rm = ReturnMap { yielded: [false; W], sn: *sigma, hat: [[zero; W]; 3], norm: [one; W] };
+    if calm(sigma, cy) {
+        return rm;
+    }
+    let mut eps = [[zero; W]; 3];
+    for i in 0..3 {
+        for l in 0..W {
+            eps[i][l] = sigma[i][l].max(clip);
+        }
+        T::ln_lanes(&mut eps[i]);
+    }
+    // Lanes that do not yield take exp(1), on the fast path, and keep σ.
+    let mut en = [[zero; W]; 3];
+    for l in 0..W {
+        let mean = (eps[0][l] + eps[1][l] + eps[2][l]) / three;
+        let h = [eps[0][l] - mean, eps[1][l] - mean, eps[2][l] - mean];
+        let n = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] + norm_eps).sqrt();
+        let dg = n - cy[l];
+        let y = dg > zero;
+        rm.yielded[l] = y;
+        let r = dg / n;
+        for i in 0..3 {
+            en[i][l] = if y { eps[i][l] - h[i] * r } else { one };
+            rm.hat[i][l] = h[i];
+        }
+        rm.norm[l] = n;
+    }
+    for i in 0..3 {
+        T::exp_lanes(&mut en[i]);
+        for l in 0..W {
+            if rm.yielded[l] {
+                rm.sn[i][l] = en[i][l];
+            }
+        }
+    }
+    rm
+}
+
 /// [`material_point`] for `W` particles at once, one per lane, inputs `F`, `C` in
 /// structure-of-arrays form (`[row][col][lane]`), and the APIC affine term
 /// `stress_scale·τ + mass·C` with it. Each lane runs the scalar recipe's operations in its order (the
 /// trial `(I + dt·C)F`, [`svd3_soa`], the return mapping, the stress), branches as per-lane selects,
 /// so every lane gets [`material_point`]'s bits. The logarithms and exponentials stay `libm`'s.
+/// Written into `out` and, when given, the adjoint's record into `tape` (in place: returning them
+/// by value had cost two copies of 6 KB per group).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn material_lanes<T: Real, const W: usize>(
     f: &[[[T; W]; 3]; 3],
     c: &[[[T; W]; 3]; 3],
@@ -354,8 +403,10 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     mass: T,
     stress_scale: T,
     m: &LameLanes<T, W>,
-) -> MaterialLanes<T, W> {
-    let (zero, one, three) = (T::ZERO, T::ONE, T::from_f64(3.0));
+    out: &mut MaterialLanes<T, W>,
+    tape: Option<&mut MaterialTape<T, W>>,
+) {
+    let (zero, one) = (T::ZERO, T::ONE);
     // F* = (I + dt·C) F, with the identity's zeros added as in the scalar code.
     let mut a = LM(*c).scale(dt);
     for i in 0..3 {
@@ -368,46 +419,11 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     }
     let ft = a.mul(LM(*f));
     let svd = svd3_soa(&ft.0);
-    let clip = T::from_f64(SIGMA_CLIP);
-    let norm_eps = T::from_f64(NORM_EPS);
-    // Hencky strain ε = ln max(σ, clip), its deviatoric part ε̂ and norm; where Δγ = ‖ε̂‖ − c > 0,
-    // σn = exp(ε − (Δγ/‖ε̂‖) ε̂) (lanes that do not yield take exp(1), on the fast path, and keep σ),
-    // F_new = U diag(σn) Vᵀ; elsewhere σn = σ and F_new = F*.
-    let mut hat = [[zero; W]; 3];
-    let mut norm = [one; W];
-    let mut yielded = [false; W];
-    let mut sn = svd.sigma;
+    // The return mapping; F_new = U diag(σn) Vᵀ where it projected, else F*.
+    let rm = return_map_lanes(&svd.sigma, &m.cy);
+    let ReturnMap { yielded, sn, .. } = rm;
     let mut f_new = ft;
-    if !calm(&svd.sigma, &m.cy) {
-        let mut eps = [[zero; W]; 3];
-        for i in 0..3 {
-            for l in 0..W {
-                eps[i][l] = svd.sigma[i][l].max(clip);
-            }
-            T::ln_lanes(&mut eps[i]);
-        }
-        let mut en = [[zero; W]; 3];
-        for l in 0..W {
-            let mean = (eps[0][l] + eps[1][l] + eps[2][l]) / three;
-            let h = [eps[0][l] - mean, eps[1][l] - mean, eps[2][l] - mean];
-            let n = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] + norm_eps).sqrt();
-            let dg = n - m.cy[l];
-            yielded[l] = dg > zero;
-            let r = dg / n;
-            for i in 0..3 {
-                en[i][l] = if yielded[l] { eps[i][l] - h[i] * r } else { one };
-                hat[i][l] = h[i];
-            }
-            norm[l] = n;
-        }
-        for i in 0..3 {
-            T::exp_lanes(&mut en[i]);
-            for l in 0..W {
-                if yielded[l] {
-                    sn[i][l] = en[i][l];
-                }
-            }
-        }
+    if yielded.iter().any(|&y| y) {
         let projected = LM(svd.u).mul(diag(&sn)).mul(LM(svd.v).t());
         for i in 0..3 {
             for j in 0..3 {
@@ -441,16 +457,17 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     }
     let stress = u.mul(diag(&k)).mul(u.t());
     let affine = stress.scale(stress_scale).add(LM(*c).scale(mass));
-    MaterialLanes {
-        f_new: f_new.0,
-        affine: affine.0,
-        tape: MaterialTape { svd, yielded, sigma_new: sn, eps_hat: hat, eps_hat_norm: norm },
+    (out.f_new, out.affine) = (f_new.0, affine.0);
+    if let Some(t) = tape {
+        *t = MaterialTape { svd };
     }
 }
 
 /// [`material_lanes`] compiled for the widest SIMD the CPU has (IEEE add, mul, div and sqrt give
-/// the same bits at any width and nothing is fused; `libm` is plain Rust), written into `out`.
+/// the same bits at any width and nothing is fused; `libm` is plain Rust), written into `out` and
+/// `tape`.
 #[inline]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
     f: &[[[T; W]; 3]; 3],
     c: &[[[T; W]; 3]; 3],
@@ -459,10 +476,12 @@ pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
     stress_scale: T,
     m: &LameLanes<T, W>,
     out: &mut MaterialLanes<T, W>,
+    tape: Option<&mut MaterialTape<T, W>>,
 ) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     {
         #[target_feature(enable = "avx512f")]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn avx512<T: Real, const W: usize>(
             f: &[[[T; W]; 3]; 3],
             c: &[[[T; W]; 3]; 3],
@@ -471,10 +490,12 @@ pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
             stress_scale: T,
             m: &LameLanes<T, W>,
             out: &mut MaterialLanes<T, W>,
+            tape: Option<&mut MaterialTape<T, W>>,
         ) {
-            *out = material_lanes(f, c, dt, mass, stress_scale, m);
+            material_lanes(f, c, dt, mass, stress_scale, m, out, tape)
         }
         #[target_feature(enable = "avx2")]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn avx2<T: Real, const W: usize>(
             f: &[[[T; W]; 3]; 3],
             c: &[[[T; W]; 3]; 3],
@@ -483,19 +504,20 @@ pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
             stress_scale: T,
             m: &LameLanes<T, W>,
             out: &mut MaterialLanes<T, W>,
+            tape: Option<&mut MaterialTape<T, W>>,
         ) {
-            *out = material_lanes(f, c, dt, mass, stress_scale, m);
+            material_lanes(f, c, dt, mass, stress_scale, m, out, tape)
         }
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { avx512(f, c, dt, mass, stress_scale, m, out) };
+            return unsafe { avx512(f, c, dt, mass, stress_scale, m, out, tape) };
         }
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { avx2(f, c, dt, mass, stress_scale, m, out) };
+            return unsafe { avx2(f, c, dt, mass, stress_scale, m, out, tape) };
         }
     }
-    *out = material_lanes(f, c, dt, mass, stress_scale, m);
+    material_lanes(f, c, dt, mass, stress_scale, m, out, tape)
 }
 
 /// Lane matrices of the batched material adjoint: entry `[row][col][lane]`.
@@ -636,13 +658,12 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
     let (one, two, three) = (T::ONE, T::from_f64(2.0), T::from_f64(3.0));
     let z = [T::ZERO; L];
     let (two_mu, lambda, cy) = (m.two_mu, m.lambda, m.cy);
-    let yielded = tape.yielded;
+    let ReturnMap { yielded, sn, hat, norm: n } = return_map_lanes(&tape.svd.sigma, &cy);
     let u = LM(tape.svd.u);
     let v = LM(tape.svd.v);
-    let sn: LV<T, L> = LV(tape.sigma_new);
+    let sn: LV<T, L> = LV(sn);
     let sigma: LV<T, L> = LV(tape.svd.sigma);
-    let hat: LV<T, L> = LV(tape.eps_hat);
-    let n: [T; L] = tape.eps_hat_norm;
+    let hat: LV<T, L> = LV(hat);
     let gs_m = LM(*g_stress);
     let gfn = LM(*g_f_new);
     // stress_diag.
@@ -982,8 +1003,10 @@ mod tests {
             let soa = |a: &[M3<T>; W]| LM::load(a).0;
             let ml = LameLanes::<T, W>::new(|l| lame[l]);
             let mut out = MaterialLanes::<T, W>::zeroed();
-            material_lanes_simd(&soa(&f), &soa(&c), dt, mass, ss, &ml, &mut out);
-            let took_calm = calm(&out.tape.svd.sigma, &ml.cy);
+            let mut tape = MaterialTape::<T, W>::zeroed();
+            material_lanes_simd(&soa(&f), &soa(&c), dt, mass, ss, &ml, &mut out, Some(&mut tape));
+            let took_calm = calm(&tape.svd.sigma, &ml.cy);
+            let rm = return_map_lanes(&tape.svd.sigma, &ml.cy);
             let bits = |m: M3<T>| m.to_array().map(|e| e.to_f64().to_bits());
             let (mut f_new, mut affine) = ([M3::zero(); W], [M3::zero(); W]);
             LM(out.f_new).store(&mut f_new);
@@ -996,7 +1019,7 @@ mod tests {
                 &soa(&c),
                 dt,
                 &ml,
-                &out.tape,
+                &tape,
                 &soa(&ga),
                 &soa(&gb),
                 &mut gf,
@@ -1010,27 +1033,21 @@ mod tests {
                 assert_eq!(bits(mp.f_new), bits(f_new[l]), "F_new, kind {kind}, lane {l}");
                 let want = mp.stress.scale(ss) + c[l].scale(mass);
                 assert_eq!(bits(want), bits(affine[l]), "affine, kind {kind}, lane {l}");
-                assert_eq!(mp.yielded, out.tape.yielded[l], "yield, kind {kind}, lane {l}");
+                assert_eq!(mp.yielded, rm.yielded[l], "yield, kind {kind}, lane {l}");
                 for i in 0..3 {
-                    assert_eq!(
-                        mp.sigma_new.0[i].to_f64().to_bits(),
-                        out.tape.sigma_new[i][l].to_f64().to_bits()
-                    );
-                    assert_eq!(
-                        mp.svd.sigma.0[i].to_f64().to_bits(),
-                        out.tape.svd.sigma[i][l].to_f64().to_bits()
-                    );
+                    assert_eq!(mp.sigma_new.0[i].to_f64().to_bits(), rm.sn[i][l].to_f64().to_bits());
+                    assert_eq!(mp.svd.sigma.0[i].to_f64().to_bits(), tape.svd.sigma[i][l].to_f64().to_bits());
                 }
                 let (sf, sc) = material_point_backward(f[l], c[l], dt, lame[l], &mp.record(), ga[l], gb[l]);
                 assert_eq!(bits(sf), bits(gfl[l]), "dL/dF, kind {kind}, lane {l}");
                 assert_eq!(bits(sc), bits(gcl[l]), "dL/dC, kind {kind}, lane {l}");
             }
             if kind == 3 {
-                assert!(out.tape.yielded.iter().any(|&y| y) && out.tape.yielded.iter().any(|&y| !y));
+                assert!(rm.yielded.iter().any(|&y| y) && rm.yielded.iter().any(|&y| !y));
             }
             if kind == 2 {
                 // Close to the surface: the full path ran, and nothing yielded.
-                assert!(out.tape.yielded.iter().all(|&y| !y));
+                assert!(rm.yielded.iter().all(|&y| !y));
             }
             took_calm
         }

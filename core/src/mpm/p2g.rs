@@ -426,12 +426,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 rows_to_soa(&fo[g..g + w], identity, &mut fs);
                 rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
                 let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out);
+                let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
+                material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out, tape);
                 soa_to_rows(&out.f_new, &mut fo[g..g + w]);
                 soa_to_m3(&out.affine, &mut ao[g..g + w]);
-                if let Some(k) = keep.as_deref_mut() {
-                    k[g / LANES] = out.tape;
-                }
                 g += w;
             }
         };

@@ -436,7 +436,14 @@ fn rollout_gradient_with_contact_and_plasticity_matches_central_differences() {
         g.poses.iter().flatten().map(|p| p.position.iter().map(|e| e * e).sum::<f64>()).sum();
     assert!(pose_norm > 0.0, "the collider touches the dough");
     // The last reverse substep (the first substep) cached its material points: both regimes occur.
-    let yielded = (0..n).filter(|&p| scene.sim.mp[p / LANES].yielded[p % LANES]).count();
+    // (The tape keeps the SVD; the return mapping is recomputed from its σ, one material here.)
+    assert_eq!(scene.sim.lame.len(), 1);
+    let yielded = (0..n)
+        .filter(|&p| {
+            let sigma = real::V3([0, 1, 2].map(|i| scene.sim.mp[p / LANES].svd.sigma[i][p % LANES]));
+            constitutive::yields(sigma, &scene.sim.lame[0])
+        })
+        .count();
     assert!(yielded > 0 && yielded < n, "{yielded} of {n} particles yield");
     check_gradients(&mut scene, &inputs, 1e-4);
 }
