@@ -5,8 +5,7 @@
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
 use super::grid::{
-    for_blocks, for_cell_groups, for_chunks4, gather_window, node_in_local, CellGroup, CellKernel,
-    LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks4, node_in_local, CellGroup, CellKernel, LOCAL_NODES,
 };
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
@@ -235,95 +234,335 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     }
 
     /// Adjoint of G2P: from `dL/d(state after)` in `g`, computes G2P's share of `dL/dx` per particle
-    /// (in block order) and scatters `dL/dvᵢ` into the particle blocks' local buffers, one pass per
-    /// particle block. `v_out` is the velocity G2P gathered (the particles' velocity after the
-    /// substep).
+    /// (in block order) and scatters `dL/dvᵢ` into the particle blocks' local buffers. `v_out` is
+    /// the velocity G2P gathered (the particles' velocity after the substep). Two passes, each the
+    /// per-particle recipe's operations: the `dL/dx` side for a cell's particles at a time in SIMD
+    /// lanes ([`for_cell_groups`], every node value read once for all of them), then the scatter,
+    /// one pass per particle block.
     pub(crate) fn g2p_backward(&mut self, state: &State<T>, v_out: &[[T; 3]], g: &State<T>) {
         let n = state.len();
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let (blocks, nodes) = (&self.blocks, &self.nodes);
         self.g_particles.resize(n, V3::zero());
-        self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
         let get = |i: usize| nodes[i].v.0;
-        for_blocks(blocks, &mut self.g_local, &mut self.g_particles, &|slot, buf, gxs| {
-            let mut win = [[T::ZERO; 3]; LOCAL_NODES];
-            gather_window(blocks, slot, get, [T::ZERO; 3], &mut win);
-            buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+        let ins = AdjInputs { x: &state.x, v_out, gx: &g.x, gv: &g.v, gc: &g.c };
+        let ac = AdjConsts { dt: k.dt, lo: k.lo, hi: k.hi, inv_dx: k.inv_dx, four_inv_dx };
+        for_cell_groups(
+            blocks,
+            &state.x,
+            k.inv_dx,
+            4 * PARTICLE_CHUNK,
+            &mut self.g_particles,
+            [T::ZERO; 3],
+            get,
+            &GradXKernel { ins, c: ac },
+        );
+        self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
+        for_chunks(&mut self.g_local, LOCAL_NODES, |slot, buf| {
             let bc = blocks.coords(blocks.pblocks[slot]);
-            let first = blocks.start[slot] as usize;
-            // The particles' inputs are first copied in groups (independent loads that overlap),
-            // as in P2G: the loop below would stall on each, the arrays having been written in
-            // particle order, partly by the other core.
-            let z3 = [T::ZERO; 3];
-            let (mut xs, mut vs, mut gxo, mut gvs) = ([z3; GATHER], [z3; GATHER], [z3; GATHER], [z3; GATHER]);
-            let mut gcs = [[T::ZERO; 9]; GATHER];
-            for (gi, outs) in gxs.chunks_mut(GATHER).enumerate() {
-                let j0 = first + gi * GATHER;
-                for (q, &p) in blocks.order[j0..j0 + outs.len()].iter().enumerate() {
-                    let p = p as usize;
-                    (xs[q], vs[q], gxo[q], gvs[q], gcs[q]) = (state.x[p], v_out[p], g.x[p], g.v[p], g.c[p]);
-                }
-                for (q, out) in outs.iter_mut().enumerate() {
-                    let x = V3(xs[q]);
-                    let st = Stencil::new(x, k.inv_dx);
-                    let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-                    let (w, dw) = (&st.w, &st.dw);
-                    let v = V3(vs[q]);
-                    let moved = x + v.scale(k.dt);
-                    let gx_out = V3(gxo[q]);
-                    let mut gxm = V3::zero();
-                    for a in 0..3 {
-                        if moved.0[a] > k.lo && moved.0[a] < k.hi {
-                            gxm.0[a] = gx_out.0[a];
-                        }
-                    }
-                    let g_v = V3(gvs[q]) + gxm.scale(k.dt);
-                    let g_c = M3::from_array(gcs[q]);
-                    // qᵢ = dL/dv + (4/dx) dL/dC (i − fx) = q0 + gc4 (i, j, k), built by adds; it is both
-                    // what node i's velocity adjoint receives (times wᵢ) and what dL/dx sees through ∇wᵢ
-                    // (Σ ∇wᵢ (vᵢ·qᵢ), summed separably: per row along k, per plane along j, then along
-                    // i); Σ wᵢ dL/dCᵀvᵢ = dL/dCᵀ v.
-                    let gc4 = g_c.scale(four_inv_dx);
-                    let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
-                    let q0 = g_v - gc4.mulv(st.fx);
-                    let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
-                    let mut gs = [T::ZERO; 3];
-                    for ii in 0..3 {
-                        let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
-                        let (mut p_ww, mut p_dw, mut p_wd) = (T::ZERO, T::ZERO, T::ZERO);
-                        for jj in 0..3 {
-                            let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
-                            let q1j = q0j + gcols[2];
-                            let q2j = q1j + gcols[2];
-                            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                            let s0 = V3(win[row]).dot(q0j);
-                            let s1 = V3(win[row + 1]).dot(q1j);
-                            let s2 = V3(win[row + 2]).dot(q2j);
-                            let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
-                            let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
-                            p_ww += t_w * w[1][jj];
-                            p_dw += t_w * dw[1][jj];
-                            p_wd += t_d * w[1][jj];
-                            let wij = w[0][ii] * w[1][jj];
-                            for kk in 0..3 {
-                                // (Rounds like the separate scatter pass this replaced: golden bits.)
-                                let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
-                                let val = q.scale(wij * w[2][kk]);
-                                let d = &mut buf[row + kk];
-                                d[0] += val.0[0];
-                                d[1] += val.0[1];
-                                d[2] += val.0[2];
-                            }
-                        }
-                        gs[0] += p_ww * dw[0][ii];
-                        gs[1] += p_dw * w[0][ii];
-                        gs[2] += p_wd * w[0][ii];
-                    }
-                    *out = g_x0 + V3(gs).scale(k.inv_dx);
+            let order = &blocks.order[blocks.start[slot] as usize..blocks.start[slot + 1] as usize];
+            g2p_scatter_slot(buf, order, bc, &ins, &ac);
+            None::<()>
+        });
+    }
+}
+
+/// The per-particle inputs of the G2P adjoint: positions before the substep, the velocity G2P
+/// gathered, and `dL/dx`, `dL/dv`, `dL/dC` after it.
+#[derive(Clone, Copy)]
+struct AdjInputs<'a, T> {
+    x: &'a [[T; 3]],
+    v_out: &'a [[T; 3]],
+    gx: &'a [[T; 3]],
+    gv: &'a [[T; 3]],
+    gc: &'a [[T; 9]],
+}
+
+/// The constants the G2P adjoint uses.
+#[derive(Clone, Copy)]
+struct AdjConsts<T> {
+    dt: T,
+    lo: T,
+    hi: T,
+    inv_dx: T,
+    four_inv_dx: T,
+}
+
+/// The G2P adjoint's per-particle setup for particle `p` with stencil offset `fx`: `q0` (with
+/// `qᵢ = q0 + (4/dx) dL/dC (i, j, k)` what node `i` receives times `wᵢ`), the columns of
+/// `(4/dx) dL/dC`, and the direct part of `dL/dx` (through the advection and `C`'s `−fx`).
+#[inline(always)]
+fn adj_setup<T: Real>(
+    ins: &AdjInputs<'_, T>,
+    p: usize,
+    fx: V3<T>,
+    k: &AdjConsts<T>,
+) -> (V3<T>, [V3<T>; 3], V3<T>) {
+    let four_inv_dx = k.four_inv_dx;
+    let x = V3(ins.x[p]);
+    let v = V3(ins.v_out[p]);
+    let moved = x + v.scale(k.dt);
+    let gx_out = V3(ins.gx[p]);
+    let mut gxm = V3::zero();
+    for a in 0..3 {
+        if moved.0[a] > k.lo && moved.0[a] < k.hi {
+            gxm.0[a] = gx_out.0[a];
+        }
+    }
+    let g_v = V3(ins.gv[p]) + gxm.scale(k.dt);
+    let g_c = M3::from_array(ins.gc[p]);
+    let gc4 = g_c.scale(four_inv_dx);
+    let q0 = g_v - gc4.mulv(fx);
+    let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
+    (q0, [gc4.col(0), gc4.col(1), gc4.col(2)], g_x0)
+}
+
+/// The `dL/dx` side of the G2P adjoint as a [`for_cell_groups`] kernel: per lane, `dL/dx` through
+/// `∇wᵢ (vᵢ·qᵢ)` summed separably (per row along k, per plane along j, then along i), plus the
+/// direct part; each lane the per-particle recipe's operations in its order.
+struct GradXKernel<'a, T> {
+    ins: AdjInputs<'a, T>,
+    c: AdjConsts<T>,
+}
+
+impl<T: Real> CellKernel<T, [T; 3], V3<T>> for GradXKernel<'_, T> {
+    #[inline(always)]
+    fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [V3<T>; L] {
+        let (st, off) = (&g.st, g.off);
+        let (w, dw) = (&st.w, &st.dw);
+        let z = [T::ZERO; L];
+        let (mut q0, mut gcols, mut gx0) = ([z; 3], [[z; 3]; 3], [z; 3]);
+        for l in 0..L {
+            let fx = V3([st.fx[0][l], st.fx[1][l], st.fx[2][l]]);
+            let (a, b, c) = adj_setup(&self.ins, g.particle[l], fx, &self.c);
+            for e in 0..3 {
+                (q0[e][l], gx0[e][l]) = (a.0[e], c.0[e]);
+                for col in 0..3 {
+                    gcols[col][e][l] = b[col].0[e];
                 }
             }
-        });
+        }
+        let mut gs = [z; 3];
+        for ii in 0..3 {
+            let fi = T::from_i32(ii as i32);
+            let mut qi = [z; 3];
+            for e in 0..3 {
+                for l in 0..L {
+                    qi[e][l] = q0[e][l] + gcols[0][e][l] * fi;
+                }
+            }
+            let (mut p_ww, mut p_dw, mut p_wd) = (z, z, z);
+            for jj in 0..3 {
+                let fj = T::from_i32(jj as i32);
+                let (mut q0j, mut q1j, mut q2j) = ([z; 3], [z; 3], [z; 3]);
+                for e in 0..3 {
+                    for l in 0..L {
+                        q0j[e][l] = qi[e][l] + gcols[1][e][l] * fj;
+                        q1j[e][l] = q0j[e][l] + gcols[2][e][l];
+                        q2j[e][l] = q1j[e][l] + gcols[2][e][l];
+                    }
+                }
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let (a, b, c) = (win[row], win[row + 1], win[row + 2]);
+                for l in 0..L {
+                    let s0 = a[0] * q0j[0][l] + a[1] * q0j[1][l] + a[2] * q0j[2][l];
+                    let s1 = b[0] * q1j[0][l] + b[1] * q1j[1][l] + b[2] * q1j[2][l];
+                    let s2 = c[0] * q2j[0][l] + c[1] * q2j[1][l] + c[2] * q2j[2][l];
+                    let t_w = s0 * w[2][0][l] + s1 * w[2][1][l] + s2 * w[2][2][l];
+                    let t_d = s0 * dw[2][0][l] + s1 * dw[2][1][l] + s2 * dw[2][2][l];
+                    p_ww[l] += t_w * w[1][jj][l];
+                    p_dw[l] += t_w * dw[1][jj][l];
+                    p_wd[l] += t_d * w[1][jj][l];
+                }
+            }
+            for l in 0..L {
+                gs[0][l] += p_ww[l] * dw[0][ii][l];
+                gs[1][l] += p_dw[l] * w[0][ii][l];
+                gs[2][l] += p_wd[l] * w[0][ii][l];
+            }
+        }
+        let mut out = [V3::zero(); L];
+        for (l, o) in out.iter_mut().enumerate() {
+            *o = V3([gx0[0][l], gx0[1][l], gx0[2][l]])
+                + V3([gs[0][l], gs[1][l], gs[2][l]]).scale(self.c.inv_dx);
+        }
+        out
+    }
+}
+
+/// The scatter side of the G2P adjoint for one particle block slot: `dL/dvᵢ += wᵢ qᵢ` for the
+/// particles `order` (block order) of block `bc` into the slot's local buffer `buf` (zeroed first).
+fn g2p_scatter_slot<T: Real>(
+    buf: &mut [[T; 3]],
+    order: &[u32],
+    bc: [usize; 3],
+    ins: &AdjInputs<'_, T>,
+    k: &AdjConsts<T>,
+) {
+    assert_eq!(buf.len(), LOCAL_NODES, "G2P adjoint buffer of {} nodes", buf.len());
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+        && std::is_x86_feature_detected!("avx512f")
+    {
+        /// # Safety
+        /// `A` and `B` must be the same type.
+        unsafe fn cast<A, B>(s: &[A]) -> &[B] {
+            // SAFETY: the caller's promise.
+            unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+        }
+        // SAFETY: T is f32 (checked just above), so the casts only rename the element type;
+        // `buf` holds LOCAL_NODES nodes (asserted); the CPU supports AVX-512F.
+        unsafe {
+            let f = |t: T| *(&t as *const T).cast::<f32>();
+            let ins32 = AdjInputs {
+                x: cast(ins.x),
+                v_out: cast(ins.v_out),
+                gx: cast(ins.gx),
+                gv: cast(ins.gv),
+                gc: cast(ins.gc),
+            };
+            let k32 = AdjConsts {
+                dt: f(k.dt),
+                lo: f(k.lo),
+                hi: f(k.hi),
+                inv_dx: f(k.inv_dx),
+                four_inv_dx: f(k.four_inv_dx),
+            };
+            g2p_scatter_avx512(
+                &mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(),
+                order,
+                bc,
+                &ins32,
+                &k32,
+            );
+        }
+        return;
+    }
+    buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+    for &p in order {
+        let p = p as usize;
+        let st = Stencil::new(V3(ins.x[p]), k.inv_dx);
+        let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+        let (q0, gcols, _) = adj_setup(ins, p, st.fx, k);
+        let w = &st.w;
+        for ii in 0..3 {
+            let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
+            for jj in 0..3 {
+                let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let wij = w[0][ii] * w[1][jj];
+                for kk in 0..3 {
+                    // (Rounds like the separate scatter pass this replaced: golden bits.)
+                    let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
+                    let val = q.scale(wij * w[2][kk]);
+                    let d = &mut buf[row + kk];
+                    d[0] += val.0[0];
+                    d[1] += val.0[1];
+                    d[2] += val.0[2];
+                }
+            }
+        }
+    }
+}
+
+/// [`g2p_scatter_slot`] in AVX-512 registers (f32), the same operations, so the same bits: per
+/// group of [`GATHER`] particles the stencils and the setup in lanes; per particle a stencil row's
+/// three nodes (nine floats) in one register, the current cell's nine rows staying in registers
+/// while particles stay in the cell (as in P2G).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+unsafe fn g2p_scatter_avx512(
+    buf: &mut [[f32; 3]; LOCAL_NODES],
+    order: &[u32],
+    bc: [usize; 3],
+    ins: &AdjInputs<'_, f32>,
+    k: &AdjConsts<f32>,
+) {
+    use core::arch::x86_64::*;
+    *buf = [[0.0; 3]; LOCAL_NODES];
+    let nodes = buf.as_mut_ptr().cast::<f32>();
+    // A row's nine floats (three nodes); the other lanes are computed on but never stored.
+    const ROW: __mmask16 = 0x01ff;
+    // First float of stencil row r = 3i + j of the cell at `off` (inside `buf`: every stencil
+    // node is in the window).
+    let row = |off: [usize; 3], r: usize| 3 * node_in_local([off[0] + r / 3, off[1] + r % 3, off[2]]);
+    // Lane e of a row: component e % 3 of node e / 3.
+    let spread3 = _mm512_setr_epi32(0, 1, 2, 0, 1, 2, 0, 1, 2, 3, 3, 3, 3, 3, 3, 3);
+    let kk = _mm512_setr_ps(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let wpat = _mm512_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3, 3, 3, 3, 3);
+    let load3 = |a: &[f32; 4]| {
+        // SAFETY: four floats from a `[f32; 4]`.
+        _mm512_permutexvar_ps(spread3, _mm512_castps128_ps512(unsafe { _mm_loadu_ps(a.as_ptr()) }))
+    };
+    let mut acc = [_mm512_setzero_ps(); 9];
+    let (mut cur, mut cur_key) = ([0usize; 3], usize::MAX);
+    const G: usize = GATHER;
+    for group in order.chunks(G) {
+        let mut xl = [[0.0f32; G]; 3];
+        for l in 0..G {
+            let p = group[if l < group.len() { l } else { 0 }] as usize;
+            for a in 0..3 {
+                xl[a][l] = ins.x[p][a];
+            }
+        }
+        let mut base = [[0i32; G]; 3];
+        for a in 0..3 {
+            for l in 0..G {
+                let t = xl[a][l] * k.inv_dx - 0.5;
+                // `base_node`'s floor: truncate, then step down for negative non-integers.
+                let i = t as i32;
+                base[a][l] = if (i as f32) > t { i - 1 } else { i };
+            }
+        }
+        let st = LaneStencil::new_with_base(&xl, &base, k.inv_dx);
+        for q in 0..group.len() {
+            let off = [
+                base[0][q] as usize - 4 * bc[0],
+                base[1][q] as usize - 4 * bc[1],
+                base[2][q] as usize - 4 * bc[2],
+            ];
+            let key = node_in_local(off);
+            if key != cur_key {
+                if cur_key != usize::MAX {
+                    for (r, a) in acc.iter().enumerate() {
+                        // SAFETY: nine floats inside `buf` (see `row`).
+                        unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+                    }
+                }
+                for (r, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: nine floats inside `buf` (see `row`).
+                    *a = unsafe { _mm512_maskz_loadu_ps(ROW, nodes.add(row(off, r))) };
+                }
+                (cur, cur_key) = (off, key);
+            }
+            let fx = V3([st.fx[0][q], st.fx[1][q], st.fx[2][q]]);
+            let (q0, gcols, _) = adj_setup(ins, group[q] as usize, fx, k);
+            let quad = |v: V3<f32>| [v.0[0], v.0[1], v.0[2], 0.0];
+            let (q0r, c0r, c1r, c2r) =
+                (load3(&quad(q0)), load3(&quad(gcols[0])), load3(&quad(gcols[1])), load3(&quad(gcols[2])));
+            let ck = _mm512_mul_ps(c2r, kk);
+            let w2 = _mm512_permutexvar_ps(
+                wpat,
+                _mm512_castps128_ps512(_mm_setr_ps(st.w[2][0][q], st.w[2][1][q], st.w[2][2][q], 0.0)),
+            );
+            let c1j = [0.0, 1.0, 2.0].map(|j| _mm512_mul_ps(c1r, _mm512_set1_ps(j)));
+            for ii in 0..3 {
+                let qir = _mm512_add_ps(q0r, _mm512_mul_ps(c0r, _mm512_set1_ps(ii as f32)));
+                for jj in 0..3 {
+                    // (q0 + c0·i + c1·j + c2·k) · (wᵢⱼ w₂ₖ) for the row's three nodes.
+                    let val = _mm512_add_ps(_mm512_add_ps(qir, c1j[jj]), ck);
+                    let wr = _mm512_mul_ps(_mm512_set1_ps(st.w[0][ii][q] * st.w[1][jj][q]), w2);
+                    acc[3 * ii + jj] = _mm512_add_ps(acc[3 * ii + jj], _mm512_mul_ps(val, wr));
+                }
+            }
+        }
+    }
+    if cur_key != usize::MAX {
+        for (r, a) in acc.iter().enumerate() {
+            // SAFETY: nine floats inside `buf` (see `row`).
+            unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+        }
     }
 }
 
@@ -332,6 +571,7 @@ mod tests {
     use super::*;
     use crate::mpm::grid::CELL_LANES;
     use crate::rng::Pcg32;
+    use alloc::vec::Vec;
 
     /// The lane gather gives every particle the bits of the scalar recipe, spare lanes included.
     #[test]
@@ -365,6 +605,144 @@ mod tests {
                     want.c.to_array().map(f32::to_bits),
                     "C, lane {l}, off {off:?}"
                 );
+            }
+        }
+    }
+
+    /// The per-particle G2P adjoint the two passes replaced (one loop: dot products and scatter
+    /// together), for particle `p` with its stencil `st` at window offset `off`: its `dL/dx`, and
+    /// its scatter added into `buf`.
+    fn g2p_backward_particle(
+        ins: &AdjInputs<'_, f32>,
+        p: usize,
+        k: &AdjConsts<f32>,
+        win: &[[f32; 3]; LOCAL_NODES],
+        buf: &mut [[f32; 3]],
+        bc: [usize; 3],
+    ) -> V3<f32> {
+        let x = V3(ins.x[p]);
+        let st = Stencil::new(x, k.inv_dx);
+        let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+        let (w, dw) = (&st.w, &st.dw);
+        let v = V3(ins.v_out[p]);
+        let moved = x + v.scale(k.dt);
+        let gx_out = V3(ins.gx[p]);
+        let mut gxm = V3::zero();
+        for a in 0..3 {
+            if moved.0[a] > k.lo && moved.0[a] < k.hi {
+                gxm.0[a] = gx_out.0[a];
+            }
+        }
+        let g_v = V3(ins.gv[p]) + gxm.scale(k.dt);
+        let g_c = M3::from_array(ins.gc[p]);
+        let gc4 = g_c.scale(k.four_inv_dx);
+        let gcols = [gc4.col(0), gc4.col(1), gc4.col(2)];
+        let q0 = g_v - gc4.mulv(st.fx);
+        let g_x0 = gxm - g_c.tmulv(v).scale(k.four_inv_dx * k.inv_dx);
+        let mut gs = [0.0f32; 3];
+        for ii in 0..3 {
+            let qi = q0 + gcols[0].scale(ii as f32);
+            let (mut p_ww, mut p_dw, mut p_wd) = (0.0f32, 0.0f32, 0.0f32);
+            for jj in 0..3 {
+                let q0j = qi + gcols[1].scale(jj as f32);
+                let q1j = q0j + gcols[2];
+                let q2j = q1j + gcols[2];
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let s0 = V3(win[row]).dot(q0j);
+                let s1 = V3(win[row + 1]).dot(q1j);
+                let s2 = V3(win[row + 2]).dot(q2j);
+                let t_w = s0 * w[2][0] + s1 * w[2][1] + s2 * w[2][2];
+                let t_d = s0 * dw[2][0] + s1 * dw[2][1] + s2 * dw[2][2];
+                p_ww += t_w * w[1][jj];
+                p_dw += t_w * dw[1][jj];
+                p_wd += t_d * w[1][jj];
+                let wij = w[0][ii] * w[1][jj];
+                for kk in 0..3 {
+                    let q = q0j + gcols[2].scale(kk as f32);
+                    let val = q.scale(wij * w[2][kk]);
+                    let d = &mut buf[row + kk];
+                    d[0] += val.0[0];
+                    d[1] += val.0[1];
+                    d[2] += val.0[2];
+                }
+            }
+            gs[0] += p_ww * dw[0][ii];
+            gs[1] += p_dw * w[0][ii];
+            gs[2] += p_wd * w[0][ii];
+        }
+        g_x0 + V3(gs).scale(k.inv_dx)
+    }
+
+    /// The two-pass G2P adjoint (the `dL/dx` side in cell lanes, the scatter per block, plain and
+    /// in AVX-512) gives the bits of the one-loop per-particle recipe: particles in runs of cells
+    /// with interleaved stragglers, some advected out of the domain (their `dL/dx` is cut).
+    #[test]
+    fn g2p_backward_passes_match_per_particle_bits() {
+        let mut rng = Pcg32::new(21, 8);
+        let inv_dx = 64.0f32;
+        let bc = [1usize, 2, 1];
+        let k = AdjConsts { dt: 2e-3, lo: 0.07, hi: 0.17, inv_dx, four_inv_dx: 4.0 * inv_dx };
+        let mut win = [[0f32; 3]; LOCAL_NODES];
+        for n in win.iter_mut() {
+            *n = [0, 1, 2].map(|_| rng.range_f32(-2.0, 2.0));
+        }
+        let np = 120;
+        let (mut x, mut v, mut gx, mut gv, mut gc) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for n in 0..np {
+            let cell = if n % 9 == 4 { rng.below(64) as usize } else { (n / 10 * 7) % 64 };
+            let off = [cell / 16, (cell / 4) % 4, cell % 4];
+            x.push(
+                [0, 1, 2].map(|a| ((4 * bc[a] + off[a]) as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx),
+            );
+            v.push([0, 1, 2].map(|_| rng.range_f32(-5.0, 5.0)));
+            gx.push([0, 1, 2].map(|_| rng.range_f32(-1.0, 1.0)));
+            gv.push([0, 1, 2].map(|_| rng.range_f32(-1.0, 1.0)));
+            gc.push([0; 9].map(|_| rng.range_f32(-1e-2, 1e-2)));
+        }
+        let ins = AdjInputs { x: &x, v_out: &v, gx: &gx, gv: &gv, gc: &gc };
+        let order: Vec<u32> = (0..np as u32).collect();
+        let mut want_buf = alloc::vec![[0f32; 3]; LOCAL_NODES];
+        let want: Vec<V3<f32>> =
+            (0..np).map(|p| g2p_backward_particle(&ins, p, &k, &win, &mut want_buf, bc)).collect();
+        let cut = (0..np)
+            .filter(|&p| (0..3).any(|a| x[p][a] + v[p][a] * k.dt >= k.hi || x[p][a] + v[p][a] * k.dt <= k.lo))
+            .count();
+        assert!(cut > 0 && cut < np, "{cut} of {np} particles leave the domain");
+        // dL/dx side: each particle's lane in a group of its cell (the other lanes repeat it).
+        let kernel = GradXKernel { ins, c: k };
+        for p in 0..np {
+            let base = crate::mpm::kernel::base_node(V3(x[p]), inv_dx);
+            let off = [0, 1, 2].map(|a| base[a] as usize - 4 * bc[a]);
+            let mut xl = [[0f32; CELL_LANES]; 3];
+            for l in 0..CELL_LANES {
+                for a in 0..3 {
+                    xl[a][l] = x[p][a];
+                }
+            }
+            let g = CellGroup {
+                st: LaneStencil::new(&xl, base, inv_dx),
+                n: 1,
+                off,
+                rank: [p; CELL_LANES],
+                particle: [p; CELL_LANES],
+            };
+            let got = kernel.run(&g, &win);
+            assert_eq!(got[0].0.map(f32::to_bits), want[p].0.map(f32::to_bits), "dL/dx of particle {p}");
+        }
+        // Scatter side, through the dispatch (AVX-512 where the CPU has it) and the plain loop.
+        let mut got = alloc::vec![[f32::NAN; 3]; LOCAL_NODES];
+        g2p_scatter_slot(&mut got, &order, bc, &ins, &k);
+        for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
+            assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "node {i}");
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx512f") {
+            let mut got = [[f32::NAN; 3]; LOCAL_NODES];
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { g2p_scatter_avx512(&mut got, &order, bc, &ins, &k) };
+            for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
+                assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "AVX-512 node {i}");
             }
         }
     }

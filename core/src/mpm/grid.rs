@@ -496,45 +496,6 @@ fn run_group<T: Real, V: Copy, O: Copy, const L: usize>(
     }
 }
 
-/// Runs `f(slot, buffer, entries)` for every particle block slot, in parallel with `rayon`: `buffer`
-/// is the slot's [`LOCAL_NODES`] chunk of `local`, `entries` the slot's particles' entries of `out`
-/// (one per particle, in block order). Each slot is one task, so results never depend on the
-/// thread count.
-#[inline]
-pub fn for_blocks<L: Send, O: Send>(
-    blocks: &Blocks,
-    local: &mut [L],
-    out: &mut [O],
-    f: &(impl Fn(usize, &mut [L], &mut [O]) + Sync + Send),
-) {
-    fn split<L: Send, O: Send>(
-        blocks: &Blocks,
-        slots: (usize, usize),
-        local: &mut [L],
-        out: &mut [O],
-        f: &(impl Fn(usize, &mut [L], &mut [O]) + Sync + Send),
-    ) {
-        let (s0, s1) = slots;
-        if s1 <= s0 + 1 {
-            if s1 > s0 {
-                f(s0, local, out);
-            }
-            return;
-        }
-        let m = (s0 + s1) / 2;
-        let (la, lb) = local.split_at_mut((m - s0) * LOCAL_NODES);
-        let (oa, ob) = out.split_at_mut((blocks.start[m] - blocks.start[s0]) as usize);
-        #[cfg(feature = "rayon")]
-        rayon::join(|| split(blocks, (s0, m), la, oa, f), || split(blocks, (m, s1), lb, ob, f));
-        #[cfg(not(feature = "rayon"))]
-        {
-            split(blocks, (s0, m), la, oa, f);
-            split(blocks, (m, s1), lb, ob, f);
-        }
-    }
-    split(blocks, (0, blocks.pblocks.len()), local, out, f);
-}
-
 /// `(a(), b())`, the two run side by side with `rayon` (one after the other without it).
 #[inline]
 pub fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
