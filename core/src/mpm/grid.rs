@@ -59,6 +59,10 @@ pub struct Blocks {
     pub nslot: Vec<u32>,
     counts: Vec<u32>,
     block_of: Vec<u32>,
+    /// Per particle in block order: its base node's cell in the block ([`node_in_block`]), which
+    /// the cell-group passes sort by (computed here once, with the binning, instead of per pass).
+    pub cell: Vec<u8>,
+    cell_of: Vec<u8>,
 }
 
 impl Blocks {
@@ -77,6 +81,8 @@ impl Blocks {
             nslot: alloc::vec![NONE; total],
             counts: alloc::vec![0; total],
             block_of: Vec::new(),
+            cell: Vec::new(),
+            cell_of: Vec::new(),
         }
     }
 
@@ -140,14 +146,18 @@ impl Blocks {
         }
         self.counts.iter_mut().for_each(|c| *c = 0);
         self.block_of.clear();
+        self.cell_of.clear();
         let nb = self.nb;
         // Counts by runs of equal blocks (the particles arrive sorted by block at the start of an
         // environment step, and mostly stay so): incrementing `counts[id]` per particle chained
         // every increment through memory.
         let (mut run_id, mut run_n) = (0usize, 0u32);
         for base in bases {
-            let id = self.id(base.map(|c| c as usize / BLOCK));
+            let b = base.map(|c| c as usize / BLOCK);
+            let id = self.id(b);
             self.block_of.push(id as u32);
+            let o = [0, 1, 2].map(|a| base[a] as usize - BLOCK * b[a]);
+            self.cell_of.push(node_in_block(o) as u8);
             if id == run_id {
                 run_n += 1;
             } else {
@@ -174,6 +184,8 @@ impl Blocks {
         self.order.resize(self.block_of.len(), 0);
         self.rank.clear();
         self.rank.resize(self.block_of.len(), 0);
+        self.cell.clear();
+        self.cell.resize(self.block_of.len(), 0);
         // The write cursor of a run of equal blocks lives in a register (as the counts above).
         let (mut cur_id, mut cur) = (NONE, 0u32);
         for (p, &id) in self.block_of.iter().enumerate() {
@@ -185,6 +197,7 @@ impl Blocks {
             }
             self.order[cur as usize] = p as u32;
             self.rank[p] = cur;
+            self.cell[cur as usize] = self.cell_of[p];
             cur += 1;
         }
         // Node blocks: each particle block reaches itself and its +1 neighbours.
@@ -218,6 +231,8 @@ impl Blocks {
             + self.nslot.capacity()
             + self.counts.capacity()
             + self.block_of.capacity())
+            + self.cell.capacity()
+            + self.cell_of.capacity()
     }
 
     /// Number of live node-block nodes.
@@ -423,9 +438,12 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
         let bc = blocks.coords(blocks.pblocks[slot]);
         let mut counts = [0u16; BLOCK_NODES + 1];
         for j in j0..j1 {
-            let b = super::kernel::base_node(V3(xs[blocks.order[j] as usize]), inv_dx);
-            let o = [0, 1, 2].map(|a| b[a] as usize - BLOCK * bc[a]);
-            let c = node_in_block(o);
+            // The binning's cell of this particle: `xs` are the positions it binned.
+            let c = blocks.cell[j] as usize;
+            debug_assert_eq!(c, {
+                let b = super::kernel::base_node(V3(xs[blocks.order[j] as usize]), inv_dx);
+                node_in_block([0, 1, 2].map(|a| b[a] as usize - BLOCK * bc[a]))
+            });
             cell[j - j0] = c as u8;
             counts[c + 1] += 1;
         }
