@@ -7,6 +7,8 @@
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks4, node_in_local, CellGroup, CellKernel, LOCAL_NODES,
 };
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::grid::{gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
@@ -142,6 +144,191 @@ pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
     out
 }
 
+/// Lanes of a cell-pair group of the AVX-512 G2P gather ([`gather_pairs_chunk`]).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+const PAIR_LANES: usize = 16;
+
+/// [`gather_stencil_lanes`] for lanes whose base nodes are `off` or, where `shift[l]`, `off` plus
+/// one along z (two neighbouring cells in one register): a shifted lane reads nodes 1..4 of each
+/// window row instead of 0..3, and otherwise runs exactly the scalar recipe (same operations, same
+/// order), so every lane gets [`gather_stencil`]'s bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(always)]
+pub(crate) fn gather_stencil_lanes_shift<T: Real, const L: usize>(
+    st: &LaneStencil<T, L>,
+    win: &[[T; 3]; LOCAL_NODES],
+    off: [usize; 3],
+    shift: &[bool; L],
+    four_inv_dx: T,
+) -> [Gathered<T>; L] {
+    type Ln<T, const L: usize> = [T; L];
+    #[inline(always)]
+    fn lanes<T: Real, const L: usize>(f: impl Fn(usize) -> T) -> Ln<T, L> {
+        let mut o = [T::ZERO; L];
+        for (l, e) in o.iter_mut().enumerate() {
+            *e = f(l);
+        }
+        o
+    }
+    let two = T::from_f64(2.0);
+    let w = &st.w;
+    let kw: [Ln<T, L>; 2] = [w[2][1], lanes(|l| two * w[2][2][l])];
+    let jw: [Ln<T, L>; 2] = [w[1][1], lanes(|l| two * w[1][2][l])];
+    let iw: [Ln<T, L>; 2] = [w[0][1], lanes(|l| two * w[0][2][l])];
+    let z = [[T::ZERO; L]; 3];
+    let (mut v, mut ci, mut cj, mut ck) = (z, z, z, z);
+    for e in 0..3 {
+        let (mut ve, mut cie, mut cje, mut cke) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        for ii in 0..3 {
+            let (mut s, mut sj, mut sk) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+            for jj in 0..3 {
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                // The fourth node exists whenever a lane is shifted (off[2] ≤ 2 then); else any.
+                let n =
+                    [win[row][e], win[row + 1][e], win[row + 2][e], win[(row + 3).min(LOCAL_NODES - 1)][e]];
+                let mut a = [T::ZERO; L];
+                let mut b = [T::ZERO; L];
+                let mut c = [T::ZERO; L];
+                for l in 0..L {
+                    (a[l], b[l], c[l]) = if shift[l] { (n[1], n[2], n[3]) } else { (n[0], n[1], n[2]) };
+                }
+                for l in 0..L {
+                    let r = a[l] * w[2][0][l] + b[l] * w[2][1][l] + c[l] * w[2][2][l];
+                    let rk = b[l] * kw[0][l] + c[l] * kw[1][l];
+                    s[l] += r * w[1][jj][l];
+                    sk[l] += rk * w[1][jj][l];
+                    if jj > 0 {
+                        sj[l] += r * jw[jj - 1][l];
+                    }
+                }
+            }
+            for l in 0..L {
+                ve[l] += s[l] * w[0][ii][l];
+                cje[l] += sj[l] * w[0][ii][l];
+                cke[l] += sk[l] * w[0][ii][l];
+                if ii > 0 {
+                    cie[l] += s[l] * iw[ii - 1][l];
+                }
+            }
+        }
+        (v[e], ci[e], cj[e], ck[e]) = (ve, cie, cje, cke);
+    }
+    let cols = [ci, cj, ck];
+    let mut out = [Gathered::default(); L];
+    for (l, o) in out.iter_mut().enumerate() {
+        for r in 0..3 {
+            o.v.0[r] = v[r][l];
+            for col in 0..3 {
+                o.c.0[r][col] = (cols[col][r][l] - v[r][l] * st.fx[col][l]) * four_inv_dx;
+            }
+        }
+    }
+    out
+}
+
+/// Positions of `L` particles into lanes (not inlined: inside the AVX-512 code the compiler made
+/// these copies vector gathers, slower than the scalar moves).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(never)]
+fn lane_positions<const L: usize>(xs: &[[f32; 3]], order: &[u32], pos: &[usize; L], x: &mut [[f32; L]; 3]) {
+    for l in 0..L {
+        let p = order[pos[l]] as usize;
+        for a in 0..3 {
+            x[a][l] = xs[p][a];
+        }
+    }
+}
+
+/// One chunk of the G2P gather (entries `first..first + out.len()` in block order) in AVX-512
+/// registers: as [`for_cell_groups`] with [`GatherKernel`], but a group of [`PAIR_LANES`] lanes
+/// takes a cell's particles and, when they fit, those of the next cell along z (its lanes
+/// shifted, [`gather_stencil_lanes_shift`]): a cell holds 6.7 particles on average, so pairs fill
+/// a register about as well as single cells fill half of one. Per-particle results, so the
+/// grouping changes no bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gather_pairs_chunk(
+    blocks: &Blocks,
+    xs: &[[f32; 3]],
+    inv_dx: f32,
+    first: usize,
+    out: &mut [Gathered<f32>],
+    get: &impl Fn(usize) -> [f32; 3],
+    four_inv_dx: f32,
+) {
+    const MAX: usize = 4 * PARTICLE_CHUNK;
+    assert!(out.len() <= MAX, "G2P chunk of {} entries (at most {MAX})", out.len());
+    let mut win = [[0f32; 3]; LOCAL_NODES];
+    let mut cell = [0u8; MAX];
+    let mut sorted = [0u16; MAX];
+    let end = first + out.len();
+    let mut j0 = first;
+    let mut slot = 0;
+    while j0 < end {
+        slot = slot_of_rank(blocks, j0, slot);
+        let j1 = (blocks.start[slot + 1] as usize).min(end);
+        gather_window(blocks, slot, get, [0.0; 3], &mut win);
+        let bc = blocks.coords(blocks.pblocks[slot]);
+        let mut counts = [0u16; BLOCK_NODES + 1];
+        for j in j0..j1 {
+            let c = blocks.cell[j] as usize;
+            cell[j - j0] = c as u8;
+            counts[c + 1] += 1;
+        }
+        for c in 0..BLOCK_NODES {
+            counts[c + 1] += counts[c];
+        }
+        for j in j0..j1 {
+            let c = &mut counts[cell[j - j0] as usize];
+            sorted[*c as usize] = (j - j0) as u16;
+            *c += 1;
+        }
+        // counts[c] is now the end of cell c's run.
+        let len = j1 - j0;
+        let mut g0 = 0;
+        while g0 < len {
+            let c = cell[sorted[g0] as usize] as usize;
+            let run_end = counts[c] as usize;
+            let mut g1 = run_end.min(g0 + PAIR_LANES);
+            let na = g1 - g0;
+            // The next cell along z, when the whole of it fits beside this one.
+            if g1 == run_end
+                && c % BLOCK != BLOCK - 1
+                && g1 < len
+                && cell[sorted[g1] as usize] as usize == c + 1
+            {
+                let nb_end = counts[c + 1] as usize;
+                if nb_end - g0 <= PAIR_LANES {
+                    g1 = nb_end;
+                }
+            }
+            let n = g1 - g0;
+            let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
+            let mut pos = [0usize; PAIR_LANES];
+            let mut shift = [false; PAIR_LANES];
+            let mut base = [[0i32; PAIR_LANES]; 3];
+            for l in 0..PAIR_LANES {
+                let k = if l < n { l } else { 0 };
+                pos[l] = j0 + sorted[g0 + k] as usize;
+                shift[l] = k >= na;
+                for a in 0..3 {
+                    base[a][l] = (BLOCK * bc[a] + off[a]) as i32 + i32::from(a == 2 && shift[l]);
+                }
+            }
+            let mut x = [[0f32; PAIR_LANES]; 3];
+            lane_positions(xs, &blocks.order, &pos, &mut x);
+            let st = LaneStencil::new_with_base(&x, &base, inv_dx);
+            let res = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
+            for (l, r) in res.iter().enumerate().take(n) {
+                out[pos[l] - first] = *r;
+            }
+            g0 = g1;
+        }
+        j0 = j1;
+    }
+}
+
 /// Whether every entry is finite (all tested, no early exit).
 #[inline(always)]
 fn all_finite<T: Real>(a: &[T]) -> bool {
@@ -149,6 +336,7 @@ fn all_finite<T: Real>(a: &[T]) -> bool {
 }
 
 /// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
 const GATHER: usize = 32;
 
 /// G2P's gather as a [`for_cell_groups`] kernel.
@@ -177,16 +365,53 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.gathered.resize(n, Gathered::default());
         let xs = &state.x;
         let get = |i: usize| nodes[i].v.0;
-        for_cell_groups(
-            blocks,
-            xs,
-            k.inv_dx,
-            4 * PARTICLE_CHUNK,
-            &mut self.gathered,
-            [T::ZERO; 3],
-            get,
-            &GatherKernel { four_inv_dx },
-        );
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let paired = core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx512f");
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let paired = false;
+        if paired {
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            for_chunks(&mut self.gathered, 4 * PARTICLE_CHUNK, |ci, out| {
+                /// # Safety
+                /// `A` and `B` must be the same type.
+                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
+                    // SAFETY: the caller's promise.
+                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+                }
+                // SAFETY: T is f32 (checked above), so the casts only rename the element type;
+                // the CPU supports AVX-512F.
+                unsafe {
+                    let f = |t: T| *(&t as *const T).cast::<f32>();
+                    let get32 = |i: usize| *(&get(i) as *const [T; 3]).cast::<[f32; 3]>();
+                    let out32 = &mut *core::ptr::slice_from_raw_parts_mut(
+                        out.as_mut_ptr().cast::<Gathered<f32>>(),
+                        out.len(),
+                    );
+                    gather_pairs_chunk(
+                        blocks,
+                        cast(xs),
+                        f(k.inv_dx),
+                        ci * 4 * PARTICLE_CHUNK,
+                        out32,
+                        &get32,
+                        f(four_inv_dx),
+                    );
+                }
+                None::<()>
+            });
+        } else {
+            for_cell_groups(
+                blocks,
+                xs,
+                k.inv_dx,
+                4 * PARTICLE_CHUNK,
+                &mut self.gathered,
+                [T::ZERO; 3],
+                get,
+                &GatherKernel { four_inv_dx },
+            );
+        }
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         // Issues name the caller's particle index (the run order is the caller's when `perm` is
         // empty), the lowest one of the substep.
@@ -743,6 +968,80 @@ mod tests {
             unsafe { g2p_scatter_avx512(&mut got, &order, bc, &ins, &k) };
             for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
                 assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "AVX-512 node {i}");
+            }
+        }
+    }
+
+    /// The AVX-512 G2P gather with cell pairs gives every particle the bits of the cell-group
+    /// pass: runs shorter and longer than a register, cells with and without a neighbour along z
+    /// (one at the block's top, which must not pair with the next cell in the block's numbering),
+    /// pairs too big to share a register, and a chunk
+    /// boundary inside a block.
+    #[test]
+    fn paired_gather_matches_cell_groups_bits() {
+        let mut rng = Pcg32::new(3, 9);
+        let inv_dx = 16.0f32;
+        let four_inv_dx = 4.0 * inv_dx;
+        let mut xs = Vec::new();
+        let cells = [
+            ([4, 5, 4], 7),
+            ([4, 5, 5], 5),
+            // 14 + 3 lanes do not fit one register: (4, 5, 7) starts a group of its own.
+            ([4, 5, 6], 14),
+            ([4, 5, 7], 3),
+            // The next cell in the block's numbering after (4, 5, 7), but not its z neighbour.
+            ([4, 6, 4], 4),
+            ([5, 6, 7], 9),
+            ([6, 4, 4], 20),
+            ([6, 4, 5], 2),
+            ([9, 5, 6], 1),
+            ([9, 5, 7], 15),
+            ([8, 4, 4], 4),
+            ([8, 4, 5], 13),
+        ];
+        for (c, count) in cells {
+            for _ in 0..count {
+                xs.push([0, 1, 2].map(|a| (c[a] as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx));
+            }
+        }
+        for k in 0..15 {
+            let (i, j) = ((k * 11) % xs.len(), (k * 29 + 3) % xs.len());
+            xs.swap(i, j);
+        }
+        let mut blocks = Blocks::new(16);
+        blocks.rebuild(xs.iter().map(|x| crate::mpm::kernel::base_node(V3(*x), inv_dx)));
+        let nodes: Vec<[f32; 3]> =
+            (0..blocks.n_nodes()).map(|_| [0, 1, 2].map(|_| rng.range_f32(-2.0, 2.0))).collect();
+        let get = |i: usize| nodes[i];
+        let n = xs.len();
+        let mut want = alloc::vec![Gathered::default(); n];
+        for_cell_groups(
+            &blocks,
+            &xs,
+            inv_dx,
+            4 * PARTICLE_CHUNK,
+            &mut want,
+            [0.0; 3],
+            get,
+            &GatherKernel { four_inv_dx },
+        );
+        assert!(want.iter().all(|g| g.v.0[0] != 0.0));
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx512f") {
+            // One chunk, then two split inside a block.
+            for h in [n, n / 2 + 3] {
+                let mut got = alloc::vec![Gathered::default(); n];
+                let (a, b) = got.split_at_mut(h);
+                // SAFETY: the CPU supports AVX-512F (checked just above).
+                unsafe {
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, 0, a, &get, four_inv_dx);
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, h, b, &get, four_inv_dx);
+                }
+                for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(g.v.0.map(f32::to_bits), w.v.0.map(f32::to_bits), "v, entry {j}, split {h}");
+                    let c = |m: &M3<f32>| m.to_array().map(f32::to_bits);
+                    assert_eq!(c(&g.c), c(&w.c), "C, entry {j}, split {h}");
+                }
             }
         }
     }

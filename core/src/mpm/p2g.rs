@@ -11,7 +11,7 @@ use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
     LOCAL_NODES,
 };
-use super::kernel::{LaneStencil, Stencil};
+use super::kernel::Stencil;
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
@@ -159,6 +159,7 @@ unsafe fn p2g_block_avx512(
     dx: f32,
     inv_dx: f32,
 ) {
+    use super::kernel::LaneStencil;
     use core::arch::x86_64::*;
     *buf = [[0.0; 4]; LOCAL_NODES];
     let nodes = buf.as_mut_ptr().cast::<f32>();
