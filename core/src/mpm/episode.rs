@@ -165,8 +165,15 @@ impl<T: Real> Episode<T> {
             sim.times.order += w.lap();
             for s in 0..ns {
                 let (done, rest) = scratch.split_at_mut(s + 1);
-                rest[0].clone_from(&done[s]);
-                sim.substep_taped(&mut rest[0], start, end, s, (k - 1) * ns + s, Tape::Record(s))?;
+                sim.substep_taped(
+                    &mut rest[0],
+                    Some(&done[s]),
+                    start,
+                    end,
+                    s,
+                    (k - 1) * ns + s,
+                    Tape::Record(s),
+                )?;
             }
             let (lo, hi) = g_poses.split_at_mut(k);
             let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);

@@ -355,15 +355,21 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// Gather and advect every particle in place: first, in block order, velocity and `C` from
     /// each particle block's node window ([`gather_window`]), for the particles of one cell at a
     /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping and the
-    /// checks (the material pass left the plastic F in place).
-    pub(crate) fn g2p(&mut self, state: &mut State<T>, substep: usize) -> Result<(), MpmError> {
+    /// checks (the material pass left the plastic F in place). With `x_in` the positions before the
+    /// substep are read from it and `state.x` only receives the new ones.
+    pub(crate) fn g2p(
+        &mut self,
+        state: &mut State<T>,
+        x_in: Option<&[[T; 3]]>,
+        substep: usize,
+    ) -> Result<(), MpmError> {
         let (blocks, nodes) = (&self.blocks, &self.nodes);
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
         let n = state.len();
         self.gathered.resize(n, Gathered::default());
-        let xs = &state.x;
+        let xs = x_in.unwrap_or(&state.x[..]);
         let get = |i: usize| nodes[i].v.0;
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         let paired = core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
@@ -422,7 +428,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             for i in 0..xs.len() {
                 let p = ci * PARTICLE_CHUNK + i;
                 let Gathered { v, c } = gathered[rank[p] as usize];
-                let x = V3(xs[i]);
+                let x = V3(x_in.map_or(xs[i], |x| x[p]));
                 let moved = x + v.scale(k.dt);
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
                 // The material pass left the new F in place.

@@ -188,6 +188,16 @@ impl<T: Real> State<T> {
         }
     }
 
+    /// `n` particles, for a caller that writes every field: lengths change (new entries zero),
+    /// nothing else is touched.
+    pub(crate) fn resize_for(&mut self, n: usize) {
+        let z = T::ZERO;
+        self.x.resize(n, [z; 3]);
+        self.v.resize(n, [z; 3]);
+        self.f.resize(n, [z; 9]);
+        self.c.resize(n, [z; 9]);
+    }
+
     /// Number of particles.
     pub fn len(&self) -> usize {
         self.x.len()

@@ -405,8 +405,15 @@ impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
 impl<const N: usize, T: Real> Simulator<N, T> {
     /// Material points of every particle (in particle order; `cache` keeps them for the adjoint),
     /// [`LANES`] particles at a time in SIMD lanes ([`material_lanes`]): `f` holds each particle's
-    /// deformation gradient and becomes the new one (after plasticity) in place; `c` is `C`.
-    pub(crate) fn material_pass(&mut self, f: &mut [[T; 9]], c: &[[T; 9]], cache: bool) {
+    /// deformation gradient and becomes the new one (after plasticity) in place — or, with `f_in`,
+    /// `f_in` holds the old ones and `f` only receives the new; `c` is `C`.
+    pub(crate) fn material_pass(
+        &mut self,
+        f: &mut [[T; 9]],
+        f_in: Option<&[[T; 9]]>,
+        c: &[[T; 9]],
+        cache: bool,
+    ) {
         let n = f.len();
         let dt = self.k.dt;
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
@@ -424,7 +431,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             while g < fo.len() {
                 let w = (fo.len() - g).min(LANES);
                 let p0 = first + g;
-                rows_to_soa(&fo[g..g + w], identity, &mut fs);
+                match f_in {
+                    Some(fi) => rows_to_soa(&fi[p0..p0 + w], identity, &mut fs),
+                    None => rows_to_soa(&fo[g..g + w], identity, &mut fs),
+                }
                 rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
                 let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
                 let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
@@ -458,7 +468,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     }
 
     /// Scatter every particle block into its local buffer.
-    pub(crate) fn p2g(&mut self, state: &State<T>) {
+    pub(crate) fn p2g(&mut self, x: &[[T; 3]], v: &[[T; 3]]) {
         let blocks = &self.blocks;
         let affine = &self.affine;
         let (mass, dx, inv_dx) = (self.k.mass, self.k.dx, self.k.inv_dx);
@@ -466,7 +476,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         for_chunks(&mut self.local, LOCAL_NODES, |slot, buf| {
             let bc = blocks.coords(blocks.pblocks[slot]);
             let order = &blocks.order[blocks.start[slot] as usize..blocks.start[slot + 1] as usize];
-            p2g_slot(buf, order, bc, &state.x, &state.v, affine, mass, dx, inv_dx);
+            p2g_slot(buf, order, bc, x, v, affine, mass, dx, inv_dx);
             None::<Issue>
         });
     }

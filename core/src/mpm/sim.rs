@@ -544,10 +544,12 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     }
 
     /// Everything of a substep up to (not including) G2P; the particles' F becomes the new one (after
-    /// plasticity) in place.
+    /// plasticity) in place, or, with `src`, the substep reads the particles from `src` and `state`
+    /// only receives F.
     fn prepare(
         &mut self,
         state: &mut State<T>,
+        src: Option<&State<T>>,
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
         s: usize,
@@ -557,19 +559,23 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let mut w = Watch::start();
         // Binning (serial) runs beside the material pass (parallel): they read different fields.
         let mut blocks = core::mem::take(&mut self.blocks);
-        let State { x, f, c, .. } = state;
+        let State { x, v, f, c } = state;
+        let (x, v, c, f_in) = match src {
+            Some(s) => (&s.x[..], &s.v[..], &s.c[..], Some(&s.f[..])),
+            None => (&x[..], &v[..], &c[..], None),
+        };
         let (bin, ()) = join(
             || {
                 let mut w = Watch::start();
                 blocks.rebuild(x.iter().map(|x| base_node(V3(*x), inv_dx)));
                 w.lap()
             },
-            || self.material_pass(f, c, tape != Tape::Off),
+            || self.material_pass(f, f_in, c, tape != Tape::Off),
         );
         self.blocks = blocks;
         self.times.bin += bin;
         self.times.material += w.lap();
-        self.p2g(state);
+        self.p2g(x, v);
         self.times.p2g += w.lap();
         self.set_poses(start, end, s);
         self.grid_update();
@@ -585,22 +591,29 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         s: usize,
         global: usize,
     ) -> Result<(), MpmError> {
-        self.substep_taped(state, start, end, s, global, Tape::Off)
+        self.substep_taped(state, None, start, end, s, global, Tape::Off)
     }
 
-    /// One substep in place, optionally recording its material points on the tape.
+    /// One substep, optionally recording its material points on the tape: in place, or from `src`
+    /// into `state` (every field of `state` is written; the recompute keeps each substep's state in
+    /// a buffer of its own, and copying it there first cost a full read and write of the state).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn substep_taped(
         &mut self,
         state: &mut State<T>,
+        src: Option<&State<T>>,
         start: &[ColliderPose<T>],
         end: &[ColliderPose<T>],
         s: usize,
         global: usize,
         tape: Tape,
     ) -> Result<(), MpmError> {
-        self.prepare(state, start, end, s, tape);
+        if let Some(src) = src {
+            state.resize_for(src.len());
+        }
+        self.prepare(state, src, start, end, s, tape);
         let mut w = Watch::start();
-        let r = self.g2p(state, global);
+        let r = self.g2p(state, src.map(|s| &s.x[..]), global);
         self.times.g2p += w.lap();
         if let Tape::Record(t) = tape {
             self.swap_tape(t);

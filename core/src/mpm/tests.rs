@@ -536,3 +536,75 @@ fn caller_particle_order_is_only_a_labelling() {
     let dw = worst(&end.x, &end_w.x);
     assert!(dw > 1e-6, "materials matter: {dw}");
 }
+
+/// The recompute runs each substep from one buffer into the next instead of copying the state and
+/// stepping it in place: every output bit, the tape and the error of a bad particle must be the
+/// in-place substep's, whatever the destination held before.
+#[test]
+fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
+    let params = Params { gravity: [0.0, -300.0, 0.0], substeps: 4, ..Params::default() };
+    let x = block_particles::<f32>([0.5, 0.2, 0.5], [0.2, 0.1, 0.2], 3000, 21);
+    let n = x.len();
+    // Low yield stress and random F and C, so groups take the yielded branch; a box presses the top.
+    let mat = Material { yield_stress: 20.0, ..Material::default() };
+    let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.08, 0.03, 0.08) }, friction: 0.9 };
+    let mut sim =
+        Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
+    let (start, end) =
+        ([pose::<f32>([0.5, 0.34, 0.5], Quat::IDENTITY)], [pose([0.5, 0.30, 0.5], Quat::IDENTITY)]);
+    let mut rng = Pcg32::new(5, 5);
+    let mut s = State::at_rest(x);
+    for p in 0..n {
+        s.v[p] = [0.0, -0.5, 0.0].map(|b| b + 0.2 * (rng.uniform_f32() - 0.5));
+        for e in s.c[p].iter_mut() {
+            *e = 4.0 * (rng.uniform_f32() - 0.5);
+        }
+        for e in s.f[p].iter_mut() {
+            *e += 0.1 * (rng.uniform_f32() - 0.5);
+        }
+    }
+    let bits = |s: &State<f32>| -> Vec<u32> {
+        let flat = |v: &[f32]| v.iter().map(|e| e.to_bits()).collect::<Vec<_>>();
+        [
+            flat(s.x.as_flattened()),
+            flat(s.v.as_flattened()),
+            flat(s.f.as_flattened()),
+            flat(s.c.as_flattened()),
+        ]
+        .concat()
+    };
+    let tape_bits = |sim: &Simulator<32>, t: usize| -> Vec<u32> {
+        sim.tape_mp[t]
+            .iter()
+            .flat_map(|t| t.svd.u.as_flattened().as_flattened().iter().chain(t.svd.sigma.as_flattened()))
+            .chain(sim.tape_affine[t].iter().flat_map(|a| a.0.as_flattened()))
+            .map(|e| e.to_bits())
+            .collect()
+    };
+    // A destination of the wrong size first, then one full of NaN: nothing of it may survive.
+    let mut dst = State::<f32>::zeros(7);
+    let mut yielded = false;
+    for sub in 0..params.substeps {
+        sim.substep_taped(&mut dst, Some(&s), &start, &end, sub, sub, sim::Tape::Record(0)).unwrap();
+        sim.substep_taped(&mut s, None, &start, &end, sub, sub, sim::Tape::Record(1)).unwrap();
+        assert!(bits(&dst) == bits(&s), "substep {sub}: states differ");
+        assert!(tape_bits(&sim, 0) == tape_bits(&sim, 1), "substep {sub}: tapes differ");
+        yielded |= sim.tape_mp[1].iter().any(|t| {
+            (0..LANES).any(|l| {
+                let sigma = real::V3([0, 1, 2].map(|i| t.svd.sigma[i][l]));
+                constitutive::yields(sigma, &sim.lame[0])
+            })
+        });
+        dst = State::zeros(n);
+        dst.x.iter_mut().chain(dst.v.iter_mut()).for_each(|e| *e = [f32::NAN; 3]);
+        dst.f.iter_mut().chain(dst.c.iter_mut()).for_each(|e| *e = [f32::NAN; 9]);
+    }
+    assert!(yielded, "no material point yielded: the scene does not test plasticity");
+    // A particle gone bad gives the same error either way.
+    s.v[1234] = [f32::NAN; 3];
+    let e_oop = sim.substep_taped(&mut dst, Some(&s), &start, &end, 0, 9, sim::Tape::Off).unwrap_err();
+    let e_in = sim.substep(&mut s, &start, &end, 0, 9).unwrap_err();
+    assert_eq!(alloc::format!("{e_oop:?}"), alloc::format!("{e_in:?}"));
+    // (The NaN spreads through the grid, so the lowest index hit is a neighbour's.)
+    assert!(matches!(e_in, MpmError::NonFinite { substep: 9, .. }), "{e_in:?}");
+}
