@@ -428,7 +428,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             for i in 0..xs.len() {
                 let p = ci * PARTICLE_CHUNK + i;
                 let Gathered { v, c } = gathered[rank[p] as usize];
-                let x = V3(x_in.map_or(xs[i], |x| x[p]));
+                let x = V3(match x_in {
+                    Some(x_in) => x_in[p],
+                    None => xs[i],
+                });
                 let moved = x + v.scale(k.dt);
                 let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
                 // The material pass left the new F in place.

@@ -576,7 +576,10 @@ fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
     let tape_bits = |sim: &Simulator<32>, t: usize| -> Vec<u32> {
         sim.tape_mp[t]
             .iter()
-            .flat_map(|t| t.svd.u.as_flattened().as_flattened().iter().chain(t.svd.sigma.as_flattened()))
+            .flat_map(|t| {
+                let (u, v) = (t.svd.u.as_flattened().as_flattened(), t.svd.v.as_flattened().as_flattened());
+                u.iter().chain(t.svd.sigma.as_flattened()).chain(v)
+            })
             .chain(sim.tape_affine[t].iter().flat_map(|a| a.0.as_flattened()))
             .map(|e| e.to_bits())
             .collect()
