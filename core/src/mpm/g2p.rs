@@ -8,10 +8,10 @@ use super::grid::{
     for_cell_groups, for_chunks, for_chunks4, node_in_local, CellGroup, CellKernel, LOCAL_NODES,
 };
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-use super::grid::{gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
+use super::grid::{for_ranges, gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
-use super::sim::{Issue, Simulator, PARTICLE_CHUNK};
+use super::sim::{Consts, Issue, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
 
 /// Velocity and affine field a particle gathers from the grid.
@@ -239,8 +239,8 @@ fn lane_positions<const L: usize>(xs: &[[f32; 3]], order: &[u32], pos: &[usize; 
     }
 }
 
-/// One chunk of the G2P gather (entries `first..first + out.len()` in block order) in AVX-512
-/// registers: as [`for_cell_groups`] with [`GatherKernel`], but a group of [`PAIR_LANES`] lanes
+/// One chunk of the G2P gather (entries `first..first + len` in block order) in AVX-512 registers,
+/// handing each entry's result to `emit(rank, gathered)`: as [`for_cell_groups`] with [`GatherKernel`], but a group of [`PAIR_LANES`] lanes
 /// takes a cell's particles and, when they fit, those of the next cell along z (its lanes
 /// shifted, [`gather_stencil_lanes_shift`]): a cell holds 6.7 particles on average, so pairs fill
 /// a register about as well as single cells fill half of one. Per-particle results, so the
@@ -253,16 +253,17 @@ unsafe fn gather_pairs_chunk(
     xs: &[[f32; 3]],
     inv_dx: f32,
     first: usize,
-    out: &mut [Gathered<f32>],
+    len: usize,
     get: &impl Fn(usize) -> [f32; 3],
     four_inv_dx: f32,
+    emit: &mut impl FnMut(usize, Gathered<f32>),
 ) {
     const MAX: usize = 4 * PARTICLE_CHUNK;
-    assert!(out.len() <= MAX, "G2P chunk of {} entries (at most {MAX})", out.len());
+    assert!(len <= MAX, "G2P chunk of {len} entries (at most {MAX})");
     let mut win = [[0f32; 3]; LOCAL_NODES];
     let mut cell = [0u8; MAX];
     let mut sorted = [0u16; MAX];
-    let end = first + out.len();
+    let end = first + len;
     let mut j0 = first;
     let mut slot = 0;
     while j0 < end {
@@ -321,7 +322,7 @@ unsafe fn gather_pairs_chunk(
             let st = LaneStencil::new_with_base(&x, &base, inv_dx);
             let res = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
             for (l, r) in res.iter().enumerate().take(n) {
-                out[pos[l] - first] = *r;
+                emit(pos[l], *r);
             }
             g0 = g1;
         }
@@ -333,6 +334,39 @@ unsafe fn gather_pairs_chunk(
 #[inline(always)]
 fn all_finite<T: Real>(a: &[T]) -> bool {
     a.iter().fold(true, |acc, e| acc & e.is_finite())
+}
+
+/// G2P's particle half for one particle: the new position (advected with the gathered velocity,
+/// then clamped) and, when the particle breaks the checks, what the issue reports (`Some(None)`:
+/// a non-finite position, velocity, `C` or `F`; `Some(Some(bits))`: a CFL violation of
+/// `f32::from_bits(bits)` cells). The one recipe both G2P paths run, so they agree bit for bit.
+#[inline(always)]
+fn advect<T: Real>(
+    k: &Consts<T>,
+    limit: T,
+    x: [T; 3],
+    g: &Gathered<T>,
+    f: &[T; 9],
+) -> ([T; 3], Option<Option<u32>>) {
+    let v = g.v;
+    let moved = V3(x) + v.scale(k.dt);
+    let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
+    let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
+    // Every entry tested, without branches (so it vectorises): the same verdict as the
+    // short-circuit chain.
+    let finite = all_finite(&xn.0)
+        & all_finite(&v.0)
+        & all_finite(g.c.0.as_flattened())
+        & all_finite(f)
+        & all_finite(&moved.0);
+    let flag = if !finite {
+        Some(None)
+    } else if cells > limit {
+        Some(Some((cells.to_f64() as f32).to_bits()))
+    } else {
+        None
+    };
+    (xn.0, flag)
 }
 
 /// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
@@ -352,12 +386,141 @@ impl<T: Real> CellKernel<T, [T; 3], Gathered<T>> for GatherKernel<T> {
 }
 
 impl<const N: usize, T: Real> Simulator<N, T> {
-    /// Gather and advect every particle in place: first, in block order, velocity and `C` from
-    /// each particle block's node window ([`gather_window`]), for the particles of one cell at a
-    /// time in SIMD lanes ([`for_cell_groups`]); then, in particle order, advection, clamping and the
-    /// checks (the material pass left the plastic F in place). With `x_in` the positions before the
-    /// substep are read from it and `state.x` only receives the new ones.
+    /// Gather and advect every particle in place: velocity and `C` from each particle block's node
+    /// window ([`gather_window`]), for the particles of one cell at a time in SIMD lanes; then
+    /// advection, clamping and the checks (the material pass left the plastic F in place). With
+    /// `x_in` the positions before the substep are read from it and `state.x` only receives the new
+    /// ones. With f32 on AVX-512 both halves run in one pass ([`Simulator::g2p_fused`]); otherwise
+    /// in two ([`Simulator::g2p_two_pass`]). Same bits either way.
     pub(crate) fn g2p(
+        &mut self,
+        state: &mut State<T>,
+        x_in: Option<&[[T; 3]]>,
+        substep: usize,
+    ) -> Result<(), MpmError> {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx512f")
+            && !self.g2p_two_pass
+        {
+            return self.g2p_fused(state, x_in, substep);
+        }
+        self.g2p_two_pass(state, x_in, substep)
+    }
+
+    /// G2P in one pass (f32, AVX-512): the particles of each cell group ([`gather_pairs_chunk`]) are
+    /// advected and checked as soon as their velocity and `C` are gathered, while those are in
+    /// registers, instead of being stored in block order and read back by a second pass in particle
+    /// order. In place, the old positions move to a scratch buffer first (a swap, no copy), so the
+    /// pass reads them there and writes every particle's new one into `state.x`.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    fn g2p_fused(
+        &mut self,
+        state: &mut State<T>,
+        x_in: Option<&[[T; 3]]>,
+        substep: usize,
+    ) -> Result<(), MpmError> {
+        /// Destinations written through raw pointers: chunks of block order write the particles
+        /// `blocks.order[j]` of their own ranks `j`, which a permutation keeps disjoint.
+        struct Out<T> {
+            x: *mut [T; 3],
+            v: *mut [T; 3],
+            c: *mut [T; 9],
+        }
+        // SAFETY: the pointers are only written at disjoint indices (see above).
+        unsafe impl<T> Sync for Out<T> {}
+        // SAFETY: as above.
+        unsafe impl<T> Send for Out<T> {}
+        impl<T> Out<T> {
+            /// # Safety
+            /// `p` must be in bounds of the destinations and written by no other thread.
+            unsafe fn write(&self, p: usize, x: [T; 3], v: [T; 3], c: [T; 9]) {
+                // SAFETY: the caller's promise.
+                unsafe {
+                    self.x.add(p).write(x);
+                    self.v.add(p).write(v);
+                    self.c.add(p).write(c);
+                }
+            }
+        }
+        let n = state.len();
+        if x_in.is_none() {
+            core::mem::swap(&mut state.x, &mut self.x_old);
+            state.x.resize(n, [T::ZERO; 3]);
+        }
+        let xs: &[[T; 3]] = match x_in {
+            Some(x) => x,
+            None => &self.x_old,
+        };
+        let (blocks, nodes, perm) = (&self.blocks, &self.nodes, &self.order.perm[..]);
+        let State { x, v, f, c } = state;
+        assert!(
+            xs.len() == n
+                && x.len() == n
+                && v.len() == n
+                && f.len() == n
+                && c.len() == n
+                && blocks.order.len() == n,
+            "G2P of {n} particles: state or binning of another size"
+        );
+        let out = Out { x: x.as_mut_ptr(), v: v.as_mut_ptr(), c: c.as_mut_ptr() };
+        let fs = &f[..];
+        let k = self.k;
+        let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
+        let limit = T::from_f64(f64::from(self.params.cfl));
+        let chunk = 4 * PARTICLE_CHUNK;
+        let issue = for_ranges(n, chunk, |ci| {
+            /// # Safety
+            /// `A` and `B` must be the same type.
+            unsafe fn cast<A, B>(s: &[A]) -> &[B] {
+                // SAFETY: the caller's promise.
+                unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+            }
+            let mut first: Option<Issue> = None;
+            let mut emit = |j: usize, g: Gathered<f32>| {
+                let p = blocks.order[j] as usize;
+                assert!(p < n, "binning names particle {p} of {n}");
+                // SAFETY: T is f32 (checked by the caller), so this only renames the type.
+                let g = unsafe { *(&g as *const Gathered<f32>).cast::<Gathered<T>>() };
+                let (xn, flag) = advect(&k, limit, xs[p], &g, &fs[p]);
+                if let Some(cfl_bits) = flag {
+                    let is = Issue { particle: perm.get(p).map_or(p, |&q| q as usize), cfl_bits };
+                    if first.is_none_or(|f| is < f) {
+                        first = Some(is);
+                    }
+                }
+                // SAFETY: p < n, the length of each destination (asserted above); no other chunk
+                // writes particle p (`Out`).
+                unsafe { out.write(p, xn, g.v.0, g.c.to_array()) };
+            };
+            let j0 = ci * chunk;
+            // SAFETY: T is f32 (checked by the caller), so the casts only rename the element type;
+            // the CPU supports AVX-512F (checked by the caller).
+            unsafe {
+                let f = |t: T| *(&t as *const T).cast::<f32>();
+                let get32 = |i: usize| *(&nodes[i].v.0 as *const [T; 3]).cast::<[f32; 3]>();
+                gather_pairs_chunk(
+                    blocks,
+                    cast(xs),
+                    f(k.inv_dx),
+                    j0,
+                    chunk.min(n - j0),
+                    &get32,
+                    f(four_inv_dx),
+                    &mut emit,
+                );
+            }
+            first
+        });
+        match issue {
+            Some(is) => Err(is.into_error(substep, self.params.cfl)),
+            None => Ok(()),
+        }
+    }
+
+    /// G2P in two passes: the gather in block order, cell groups in SIMD lanes
+    /// ([`for_cell_groups`]), into `gathered`; then, in particle order, the advection and checks.
+    pub(crate) fn g2p_two_pass(
         &mut self,
         state: &mut State<T>,
         x_in: Option<&[[T; 3]]>,
@@ -371,53 +534,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         self.gathered.resize(n, Gathered::default());
         let xs = x_in.unwrap_or(&state.x[..]);
         let get = |i: usize| nodes[i].v.0;
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        let paired = core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
-            && std::is_x86_feature_detected!("avx512f");
-        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
-        let paired = false;
-        if paired {
-            #[cfg(all(feature = "std", target_arch = "x86_64"))]
-            for_chunks(&mut self.gathered, 4 * PARTICLE_CHUNK, |ci, out| {
-                /// # Safety
-                /// `A` and `B` must be the same type.
-                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
-                    // SAFETY: the caller's promise.
-                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
-                }
-                // SAFETY: T is f32 (checked above), so the casts only rename the element type;
-                // the CPU supports AVX-512F.
-                unsafe {
-                    let f = |t: T| *(&t as *const T).cast::<f32>();
-                    let get32 = |i: usize| *(&get(i) as *const [T; 3]).cast::<[f32; 3]>();
-                    let out32 = &mut *core::ptr::slice_from_raw_parts_mut(
-                        out.as_mut_ptr().cast::<Gathered<f32>>(),
-                        out.len(),
-                    );
-                    gather_pairs_chunk(
-                        blocks,
-                        cast(xs),
-                        f(k.inv_dx),
-                        ci * 4 * PARTICLE_CHUNK,
-                        out32,
-                        &get32,
-                        f(four_inv_dx),
-                    );
-                }
-                None::<()>
-            });
-        } else {
-            for_cell_groups(
-                blocks,
-                xs,
-                k.inv_dx,
-                4 * PARTICLE_CHUNK,
-                &mut self.gathered,
-                [T::ZERO; 3],
-                get,
-                &GatherKernel { four_inv_dx },
-            );
-        }
+        for_cell_groups(
+            blocks,
+            xs,
+            k.inv_dx,
+            4 * PARTICLE_CHUNK,
+            &mut self.gathered,
+            [T::ZERO; 3],
+            get,
+            &GatherKernel { four_inv_dx },
+        );
         let (gathered, rank) = (&self.gathered, &blocks.rank);
         // Issues name the caller's particle index (the run order is the caller's when `perm` is
         // empty), the lowest one of the substep.
@@ -427,37 +553,20 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             let mut first: Option<Issue> = None;
             for i in 0..xs.len() {
                 let p = ci * PARTICLE_CHUNK + i;
-                let Gathered { v, c } = gathered[rank[p] as usize];
-                let x = V3(match x_in {
+                let x = match x_in {
                     Some(x_in) => x_in[p],
                     None => xs[i],
-                });
-                let moved = x + v.scale(k.dt);
-                let xn = V3(moved.0.map(|e| e.min(k.hi).max(k.lo)));
-                // The material pass left the new F in place.
-                let f = M3::from_array(fs[i]);
-                let cells = v.0.iter().fold(T::ZERO, |a, e| a.max(e.abs())) * k.dt * k.inv_dx;
-                // Every entry tested, without branches (so it vectorises): the same verdict as
-                // the short-circuit chain.
-                let finite = all_finite(&xn.0)
-                    & all_finite(&v.0)
-                    & all_finite(c.0.as_flattened())
-                    & all_finite(f.0.as_flattened())
-                    & all_finite(&moved.0);
-                if !finite || cells > limit {
-                    let q = perm.get(p).map_or(p, |&q| q as usize);
-                    let is = if finite {
-                        Issue { particle: q, cfl_bits: Some((cells.to_f64() as f32).to_bits()) }
-                    } else {
-                        Issue { particle: q, cfl_bits: None }
-                    };
+                };
+                let (xn, flag) = advect(&k, limit, x, &gathered[rank[p] as usize], &fs[i]);
+                if let Some(cfl_bits) = flag {
+                    let is = Issue { particle: perm.get(p).map_or(p, |&q| q as usize), cfl_bits };
                     if first.is_none_or(|f| is < f) {
                         first = Some(is);
                     }
                 }
-                xs[i] = xn.0;
-                vs[i] = v.0;
-                cs[i] = c.to_array();
+                xs[i] = xn;
+                vs[i] = gathered[rank[p] as usize].v.0;
+                cs[i] = gathered[rank[p] as usize].c.to_array();
             }
             first
         });
@@ -1040,11 +1149,12 @@ mod tests {
             // One chunk, then two split inside a block.
             for h in [n, n / 2 + 3] {
                 let mut got = alloc::vec![Gathered::default(); n];
-                let (a, b) = got.split_at_mut(h);
                 // SAFETY: the CPU supports AVX-512F (checked just above).
                 unsafe {
-                    gather_pairs_chunk(&blocks, &xs, inv_dx, 0, a, &get, four_inv_dx);
-                    gather_pairs_chunk(&blocks, &xs, inv_dx, h, b, &get, four_inv_dx);
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, 0, h, &get, four_inv_dx, &mut |j, g| got[j] = g);
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, h, n - h, &get, four_inv_dx, &mut |j, g| {
+                        got[j] = g
+                    });
                 }
                 for (j, (g, w)) in got.iter().zip(&want).enumerate() {
                     assert_eq!(g.v.0.map(f32::to_bits), w.v.0.map(f32::to_bits), "v, entry {j}, split {h}");

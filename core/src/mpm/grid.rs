@@ -545,6 +545,26 @@ where
     }
 }
 
+/// Run `f(chunk_index)` for the chunks `0..n.div_ceil(chunk)` of `n` items, in parallel with
+/// `rayon`, for passes that write through their own indexing; the smallest error, as
+/// [`for_chunks`].
+#[inline]
+pub fn for_ranges<E: Send + Ord, F>(n: usize, chunk: usize, f: F) -> Option<E>
+where
+    F: Fn(usize) -> Option<E> + Sync + Send,
+{
+    let count = n.div_ceil(chunk);
+    #[cfg(feature = "rayon")]
+    {
+        use rayon::prelude::*;
+        (0..count).into_par_iter().filter_map(f).min()
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        (0..count).filter_map(f).min()
+    }
+}
+
 /// Like [`for_chunks`] over two arrays chunked in lock-step.
 #[inline]
 pub fn for_chunks2<A: Send, B: Send, E: Send + Ord, F>(

@@ -97,8 +97,14 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_particles: Vec<V3<T>>,
     /// P2G adjoint's grid side per particle, in block order.
     pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
-    /// G2P's gathered velocity and `C`, in block order.
+    /// G2P's gathered velocity and `C`, in block order (the two-pass G2P).
     pub(crate) gathered: Vec<Gathered<T>>,
+    /// The positions before the substep while the one-pass G2P writes the new ones in place.
+    #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
+    pub(crate) x_old: Vec<[T; 3]>,
+    /// Run G2P in two passes even where the one-pass version runs (tests compare the two).
+    #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
+    pub(crate) g2p_two_pass: bool,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
@@ -395,6 +401,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
             gathered: Vec::new(),
+            x_old: Vec::new(),
+            g2p_two_pass: false,
             scatter_adj: Vec::new(),
             times: StageTimes::default(),
             tape_affine: Vec::new(),

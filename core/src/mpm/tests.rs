@@ -611,3 +611,63 @@ fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
     // (The NaN spreads through the grid, so the lowest index hit is a neighbour's.)
     assert!(matches!(e_in, MpmError::NonFinite { substep: 9, .. }), "{e_in:?}");
 }
+
+/// G2P runs in one pass where it can (f32, AVX-512: each cell group advected as soon as it is
+/// gathered) and in two elsewhere (wasm, other CPUs): states and errors must agree bit for bit.
+#[test]
+fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
+    let params = Params { gravity: [0.0, -300.0, 0.0], substeps: 3, ..Params::default() };
+    let x = block_particles::<f32>([0.5, 0.2, 0.5], [0.2, 0.1, 0.2], 3000, 22);
+    let n = x.len();
+    let mat = Material { yield_stress: 20.0, ..Material::default() };
+    let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.08, 0.03, 0.08) }, friction: 0.9 };
+    let mut sim =
+        Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
+    let (start, end) =
+        ([pose::<f32>([0.5, 0.34, 0.5], Quat::IDENTITY)], [pose([0.5, 0.30, 0.5], Quat::IDENTITY)]);
+    let mut rng = Pcg32::new(6, 6);
+    let mut a = State::at_rest(x);
+    for p in 0..n {
+        a.v[p] = [0.0, -0.5, 0.0].map(|b| b + 0.2 * (rng.uniform_f32() - 0.5));
+        for e in a.c[p].iter_mut() {
+            *e = 4.0 * (rng.uniform_f32() - 0.5);
+        }
+    }
+    let bits = |s: &State<f32>| -> Vec<u32> {
+        [s.x.as_flattened(), s.v.as_flattened(), s.f.as_flattened(), s.c.as_flattened()]
+            .concat()
+            .iter()
+            .map(|e| e.to_bits())
+            .collect()
+    };
+    let mut b = a.clone();
+    let step = |sim: &mut Simulator<32>, s: &mut State<f32>, two: bool, sub: usize| {
+        sim.g2p_two_pass = two;
+        sim.substep(s, &start, &end, sub, sub)
+    };
+    for sub in 0..params.substeps {
+        step(&mut sim, &mut a, false, sub).unwrap();
+        step(&mut sim, &mut b, true, sub).unwrap();
+        assert!(bits(&a) == bits(&b), "substep {sub}: states differ");
+    }
+    // A non-finite particle and a CFL violation give the same error either way, naming the particle:
+    // it flies alone (nothing shares its nodes), and block order is not particle order, so only a
+    // pass that maps ranks back to particles names it.
+    for (bad, cfl) in [([f32::NAN, 0.0, 0.0], false), ([3e4, 0.0, 0.0], true)] {
+        let (mut a, mut b) = (a.clone(), b.clone());
+        for s in [&mut a, &mut b] {
+            s.x[1234] = [0.2, 0.5, 0.2];
+            s.v[1234] = bad;
+        }
+        let ea = step(&mut sim, &mut a, false, 0).unwrap_err();
+        let eb = step(&mut sim, &mut b, true, 0).unwrap_err();
+        assert!(sim.blocks.order.iter().position(|&p| p == 1234) != Some(1234));
+        assert_eq!(alloc::format!("{ea:?}"), alloc::format!("{eb:?}"));
+        match ea {
+            MpmError::Cfl { particle, .. } if cfl => assert_eq!(particle, 1234),
+            MpmError::NonFinite { particle, .. } if !cfl => assert_eq!(particle, 1234),
+            e => panic!("unexpected {e:?}"),
+        }
+        assert!(bits(&a) == bits(&b), "states after the error differ");
+    }
+}
