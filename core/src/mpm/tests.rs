@@ -537,22 +537,24 @@ fn caller_particle_order_is_only_a_labelling() {
     assert!(dw > 1e-6, "materials matter: {dw}");
 }
 
-/// The recompute runs each substep from one buffer into the next instead of copying the state and
-/// stepping it in place: every output bit, the tape and the error of a bad particle must be the
-/// in-place substep's, whatever the destination held before.
-#[test]
-fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
-    let params = Params { gravity: [0.0, -300.0, 0.0], substeps: 4, ..Params::default() };
-    let x = block_particles::<f32>([0.5, 0.2, 0.5], [0.2, 0.1, 0.2], 3000, 21);
+/// A 3000-particle block of dough with a low yield stress and random velocity, `C` and `F` (so
+/// material groups take the yielded branch), pressed by a box from above: the simulator, the box's
+/// poses at the start and end of the step, and the state.
+#[allow(clippy::type_complexity)]
+fn pressed_block(
+    substeps: usize,
+    seed: u64,
+    rng_seed: u64,
+) -> (Params, Simulator<32>, [ColliderPose<f32>; 1], [ColliderPose<f32>; 1], State<f32>) {
+    let params = Params { gravity: [0.0, -300.0, 0.0], substeps, ..Params::default() };
+    let x = block_particles::<f32>([0.5, 0.2, 0.5], [0.2, 0.1, 0.2], 3000, seed);
     let n = x.len();
-    // Low yield stress and random F and C, so groups take the yielded branch; a box presses the top.
     let mat = Material { yield_stress: 20.0, ..Material::default() };
     let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.08, 0.03, 0.08) }, friction: 0.9 };
-    let mut sim =
-        Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
+    let sim = Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
     let (start, end) =
         ([pose::<f32>([0.5, 0.34, 0.5], Quat::IDENTITY)], [pose([0.5, 0.30, 0.5], Quat::IDENTITY)]);
-    let mut rng = Pcg32::new(5, 5);
+    let mut rng = Pcg32::new(rng_seed, rng_seed);
     let mut s = State::at_rest(x);
     for p in 0..n {
         s.v[p] = [0.0, -0.5, 0.0].map(|b| b + 0.2 * (rng.uniform_f32() - 0.5));
@@ -563,6 +565,16 @@ fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
             *e += 0.1 * (rng.uniform_f32() - 0.5);
         }
     }
+    (params, sim, start, end, s)
+}
+
+/// The recompute runs each substep from one buffer into the next instead of copying the state and
+/// stepping it in place: every output bit, the tape and the error of a bad particle must be the
+/// in-place substep's, whatever the destination held before.
+#[test]
+fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
+    let (params, mut sim, start, end, mut s) = pressed_block(4, 21, 5);
+    let n = s.len();
     let bits = |s: &State<f32>| -> Vec<u32> {
         let flat = |v: &[f32]| v.iter().map(|e| e.to_bits()).collect::<Vec<_>>();
         [
@@ -616,23 +628,7 @@ fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
 /// gathered) and in two elsewhere (wasm, other CPUs): states and errors must agree bit for bit.
 #[test]
 fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
-    let params = Params { gravity: [0.0, -300.0, 0.0], substeps: 3, ..Params::default() };
-    let x = block_particles::<f32>([0.5, 0.2, 0.5], [0.2, 0.1, 0.2], 3000, 22);
-    let n = x.len();
-    let mat = Material { yield_stress: 20.0, ..Material::default() };
-    let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.08, 0.03, 0.08) }, friction: 0.9 };
-    let mut sim =
-        Simulator::<32>::new(params, alloc::vec![mat], alloc::vec![tool], alloc::vec![0; n]).unwrap();
-    let (start, end) =
-        ([pose::<f32>([0.5, 0.34, 0.5], Quat::IDENTITY)], [pose([0.5, 0.30, 0.5], Quat::IDENTITY)]);
-    let mut rng = Pcg32::new(6, 6);
-    let mut a = State::at_rest(x);
-    for p in 0..n {
-        a.v[p] = [0.0, -0.5, 0.0].map(|b| b + 0.2 * (rng.uniform_f32() - 0.5));
-        for e in a.c[p].iter_mut() {
-            *e = 4.0 * (rng.uniform_f32() - 0.5);
-        }
-    }
+    let (params, mut sim, start, end, mut a) = pressed_block(3, 22, 6);
     let bits = |s: &State<f32>| -> Vec<u32> {
         [s.x.as_flattened(), s.v.as_flattened(), s.f.as_flattened(), s.c.as_flattened()]
             .concat()
