@@ -240,9 +240,10 @@ fn lane_positions<const L: usize>(xs: &[[f32; 3]], order: &[u32], pos: &[usize; 
 }
 
 /// One chunk of the G2P gather (entries `first..first + len` in block order) in AVX-512 registers,
-/// handing each entry's result to `emit(rank, gathered)`: as [`for_cell_groups`] with [`GatherKernel`], but a group of [`PAIR_LANES`] lanes
-/// takes a cell's particles and, when they fit, those of the next cell along z (its lanes
-/// shifted, [`gather_stencil_lanes_shift`]): a cell holds 6.7 particles on average, so pairs fill
+/// handing each entry's result to `emit(rank, gathered)`: as [`for_cell_groups`] with
+/// [`GatherKernel`], but a group of [`PAIR_LANES`] lanes takes a cell's particles and, when they
+/// fit, those of the next cell along z (its lanes shifted, [`gather_stencil_lanes_shift`]): a cell
+/// holds 6.7 particles on average, so pairs fill
 /// a register about as well as single cells fill half of one. Per-particle results, so the
 /// grouping changes no bits.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
