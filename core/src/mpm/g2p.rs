@@ -370,6 +370,18 @@ fn advect<T: Real>(
     (xn.0, flag)
 }
 
+/// Keep in `first` the lowest issue of a pass: run-order particle `p`'s, when [`advect`] flagged it,
+/// named by the caller's index (`perm[p]`; the run order is the caller's when `perm` is empty).
+#[inline(always)]
+fn keep_lowest(first: &mut Option<Issue>, perm: &[u32], p: usize, flag: Option<Option<u32>>) {
+    if let Some(cfl_bits) = flag {
+        let is = Issue { particle: perm.get(p).map_or(p, |&q| q as usize), cfl_bits };
+        if first.is_none_or(|f| is < f) {
+            *first = Some(is);
+        }
+    }
+}
+
 /// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 const GATHER: usize = 32;
@@ -484,12 +496,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 // SAFETY: T is f32 (checked by the caller), so this only renames the type.
                 let g = unsafe { *(&g as *const Gathered<f32>).cast::<Gathered<T>>() };
                 let (xn, flag) = advect(&k, limit, xs[p], &g, &fs[p]);
-                if let Some(cfl_bits) = flag {
-                    let is = Issue { particle: perm.get(p).map_or(p, |&q| q as usize), cfl_bits };
-                    if first.is_none_or(|f| is < f) {
-                        first = Some(is);
-                    }
-                }
+                keep_lowest(&mut first, perm, p, flag);
                 // SAFETY: p < n, the length of each destination (asserted above); no other chunk
                 // writes particle p (`Out`).
                 unsafe { out.write(p, xn, g.v.0, g.c.to_array()) };
@@ -558,16 +565,12 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     Some(x_in) => x_in[p],
                     None => xs[i],
                 };
-                let (xn, flag) = advect(&k, limit, x, &gathered[rank[p] as usize], &fs[i]);
-                if let Some(cfl_bits) = flag {
-                    let is = Issue { particle: perm.get(p).map_or(p, |&q| q as usize), cfl_bits };
-                    if first.is_none_or(|f| is < f) {
-                        first = Some(is);
-                    }
-                }
+                let g = &gathered[rank[p] as usize];
+                let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
+                keep_lowest(&mut first, perm, p, flag);
                 xs[i] = xn;
-                vs[i] = gathered[rank[p] as usize].v.0;
-                cs[i] = gathered[rank[p] as usize].c.to_array();
+                vs[i] = g.v.0;
+                cs[i] = g.c.to_array();
             }
             first
         });
