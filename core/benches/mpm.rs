@@ -1,5 +1,5 @@
 //! Criterion benches of the MLS-MPM kernels: the SVD (f64, f32, f32 in SIMD lanes) and its adjoint,
-//! one material point forward and backward, one collider contact per node, and whole substeps
+//! one material point forward and backward, one collider contact per node, the binning, and whole substeps
 //! (forward; backward including the recompute) of the Folding scene at 64³. `cargo bench -p dexdeform-core --bench mpm`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -7,6 +7,7 @@ use dexdeform_core::mpm::constitutive::{material_point, material_point_backward,
 use dexdeform_core::mpm::contact::{
     contact_backward, contact_forward, interpolate, ContactConsts, PoseGrads, ShapeT,
 };
+use dexdeform_core::mpm::grid::Blocks;
 use dexdeform_core::mpm::real::{M3, V3};
 use dexdeform_core::mpm::svd::{svd3, svd3_backward, svd3_lanes, LANES};
 use dexdeform_core::mpm::{scenes, ColliderPose, Episode, Params, Simulator, State};
@@ -78,6 +79,8 @@ fn substeps(c: &mut Criterion) {
         let mut s = s0.clone();
         b.iter(|| sim.step(&mut s, &p0, &p1, 0).expect("step"))
     });
+    let mut blocks = Blocks::new(64);
+    group.bench_function("bin", |b| b.iter(|| blocks.rebuild(black_box(&s0.x), 64.0f32)));
     let mut ep = Episode::new_with_poses(s0.clone(), p0.clone());
     ep.advance(&mut sim, &p1).expect("step");
     let mut seed = State::zeros(s0.len());

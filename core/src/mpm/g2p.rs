@@ -1131,7 +1131,7 @@ mod tests {
             xs.swap(i, j);
         }
         let mut blocks = Blocks::new(16);
-        blocks.rebuild(xs.iter().map(|x| crate::mpm::kernel::base_node(V3(*x), inv_dx)));
+        blocks.rebuild(&xs, inv_dx);
         let nodes: Vec<[f32; 3]> =
             (0..blocks.n_nodes()).map(|_| [0, 1, 2].map(|_| rng.range_f32(-2.0, 2.0))).collect();
         let get = |i: usize| nodes[i];

@@ -23,6 +23,8 @@ pub const BLOCK_NODES: usize = BLOCK * BLOCK * BLOCK;
 pub const LOCAL: usize = BLOCK + 2;
 /// Nodes in a local scatter buffer.
 pub const LOCAL_NODES: usize = LOCAL * LOCAL * LOCAL;
+/// Particles whose base nodes [`Blocks::rebuild`] computes together.
+const BIN_CHUNK: usize = 16;
 /// Marks an absent block in the dense slot maps.
 pub const NONE: u32 = u32::MAX;
 
@@ -136,8 +138,11 @@ impl Blocks {
         out
     }
 
-    /// Bin the particles whose base nodes are `bases` (all inside `[0, N − 3]`).
-    pub fn rebuild(&mut self, bases: impl Iterator<Item = [i32; 3]>) {
+    /// Bin the particles at positions `x` by the block of their base node ([`base_node`]'s recipe;
+    /// every base node inside `[0, N − 3]`).
+    ///
+    /// [`base_node`]: super::kernel::base_node
+    pub fn rebuild<T: Real>(&mut self, x: &[[T; 3]], inv_dx: T) {
         for &b in &self.pblocks {
             self.pslot[b as usize] = NONE;
         }
@@ -145,27 +150,42 @@ impl Blocks {
             self.nslot[b as usize] = NONE;
         }
         self.counts.iter_mut().for_each(|c| *c = 0);
-        self.block_of.clear();
-        self.cell_of.clear();
+        let n = x.len();
+        self.block_of.resize(n, 0);
+        self.cell_of.resize(n, 0);
         let nb = self.nb;
+        // Base nodes of `BIN_CHUNK` particles at a time from their flat coordinates, in
+        // straight-line code the compiler vectorises (per particle through an iterator, the binning
+        // took 30 ns a particle).
+        let h = T::from_f64(0.5);
         // Counts by runs of equal blocks (the particles arrive sorted by block at the start of an
         // environment step, and mostly stay so): incrementing `counts[id]` per particle chained
         // every increment through memory.
         let (mut run_id, mut run_n) = (0usize, 0u32);
-        for base in bases {
-            let b = base.map(|c| c as usize / BLOCK);
-            let id = self.id(b);
-            self.block_of.push(id as u32);
-            let o = [0, 1, 2].map(|a| base[a] as usize - BLOCK * b[a]);
-            self.cell_of.push(node_in_block(o) as u8);
-            if id == run_id {
-                run_n += 1;
-            } else {
-                self.counts[run_id] += run_n;
-                (run_id, run_n) = (id, 1);
+        let counts = &mut self.counts[..];
+        let chunks = x.chunks(BIN_CHUNK).zip(self.block_of.chunks_mut(BIN_CHUNK));
+        for ((xs, ids), cells) in chunks.zip(self.cell_of.chunks_mut(BIN_CHUNK)) {
+            let mut flat = [T::ZERO; 3 * BIN_CHUNK];
+            flat[..3 * xs.len()].copy_from_slice(xs.as_flattened());
+            let mut base = [0i32; 3 * BIN_CHUNK];
+            for (b, &v) in base.iter_mut().zip(&flat) {
+                *b = (v * inv_dx - h).floor_i32(); // `base_node`'s recipe
+            }
+            for (q, (id, cell)) in ids.iter_mut().zip(cells.iter_mut()).enumerate() {
+                let g = [0, 1, 2].map(|a| base[3 * q + a] as usize);
+                let b = g.map(|c| c / BLOCK);
+                let bid = (b[0] * nb + b[1]) * nb + b[2];
+                *id = bid as u32;
+                *cell = node_in_block(g.map(|c| c % BLOCK)) as u8;
+                if bid == run_id {
+                    run_n += 1;
+                } else {
+                    counts[run_id] += run_n;
+                    (run_id, run_n) = (bid, 1);
+                }
             }
         }
-        self.counts[run_id] += run_n;
+        counts[run_id] += run_n;
         self.pblocks.clear();
         self.start.clear();
         let mut acc = 0u32;
@@ -180,24 +200,25 @@ impl Blocks {
             }
         }
         self.start.push(acc);
-        self.order.clear();
-        self.order.resize(self.block_of.len(), 0);
-        self.rank.clear();
-        self.rank.resize(self.block_of.len(), 0);
-        self.cell.clear();
-        self.cell.resize(self.block_of.len(), 0);
+        // Every entry of the three is written below (no clearing first).
+        self.order.resize(n, 0);
+        self.rank.resize(n, 0);
+        self.cell.resize(n, 0);
+        // Local slices: writes through one no longer make the compiler reload the others' pointers.
+        let (order, rank, cell) = (&mut self.order[..], &mut self.rank[..], &mut self.cell[..]);
+        let (counts, cell_of) = (&mut self.counts[..], &self.cell_of[..]);
         // The write cursor of a run of equal blocks lives in a register (as the counts above).
         let (mut cur_id, mut cur) = (NONE, 0u32);
         for (p, &id) in self.block_of.iter().enumerate() {
             if id != cur_id {
                 if cur_id != NONE {
-                    self.counts[cur_id as usize] = cur;
+                    counts[cur_id as usize] = cur;
                 }
-                (cur_id, cur) = (id, self.counts[id as usize]);
+                (cur_id, cur) = (id, counts[id as usize]);
             }
-            self.order[cur as usize] = p as u32;
-            self.rank[p] = cur;
-            self.cell[cur as usize] = self.cell_of[p];
+            order[cur as usize] = p as u32;
+            rank[p] = cur;
+            cell[cur as usize] = cell_of[p];
             cur += 1;
         }
         // Node blocks: each particle block reaches itself and its +1 neighbours.
@@ -658,4 +679,78 @@ where
 #[inline(always)]
 pub fn node_position<T: Real>(g: [usize; 3], dx: T) -> V3<T> {
     V3([T::from_i32(g[0] as i32) * dx, T::from_i32(g[1] as i32) * dx, T::from_i32(g[2] as i32) * dx])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpm::kernel::base_node;
+    use crate::rng::Pcg32;
+
+    /// The binning against its definition, spelled out per particle: a stable sort by the block
+    /// of [`base_node`], each particle's cell, the slot maps, and the node blocks every particle
+    /// block reaches. Particles in random order, on cell faces and one ulp below them, a count
+    /// that is not a multiple of the chunk, and a second binning into the same buffers with fewer
+    /// particles (stale entries must not survive).
+    #[test]
+    fn binning_is_a_stable_sort_by_base_node_block() {
+        const N: usize = 32;
+        let inv_dx = N as f32;
+        let mut rng = Pcg32::new(17, 4);
+        let mut xs: Vec<[f32; 3]> = (0..1003)
+            .map(|_| [0, 1, 2].map(|_| rng.range_f32(0.6 / inv_dx, (N as f32 - 2.6) / inv_dx)))
+            .collect();
+        for p in (0..xs.len()).step_by(7) {
+            // On a cell face: x · inv_dx − 0.5 an integer, or one ulp below it.
+            let a = p % 3;
+            let face = (((xs[p][a] * inv_dx - 0.5) as i32).max(1) as f32 + 0.5) / inv_dx;
+            xs[p][a] = if p % 2 == 0 { face } else { f32::from_bits(face.to_bits() - 1) };
+        }
+        let mut blocks = Blocks::new(N);
+        for n in [xs.len(), 301] {
+            let xs = &xs[..n];
+            blocks.rebuild(xs, inv_dx);
+            let base: Vec<[i32; 3]> = xs.iter().map(|x| base_node(V3(*x), inv_dx)).collect();
+            let id = |b: [i32; 3]| blocks.id(b.map(|c| c as usize / BLOCK)) as u32;
+            let mut want: Vec<u32> = (0..n as u32).collect();
+            want.sort_by_key(|&p| id(base[p as usize])); // stable
+            assert_eq!(blocks.order, want, "order, {n} particles");
+            for (r, &p) in want.iter().enumerate() {
+                assert_eq!(blocks.rank[p as usize] as usize, r, "rank of {p}");
+                let b = base[p as usize];
+                let cell = node_in_block(b.map(|c| c as usize % BLOCK));
+                assert_eq!(blocks.cell[r] as usize, cell, "cell of {p}");
+            }
+            let mut pblocks: Vec<u32> = want.iter().map(|&p| id(base[p as usize])).collect();
+            pblocks.dedup();
+            assert_eq!(blocks.pblocks, pblocks, "particle blocks");
+            for (s, &b) in pblocks.iter().enumerate() {
+                assert_eq!(blocks.pslot[b as usize] as usize, s, "slot of block {b}");
+                let (lo, hi) = (blocks.start[s] as usize, blocks.start[s + 1] as usize);
+                assert!(want[lo..hi].iter().all(|&p| id(base[p as usize]) == b), "slot {s}");
+            }
+            assert_eq!(*blocks.start.last().unwrap() as usize, n);
+            let live = blocks.pslot.iter().filter(|&&s| s != NONE).count();
+            assert_eq!(live, pblocks.len(), "stale particle slots");
+            let nb = N / BLOCK;
+            let mut nblocks: Vec<u32> = Vec::new();
+            for &b in &pblocks {
+                let c = blocks.coords(b);
+                for o in 0..8 {
+                    let m = [c[0] + (o >> 2), c[1] + ((o >> 1) & 1), c[2] + (o & 1)];
+                    if m.iter().all(|&m| m < nb) {
+                        nblocks.push(blocks.id(m) as u32);
+                    }
+                }
+            }
+            nblocks.sort_unstable();
+            nblocks.dedup();
+            assert_eq!(blocks.nblocks, nblocks, "node blocks");
+            for (s, &b) in nblocks.iter().enumerate() {
+                assert_eq!(blocks.nslot[b as usize] as usize, s, "node slot of block {b}");
+            }
+            let live = blocks.nslot.iter().filter(|&&s| s != NONE).count();
+            assert_eq!(live, nblocks.len(), "stale node slots");
+        }
+    }
 }

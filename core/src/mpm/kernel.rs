@@ -21,16 +21,7 @@ pub struct Stencil<T> {
 #[inline(always)]
 pub fn base_node<T: Real>(x: V3<T>, inv_dx: T) -> [i32; 3] {
     let h = T::from_f64(0.5);
-    // floor without a libm call: truncate, then step down for negative non-integers.
-    let fl = |v: T| {
-        let t = v.to_i32();
-        if T::from_i32(t) > v {
-            t - 1
-        } else {
-            t
-        }
-    };
-    [fl(x.0[0] * inv_dx - h), fl(x.0[1] * inv_dx - h), fl(x.0[2] * inv_dx - h)]
+    [0, 1, 2].map(|a| (x.0[a] * inv_dx - h).floor_i32())
 }
 
 /// The stencils of `L` particles that share a base node, one per SIMD lane: entry `[..][lane]`.

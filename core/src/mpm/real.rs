@@ -65,6 +65,10 @@ pub trait Real:
     fn to_i32(self) -> i32;
     /// Conversion from `i32`.
     fn from_i32(v: i32) -> Self;
+    /// `floor(self)` as an `i32`: exact for `|self| ≤ 2²²`, some value in `[−2²², 2²²]` beyond
+    /// (NaN included). No saturating conversion and no libm call, so loops of it vectorise (the
+    /// saturating `as i32` went one lane at a time).
+    fn floor_i32(self) -> i32;
     /// The larger of two values (`self` when they compare equal or either is NaN).
     #[inline(always)]
     fn max(self, o: Self) -> Self {
@@ -144,6 +148,20 @@ impl Real for f32 {
     fn from_i32(v: i32) -> Self {
         v as f32
     }
+    #[inline(always)]
+    fn floor_i32(self) -> i32 {
+        // `f32::max` / `min` return the other operand for NaN: `t` is finite and in range
+        // (`clamp` would keep the NaN).
+        #[allow(clippy::manual_clamp)]
+        let t = f32::min(f32::max(self, -4_194_304.0), 4_194_304.0);
+        // SAFETY: `t` is finite and inside `i32`'s range.
+        let i = unsafe { t.to_int_unchecked::<i32>() };
+        if Self::from_i32(i) > t {
+            i - 1
+        } else {
+            i
+        }
+    }
 }
 
 impl Real for f64 {
@@ -195,6 +213,20 @@ impl Real for f64 {
     #[inline(always)]
     fn from_i32(v: i32) -> Self {
         f64::from(v)
+    }
+    #[inline(always)]
+    fn floor_i32(self) -> i32 {
+        // `f64::max` / `min` return the other operand for NaN: `t` is finite and in range
+        // (`clamp` would keep the NaN).
+        #[allow(clippy::manual_clamp)]
+        let t = f64::min(f64::max(self, -4_194_304.0), 4_194_304.0);
+        // SAFETY: `t` is finite and inside `i32`'s range.
+        let i = unsafe { t.to_int_unchecked::<i32>() };
+        if Self::from_i32(i) > t {
+            i - 1
+        } else {
+            i
+        }
     }
 }
 
@@ -642,6 +674,38 @@ impl<T: Real> Qt<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `floor_i32` is `libm`'s floor wherever it promises to be (`|x| ≤ 2²²`: integers, their
+    /// neighbours one ulp away on both sides, negative non-integers, signed zeros), and some value
+    /// in `[−2²², 2²²]` beyond (NaN and the infinities included), for `f32` and `f64`.
+    #[test]
+    fn floor_i32_is_floor_in_range_and_bounded_beyond() {
+        const R: f64 = 4_194_304.0;
+        let mut xs: alloc::vec::Vec<f64> = alloc::vec![0.0, -0.0, 0.5, -0.5, 1e-30, -1e-30, R, -R];
+        for k in [-R as i64, -70, -3, -1, 0, 1, 2, 63, 64, 1000, R as i64 - 1] {
+            let k = k as f64;
+            xs.extend([k, k + 0.25, k - 0.25, k + 0.999]);
+        }
+        let mut rng = crate::rng::Pcg32::new(3, 0);
+        xs.extend((0..2000).map(|_| rng.range_f32(-70.0, 70.0) as f64));
+        for &x in &xs {
+            let x32 = x as f32;
+            for y in [x32, f32::from_bits(x32.to_bits() + 1), f32::from_bits(x32.to_bits().wrapping_sub(1))] {
+                if y.is_finite() && y.abs() <= R as f32 {
+                    assert_eq!(y.floor_i32(), libm::floorf(y) as i32, "f32 {y:e}");
+                }
+            }
+            for y in [x, f64::from_bits(x.to_bits() + 1), f64::from_bits(x.to_bits().wrapping_sub(1))] {
+                if y.is_finite() && y.abs() <= R {
+                    assert_eq!(y.floor_i32(), libm::floor(y) as i32, "f64 {y:e}");
+                }
+            }
+        }
+        for y in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 4_194_305.0, -5e6] {
+            assert!((y.floor_i32() as f64).abs() <= R, "f32 {y:e} gave {}", y.floor_i32());
+            assert!((f64::from(y).floor_i32() as f64).abs() <= R, "f64 {y:e}");
+        }
+    }
 
     /// The lane logarithm and exponential give `libm`'s bits on a stride through every `f32` bit
     /// pattern (both signs, zeros, subnormals, infinities, NaNs) and on the special values.

@@ -575,7 +575,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let (bin, ()) = join(
             || {
                 let mut w = Watch::start();
-                blocks.rebuild(x.iter().map(|x| base_node(V3(*x), inv_dx)));
+                blocks.rebuild(x, inv_dx);
                 w.lap()
             },
             || self.material_pass(f, f_in, c, tape != Tape::Off),
