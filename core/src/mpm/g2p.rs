@@ -856,10 +856,7 @@ unsafe fn g2p_scatter_avx512(
         let mut base = [[0i32; G]; 3];
         for a in 0..3 {
             for l in 0..G {
-                let t = xl[a][l] * k.inv_dx - 0.5;
-                // `base_node`'s floor: truncate, then step down for negative non-integers.
-                let i = t as i32;
-                base[a][l] = if (i as f32) > t { i - 1 } else { i };
+                base[a][l] = (xl[a][l] * k.inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
             }
         }
         let st = LaneStencil::new_with_base(&xl, &base, k.inv_dx);
