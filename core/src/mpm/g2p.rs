@@ -665,6 +665,58 @@ fn adj_setup<T: Real>(
     (q0, [gc4.col(0), gc4.col(1), gc4.col(2)], g_x0)
 }
 
+/// [`adj_setup`] for `L` particles at once, lane `l` for particle `ps[l]` with stencil offset
+/// `fx[..][l]`: per lane the same operations in the same order, so the same bits, in lane loops
+/// the compiler vectorises (one lane at a time, the setup was most of the scalar work of the
+/// cell-group pass). Returns `q0[e][l]`, the columns `gcols[col][e][l]` and `g_x0[e][l]`.
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+fn adj_setup_lanes<T: Real, const L: usize>(
+    ins: &AdjInputs<'_, T>,
+    ps: &[usize; L],
+    fx: &[[T; L]; 3],
+    k: &AdjConsts<T>,
+) -> ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3]) {
+    let z = [T::ZERO; L];
+    let (mut x, mut v, mut gx, mut gv, mut gc) = ([z; 3], [z; 3], [z; 3], [z; 3], [z; 9]);
+    for (l, &p) in ps.iter().enumerate() {
+        for a in 0..3 {
+            (x[a][l], v[a][l], gx[a][l], gv[a][l]) =
+                (ins.x[p][a], ins.v_out[p][a], ins.gx[p][a], ins.gv[p][a]);
+        }
+        for e in 0..9 {
+            gc[e][l] = ins.gc[p][e];
+        }
+    }
+    let (mut gxm, mut g_v, mut gc4) = ([z; 3], [z; 3], [z; 9]);
+    for a in 0..3 {
+        for l in 0..L {
+            let moved = x[a][l] + v[a][l] * k.dt;
+            gxm[a][l] = if moved > k.lo && moved < k.hi { gx[a][l] } else { T::ZERO };
+            g_v[a][l] = gv[a][l] + gxm[a][l] * k.dt;
+        }
+    }
+    for e in 0..9 {
+        for l in 0..L {
+            gc4[e][l] = gc[e][l] * k.four_inv_dx;
+        }
+    }
+    let s = k.four_inv_dx * k.inv_dx;
+    let (mut q0, mut gcols, mut gx0) = ([z; 3], [[z; 3]; 3], [z; 3]);
+    for r in 0..3 {
+        for l in 0..L {
+            let m = gc4[3 * r][l] * fx[0][l] + gc4[3 * r + 1][l] * fx[1][l] + gc4[3 * r + 2][l] * fx[2][l];
+            q0[r][l] = g_v[r][l] - m;
+            let t = gc[r][l] * v[0][l] + gc[3 + r][l] * v[1][l] + gc[6 + r][l] * v[2][l];
+            gx0[r][l] = gxm[r][l] - t * s;
+            for col in 0..3 {
+                gcols[col][r][l] = gc4[3 * r + col][l];
+            }
+        }
+    }
+    (q0, gcols, gx0)
+}
+
 /// The `dL/dx` side of the G2P adjoint as a [`for_cell_groups`] kernel: per lane, `dL/dx` through
 /// `∇wᵢ (vᵢ·qᵢ)` summed separably (per row along k, per plane along j, then along i), plus the
 /// direct part; each lane the per-particle recipe's operations in its order.
@@ -679,17 +731,7 @@ impl<T: Real> CellKernel<T, [T; 3], V3<T>> for GradXKernel<'_, T> {
         let (st, off) = (&g.st, g.off);
         let (w, dw) = (&st.w, &st.dw);
         let z = [T::ZERO; L];
-        let (mut q0, mut gcols, mut gx0) = ([z; 3], [[z; 3]; 3], [z; 3]);
-        for l in 0..L {
-            let fx = V3([st.fx[0][l], st.fx[1][l], st.fx[2][l]]);
-            let (a, b, c) = adj_setup(&self.ins, g.particle[l], fx, &self.c);
-            for e in 0..3 {
-                (q0[e][l], gx0[e][l]) = (a.0[e], c.0[e]);
-                for col in 0..3 {
-                    gcols[col][e][l] = b[col].0[e];
-                }
-            }
-        }
+        let (q0, gcols, gx0) = adj_setup_lanes(&self.ins, &g.particle, &st.fx, &self.c);
         let mut gs = [z; 3];
         for ii in 0..3 {
             let fi = T::from_i32(ii as i32);
@@ -1074,6 +1116,36 @@ mod tests {
             let got = kernel.run(&g, &win);
             assert_eq!(got[0].0.map(f32::to_bits), want[p].0.map(f32::to_bits), "dL/dx of particle {p}");
         }
+        // The same with different particles of one cell in the lanes (spare lanes repeat the first).
+        let mut groups = 0;
+        for cell in 0..64usize {
+            let base_of = |p: usize| crate::mpm::kernel::base_node(V3(x[p]), inv_dx);
+            let base = [0, 1, 2].map(|a| (4 * bc[a] + [cell / 16, (cell / 4) % 4, cell % 4][a]) as i32);
+            let ps: Vec<usize> = (0..np).filter(|&p| base_of(p) == base).take(CELL_LANES).collect();
+            if ps.len() < 2 {
+                continue;
+            }
+            groups += 1;
+            let particle: [usize; CELL_LANES] =
+                core::array::from_fn(|l| ps[if l < ps.len() { l } else { 0 }]);
+            let xl: [[f32; CELL_LANES]; 3] = core::array::from_fn(|a| particle.map(|p| x[p][a]));
+            let g = CellGroup {
+                st: LaneStencil::new(&xl, base, inv_dx),
+                n: ps.len(),
+                off: [0, 1, 2].map(|a| base[a] as usize - 4 * bc[a]),
+                rank: particle,
+                particle,
+            };
+            let got = kernel.run(&g, &win);
+            for (l, &p) in ps.iter().enumerate() {
+                assert_eq!(
+                    got[l].0.map(f32::to_bits),
+                    want[p].0.map(f32::to_bits),
+                    "dL/dx of {p} in lane {l}"
+                );
+            }
+        }
+        assert!(groups >= 5, "{groups} cells with several particles");
         // Scatter side, through the dispatch (AVX-512 where the CPU has it) and the plain loop.
         let mut got = alloc::vec![[f32::NAN; 3]; LOCAL_NODES];
         g2p_scatter_slot(&mut got, &order, bc, &ins, &k);
