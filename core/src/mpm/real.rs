@@ -295,7 +295,13 @@ pub fn exp_lanes_f32<const W: usize>(x: &mut [f32; W]) {
         special |= hx >= 0x42ae_ac50 || hx <= 0x3900_0000;
         let half = if sign != 0 { -0.5f32 } else { 0.5 };
         let k = if hx > 0x3f85_1592 {
-            (INV_LN2 * xl + half) as i32
+            // `as i32` (truncation) on the fast path's |k| ≤ 127, without its one-lane-at-a-time
+            // saturating conversion; the clamp keeps other lanes (any value, NaN included, all
+            // replaced below) defined. `max` / `min` return the other operand for NaN.
+            #[allow(clippy::manual_clamp)]
+            let t = f32::min(f32::max(INV_LN2 * xl + half, -4_194_304.0), 4_194_304.0);
+            // SAFETY: `t` is finite and inside `i32`'s range.
+            unsafe { t.to_int_unchecked::<i32>() }
         } else if hx > 0x3eb1_7218 {
             1 - sign - sign
         } else {
