@@ -636,9 +636,10 @@ struct AdjConsts<T> {
     four_inv_dx: T,
 }
 
-/// The G2P adjoint's per-particle setup for particle `p` with stencil offset `fx`: `q0` (with
+/// The G2P adjoint's setup for particle `p` with stencil offset `fx`: `q0` (with
 /// `qᵢ = q0 + (4/dx) dL/dC (i, j, k)` what node `i` receives times `wᵢ`), the columns of
 /// `(4/dx) dL/dC`, and the direct part of `dL/dx` (through the advection and `C`'s `−fx`).
+/// [`adj_setup_lanes`] with one lane, so the per-particle passes and the lane passes share one recipe.
 #[inline(always)]
 fn adj_setup<T: Real>(
     ins: &AdjInputs<'_, T>,
@@ -646,29 +647,15 @@ fn adj_setup<T: Real>(
     fx: V3<T>,
     k: &AdjConsts<T>,
 ) -> (V3<T>, [V3<T>; 3], V3<T>) {
-    let four_inv_dx = k.four_inv_dx;
-    let x = V3(ins.x[p]);
-    let v = V3(ins.v_out[p]);
-    let moved = x + v.scale(k.dt);
-    let gx_out = V3(ins.gx[p]);
-    let mut gxm = V3::zero();
-    for a in 0..3 {
-        if moved.0[a] > k.lo && moved.0[a] < k.hi {
-            gxm.0[a] = gx_out.0[a];
-        }
-    }
-    let g_v = V3(ins.gv[p]) + gxm.scale(k.dt);
-    let g_c = M3::from_array(ins.gc[p]);
-    let gc4 = g_c.scale(four_inv_dx);
-    let q0 = g_v - gc4.mulv(fx);
-    let g_x0 = gxm - g_c.tmulv(v).scale(four_inv_dx * k.inv_dx);
-    (q0, [gc4.col(0), gc4.col(1), gc4.col(2)], g_x0)
+    let (q0, gcols, g_x0) = adj_setup_lanes(ins, &[p], &fx.0.map(|e| [e]), k);
+    let lane = |a: [[T; 1]; 3]| V3(a.map(|e| e[0]));
+    (lane(q0), gcols.map(lane), lane(g_x0))
 }
 
 /// [`adj_setup`] for `L` particles at once, lane `l` for particle `ps[l]` with stencil offset
-/// `fx[..][l]`: per lane the same operations in the same order, so the same bits, in lane loops
-/// the compiler vectorises (one lane at a time, the setup was most of the scalar work of the
-/// cell-group pass). Returns `q0[e][l]`, the columns `gcols[col][e][l]` and `g_x0[e][l]`.
+/// `fx[..][l]`, each lane on its own, in lane loops the compiler vectorises (one lane at a time,
+/// the setup was most of the scalar work of the cell-group pass). Returns `q0[e][l]`, the columns
+/// `gcols[col][e][l]` and `g_x0[e][l]`.
 #[inline(always)]
 #[allow(clippy::type_complexity)]
 fn adj_setup_lanes<T: Real, const L: usize>(
