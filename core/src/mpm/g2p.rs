@@ -160,7 +160,7 @@ pub(crate) fn gather_stencil_lanes_shift<T: Real, const L: usize>(
     off: [usize; 3],
     shift: &[bool; L],
     four_inv_dx: T,
-) -> [Gathered<T>; L] {
+) -> GatheredLanes<T, L> {
     type Ln<T, const L: usize> = [T; L];
     #[inline(always)]
     fn lanes<T: Real, const L: usize>(f: impl Fn(usize) -> T) -> Ln<T, L> {
@@ -214,16 +214,52 @@ pub(crate) fn gather_stencil_lanes_shift<T: Real, const L: usize>(
         (v[e], ci[e], cj[e], ck[e]) = (ve, cie, cje, cke);
     }
     let cols = [ci, cj, ck];
-    let mut out = [Gathered::default(); L];
-    for (l, o) in out.iter_mut().enumerate() {
-        for r in 0..3 {
-            o.v.0[r] = v[r][l];
-            for col in 0..3 {
-                o.c.0[r][col] = (cols[col][r][l] - v[r][l] * st.fx[col][l]) * four_inv_dx;
+    let mut c = [[[T::ZERO; L]; 3]; 3];
+    for r in 0..3 {
+        for col in 0..3 {
+            for l in 0..L {
+                c[r][col][l] = (cols[col][r][l] - v[r][l] * st.fx[col][l]) * four_inv_dx;
             }
         }
     }
-    out
+    GatheredLanes { v, c }
+}
+
+/// [`Gathered`] of `L` particles, one per lane: `v[row][lane]`, `c[row][col][lane]`.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[derive(Clone, Copy)]
+pub(crate) struct GatheredLanes<T, const L: usize> {
+    pub v: [[T; L]; 3],
+    pub c: [[[T; L]; 3]; 3],
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl<T: Real, const L: usize> GatheredLanes<T, L> {
+    /// Every lane's [`Gathered`] (all `L` at once: a transposition in registers, where picking one
+    /// lane at a time from memory compiled to gathers stalled on the lanes' recent stores).
+    #[inline(always)]
+    pub fn lanes(&self) -> [Gathered<T>; L] {
+        let mut out = [Gathered::default(); L];
+        for (l, o) in out.iter_mut().enumerate() {
+            for r in 0..3 {
+                o.v.0[r] = self.v[r][l];
+                for col in 0..3 {
+                    o.c.0[r][col] = self.c[r][col][l];
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One cell group of [`gather_pairs_chunk`]: its first `n` lanes hold the particles of block-order
+/// ranks `rank[..n]` (the rest repeat lane 0), at positions `x[axis][lane]`, with what they gathered.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub(crate) struct PairGroup<'a> {
+    pub n: usize,
+    pub rank: &'a [usize; PAIR_LANES],
+    pub x: &'a [[f32; PAIR_LANES]; 3],
+    pub g: &'a GatheredLanes<f32, PAIR_LANES>,
 }
 
 /// Positions of `L` particles into lanes (not inlined: inside the AVX-512 code the compiler made
@@ -240,7 +276,7 @@ fn lane_positions<const L: usize>(xs: &[[f32; 3]], order: &[u32], pos: &[usize; 
 }
 
 /// One chunk of the G2P gather (entries `first..first + len` in block order) in AVX-512 registers,
-/// handing each entry's result to `emit(rank, gathered)`: as [`for_cell_groups`] with
+/// handing each cell group's results to `emit` (in lanes, [`PairGroup`]): as [`for_cell_groups`] with
 /// [`GatherKernel`], but a group of [`PAIR_LANES`] lanes takes a cell's particles and, when they
 /// fit, those of the next cell along z (its lanes shifted, [`gather_stencil_lanes_shift`]): a cell
 /// holds 6.7 particles on average, so pairs fill
@@ -257,7 +293,7 @@ unsafe fn gather_pairs_chunk(
     len: usize,
     get: &impl Fn(usize) -> [f32; 3],
     four_inv_dx: f32,
-    emit: &mut impl FnMut(usize, Gathered<f32>),
+    emit: &mut impl FnMut(PairGroup<'_>),
 ) {
     const MAX: usize = 4 * PARTICLE_CHUNK;
     assert!(len <= MAX, "G2P chunk of {len} entries (at most {MAX})");
@@ -321,10 +357,8 @@ unsafe fn gather_pairs_chunk(
             let mut x = [[0f32; PAIR_LANES]; 3];
             lane_positions(xs, &blocks.order, &pos, &mut x);
             let st = LaneStencil::new_with_base(&x, &base, inv_dx);
-            let res = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
-            for (l, r) in res.iter().enumerate().take(n) {
-                emit(pos[l], *r);
-            }
+            let g = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
+            emit(PairGroup { n, rank: &pos, x: &x, g: &g });
             g0 = g1;
         }
         j0 = j1;
@@ -368,6 +402,50 @@ fn advect<T: Real>(
         None
     };
     (xn.0, flag)
+}
+
+/// [`advect`] for the lanes of a cell group: the new positions, and whether a lane may break a
+/// check (the caller then runs [`advect`] on each lane for the verdict; `F` is the caller's to
+/// check). Per lane the same operations in the same order, so the same bits: the one-pass G2P's
+/// particle half in SIMD (one particle at a time, a second copy of it added a third to that G2P).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(always)]
+fn advect_lanes<const L: usize>(
+    k: &Consts<f32>,
+    limit: f32,
+    x: &[[f32; L]; 3],
+    g: &GatheredLanes<f32, L>,
+) -> ([[f32; L]; 3], bool) {
+    // Finite iff the largest magnitude's bits are below infinity's: one unsigned max per lane
+    // and value (an `&=` of `is_finite` reduced every vector to one flag in turn).
+    let mut mag = [0u32; L];
+    let mut acc = |e: f32, l: usize| mag[l] = mag[l].max(e.to_bits() & 0x7fff_ffff);
+    let mut xn = [[0f32; L]; 3];
+    let mut vmax = [0f32; L];
+    for a in 0..3 {
+        for l in 0..L {
+            let v = g.v[a][l];
+            let moved = x[a][l] + v * k.dt;
+            // `Real`'s min and max (a NaN on the left stays), not `f32`'s inherent ones.
+            xn[a][l] = Real::max(Real::min(moved, k.hi), k.lo);
+            vmax[l] = Real::max(vmax[l], Real::abs(v));
+            acc(moved, l);
+            acc(xn[a][l], l);
+            acc(v, l);
+        }
+    }
+    for row in &g.c {
+        for e in row {
+            for l in 0..L {
+                acc(e[l], l);
+            }
+        }
+    }
+    let mut bad = 0u32;
+    for l in 0..L {
+        bad |= u32::from(mag[l] >= 0x7f80_0000) | u32::from(vmax[l] * k.dt * k.inv_dx > limit);
+    }
+    (xn, bad != 0)
 }
 
 /// Keep in `first` the lowest issue of a pass: run-order particle `p`'s, when [`advect`] flagged it,
@@ -490,16 +568,43 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
             }
             let mut first: Option<Issue> = None;
-            let mut emit = |j: usize, g: Gathered<f32>| {
-                let p = blocks.order[j] as usize;
-                assert!(p < n, "binning names particle {p} of {n}");
-                // SAFETY: T is f32 (checked by the caller), so this only renames the type.
-                let g = unsafe { *(&g as *const Gathered<f32>).cast::<Gathered<T>>() };
-                let (xn, flag) = advect(&k, limit, xs[p], &g, &fs[p]);
-                keep_lowest(&mut first, perm, p, flag);
-                // SAFETY: p < n, the length of each destination (asserted above); no other chunk
-                // writes particle p (`Out`).
-                unsafe { out.write(p, xn, g.v.0, g.c.to_array()) };
+            // SAFETY: T is f32 (checked by the caller), so the casts only rename the type.
+            let (k32, limit32) = unsafe {
+                (*(&k as *const Consts<T>).cast::<Consts<f32>>(), *(&limit as *const T).cast::<f32>())
+            };
+            let mut emit = |grp: PairGroup<'_>| {
+                let (xn, bad) = advect_lanes(&k32, limit32, grp.x, grp.g);
+                let gs = grp.g.lanes();
+                let mut xls = [[0f32; 3]; PAIR_LANES];
+                for (l, xl) in xls.iter_mut().enumerate() {
+                    *xl = [xn[0][l], xn[1][l], xn[2][l]];
+                }
+                // Whether some `F` is not finite (tested per particle in the loop that writes, where
+                // it stays scalar loads; written in lanes, these loops compiled to gathers).
+                let mut f_bad = false;
+                for (l, g) in gs.iter().enumerate().take(grp.n) {
+                    let p = blocks.order[grp.rank[l]] as usize;
+                    assert!(p < n, "binning names particle {p} of {n}");
+                    f_bad |= !all_finite(&fs[p]);
+                    // SAFETY: T is f32 (checked by the caller), so the casts only rename the type;
+                    // p < n, the length of each destination (asserted above), and no other chunk
+                    // writes particle p (`Out`).
+                    unsafe {
+                        let g = *(g as *const Gathered<f32>).cast::<Gathered<T>>();
+                        let xl = *(&xls[l] as *const [f32; 3]).cast::<[T; 3]>();
+                        out.write(p, xl, g.v.0, g.c.to_array());
+                    }
+                }
+                if bad || f_bad {
+                    // The verdict, per particle, from the scalar recipe (its position the same).
+                    for (l, g) in gs.iter().enumerate().take(grp.n) {
+                        let p = blocks.order[grp.rank[l]] as usize;
+                        // SAFETY: T is f32 (checked by the caller), so this only renames the type.
+                        let g = unsafe { *(g as *const Gathered<f32>).cast::<Gathered<T>>() };
+                        let (_, flag) = advect(&k, limit, xs[p], &g, &fs[p]);
+                        keep_lowest(&mut first, perm, p, flag);
+                    }
+                }
             };
             let j0 = ci * chunk;
             // SAFETY: T is f32 (checked by the caller), so the casts only rename the element type;
@@ -1211,10 +1316,14 @@ mod tests {
                 let mut got = alloc::vec![Gathered::default(); n];
                 // SAFETY: the CPU supports AVX-512F (checked just above).
                 unsafe {
-                    gather_pairs_chunk(&blocks, &xs, inv_dx, 0, h, &get, four_inv_dx, &mut |j, g| got[j] = g);
-                    gather_pairs_chunk(&blocks, &xs, inv_dx, h, n - h, &get, four_inv_dx, &mut |j, g| {
-                        got[j] = g
-                    });
+                    let mut keep = |grp: PairGroup<'_>| {
+                        let gs = grp.g.lanes();
+                        for l in 0..grp.n {
+                            got[grp.rank[l]] = gs[l];
+                        }
+                    };
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, 0, h, &get, four_inv_dx, &mut keep);
+                    gather_pairs_chunk(&blocks, &xs, inv_dx, h, n - h, &get, four_inv_dx, &mut keep);
                 }
                 for (j, (g, w)) in got.iter().zip(&want).enumerate() {
                     assert_eq!(g.v.0.map(f32::to_bits), w.v.0.map(f32::to_bits), "v, entry {j}, split {h}");

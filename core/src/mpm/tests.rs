@@ -664,6 +664,14 @@ fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
             MpmError::NonFinite { particle, .. } if !cfl => assert_eq!(particle, 1234),
             e => panic!("unexpected {e:?}"),
         }
-        assert!(bits(&a) == bits(&b), "states after the error differ");
+        let (ba, bb) = (bits(&a), bits(&b));
+        let d = ba.iter().zip(&bb).position(|(x, y)| x != y);
+        assert!(
+            d.is_none(),
+            "states after the error differ at word {d:?} of {}: {:?} vs {:?}",
+            ba.len(),
+            d.map(|d| f32::from_bits(ba[d])),
+            d.map(|d| f32::from_bits(bb[d]))
+        );
     }
 }
