@@ -104,15 +104,18 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         Simulator::<64>::new(params, scene.materials.clone(), scene.colliders.clone(), scene.objects.clone())
             .with_context(|| format!("scene {}", scene.name))?;
     let n = scene.x.len();
-    // Warm-up: one env step (allocates the scratch buffers, settles caches).
-    let mut warm = State::at_rest(scene.x.clone());
-    sim.step(&mut warm, &scene.poses(0), &scene.poses(1), 0).context("warm-up step")?;
-
     let substeps = a.steps * params.substeps;
     let mut seed = State::zeros(n);
     for g in seed.x.iter_mut() {
         g[1] = 1.0 / n as f32;
     }
+    // Warm-up: one env step forward and back. It allocates and faults in the scratch buffers
+    // (the backward's: 41 states and 40 substep tapes, about 100 MB), which the simulator keeps
+    // between calls, as a training loop's would be; without the backward's, a `--repeat 1`
+    // backward also timed the first touch of those pages.
+    let mut warm = Episode::new_with_poses(State::at_rest(scene.x.clone()), scene.poses(0));
+    warm.advance(&mut sim, &scene.poses(1)).context("warm-up step")?;
+    warm.backward(&mut sim, &[(1, seed.clone())]).context("warm-up backward")?;
     let per = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| 1e3 * (b - a) / substeps as f64);
     let mut best: Option<Timed> = None;
     for _ in 0..a.repeat.max(1) {
