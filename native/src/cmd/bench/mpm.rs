@@ -110,9 +110,10 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         g[1] = 1.0 / n as f32;
     }
     // Warm-up: one env step forward and back. It allocates and faults in the scratch buffers
-    // (the backward's: 41 states and 40 substep tapes, about 100 MB), which the simulator keeps
-    // between calls, as a training loop's would be; without the backward's, a `--repeat 1`
-    // backward also timed the first touch of those pages.
+    // (the backward's: a state per substep and one more, a tape per substep; about 100 MB for
+    // Folding at 40 substeps), which the simulator keeps between calls, as a training loop's
+    // would be; without the backward's, a `--repeat 1` backward also timed the first touch of
+    // those pages.
     let mut warm = Episode::new_with_poses(State::at_rest(scene.x.clone()), scene.poses(0));
     warm.advance(&mut sim, &scene.poses(1)).context("warm-up step")?;
     warm.backward(&mut sim, &[(1, seed.clone())]).context("warm-up backward")?;
