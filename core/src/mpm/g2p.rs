@@ -365,6 +365,63 @@ unsafe fn gather_pairs_chunk(
     }
 }
 
+/// Writes the first `n` lanes of a G2P cell group to their particles `ps[l]`: velocity, `C` and
+/// the new position `xn`. One 16 × 16 transposition in registers gives each lane its row (v, C
+/// row-major, x); three masked stores put it in place. (Per lane, the compiler had made the
+/// transposition scatters to the stack, which Zen 4 runs microcoded.) Data movement only.
+///
+/// # Safety
+/// Each `ps[..n]` must be in bounds of `x`, `v` and `c`, and no other thread may write those rows.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_pair_group(
+    g: &GatheredLanes<f32, PAIR_LANES>,
+    xn: &[[f32; PAIR_LANES]; 3],
+    ps: &[usize; PAIR_LANES],
+    n: usize,
+    x: *mut [f32; 3],
+    v: *mut [f32; 3],
+    c: *mut [f32; 9],
+) {
+    use core::arch::x86_64::*;
+    // SAFETY: each load is of one `[f32; 16]`.
+    let ld = |r: &[f32; PAIR_LANES]| unsafe { _mm512_loadu_ps(r.as_ptr()) };
+    let c = c.cast::<f32>();
+    let rows = [
+        ld(&g.v[0]),
+        ld(&g.v[1]),
+        ld(&g.v[2]),
+        ld(&g.c[0][0]),
+        ld(&g.c[0][1]),
+        ld(&g.c[0][2]),
+        ld(&g.c[1][0]),
+        ld(&g.c[1][1]),
+        ld(&g.c[1][2]),
+        ld(&g.c[2][0]),
+        ld(&g.c[2][1]),
+        ld(&g.c[2][2]),
+        ld(&xn[0]),
+        ld(&xn[1]),
+        ld(&xn[2]),
+        _mm512_setzero_ps(),
+    ];
+    let t = super::lanes512::transpose16(rows);
+    for (&p, &r) in ps.iter().zip(&t).take(n) {
+        let ri = _mm512_castps_si512(r);
+        // SAFETY: the caller's promise; each masked store writes only the row's own floats.
+        unsafe {
+            _mm512_mask_storeu_ps(v.add(p).cast::<f32>(), 0x7, r);
+            _mm512_mask_storeu_ps(c.add(9 * p), 0x1ff, _mm512_castsi512_ps(_mm512_alignr_epi32::<3>(ri, ri)));
+            _mm512_mask_storeu_ps(
+                x.add(p).cast::<f32>(),
+                0x7,
+                _mm512_castsi512_ps(_mm512_alignr_epi32::<12>(ri, ri)),
+            );
+        }
+    }
+}
+
 /// Whether every entry is finite (all tested, no early exit).
 #[inline(always)]
 fn all_finite<T: Real>(a: &[T]) -> bool {
@@ -523,15 +580,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // SAFETY: as above.
         unsafe impl<T> Send for Out<T> {}
         impl<T> Out<T> {
-            /// # Safety
-            /// `p` must be in bounds of the destinations and written by no other thread.
-            unsafe fn write(&self, p: usize, x: [T; 3], v: [T; 3], c: [T; 9]) {
-                // SAFETY: the caller's promise.
-                unsafe {
-                    self.x.add(p).write(x);
-                    self.v.add(p).write(v);
-                    self.c.add(p).write(c);
-                }
+            /// The destinations (a method, so a closure captures all of `Out`, which is `Sync`,
+            /// and not its raw-pointer fields).
+            fn ptrs(&self) -> (*mut [T; 3], *mut [T; 3], *mut [T; 9]) {
+                (self.x, self.v, self.c)
             }
         }
         let n = state.len();
@@ -574,30 +626,23 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             };
             let mut emit = |grp: PairGroup<'_>| {
                 let (xn, bad) = advect_lanes(&k32, limit32, grp.x, grp.g);
-                let gs = grp.g.lanes();
-                let mut xls = [[0f32; 3]; PAIR_LANES];
-                for (l, xl) in xls.iter_mut().enumerate() {
-                    *xl = [xn[0][l], xn[1][l], xn[2][l]];
-                }
                 // Whether some `F` is not finite (tested per particle in the loop that writes, where
                 // it stays scalar loads; written in lanes, these loops compiled to gathers).
                 let mut f_bad = false;
-                for (l, g) in gs.iter().enumerate().take(grp.n) {
-                    let p = blocks.order[grp.rank[l]] as usize;
-                    assert!(p < n, "binning names particle {p} of {n}");
-                    f_bad |= !all_finite(&fs[p]);
-                    // SAFETY: T is f32 (checked by the caller), so the casts only rename the type;
-                    // p < n, the length of each destination (asserted above), and no other chunk
-                    // writes particle p (`Out`).
-                    unsafe {
-                        let g = *(g as *const Gathered<f32>).cast::<Gathered<T>>();
-                        let xl = *(&xls[l] as *const [f32; 3]).cast::<[T; 3]>();
-                        out.write(p, xl, g.v.0, g.c.to_array());
-                    }
+                let mut ps = [0usize; PAIR_LANES];
+                for (l, p) in ps.iter_mut().enumerate().take(grp.n) {
+                    *p = blocks.order[grp.rank[l]] as usize;
+                    assert!(*p < n, "binning names particle {p} of {n}");
+                    f_bad |= !all_finite(&fs[*p]);
                 }
+                // SAFETY: the CPU supports AVX-512F (checked by the caller); T is f32 (checked by the
+                // caller), so the casts only rename the type; every `ps[..n]` < n, the length of each
+                // destination (asserted above), and no other chunk writes those particles (`Out`).
+                let (ox, ov, oc) = out.ptrs();
+                unsafe { store_pair_group(grp.g, &xn, &ps, grp.n, ox.cast(), ov.cast(), oc.cast()) };
                 if bad || f_bad {
                     // The verdict, per particle, from the scalar recipe (its position the same).
-                    for (l, g) in gs.iter().enumerate().take(grp.n) {
+                    for (l, g) in grp.g.lanes().iter().enumerate().take(grp.n) {
                         let p = blocks.order[grp.rank[l]] as usize;
                         // SAFETY: T is f32 (checked by the caller), so this only renames the type.
                         let g = unsafe { *(g as *const Gathered<f32>).cast::<Gathered<T>>() };

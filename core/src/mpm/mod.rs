@@ -59,6 +59,7 @@ pub mod g2p;
 pub mod grid;
 pub mod grid_update;
 pub mod kernel;
+mod lanes512;
 pub mod p2g;
 pub mod real;
 pub mod scenes;

@@ -160,6 +160,7 @@ unsafe fn p2g_block_avx512(
     inv_dx: f32,
 ) {
     use super::kernel::LaneStencil;
+    use super::lanes512::quads16;
     use core::arch::x86_64::*;
     *buf = [[0.0; 4]; LOCAL_NODES];
     let nodes = buf.as_mut_ptr().cast::<f32>();
@@ -175,6 +176,7 @@ unsafe fn p2g_block_avx512(
     let mut acc = [_mm512_setzero_ps(); 9];
     let (mut cur, mut cur_key) = ([0; 3], usize::MAX);
     const G: usize = P2G_GATHER;
+    const _: () = assert!(G % 16 == 0, "quads16 takes lanes 16 at a time");
     for group in order.chunks(G) {
         // Per group, in lanes (particle l of the group in lane l; spare lanes repeat particle 0):
         // the stencil (`LaneStencil`'s and `base_node`'s operations) and b0 = mv − A dx fx, A dx,
@@ -199,26 +201,37 @@ unsafe fn p2g_block_avx512(
         }
         let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
         // Row vectors per particle: [m, b0], [0, (A dx) column c] (broadcast to the row's three
-        // nodes), and [w₂₀, w₂₁, w₂₂, 0].
-        let mut quads = [[[0.0f32; 4]; 4]; G];
-        let mut w2 = [[0.0f32; 4]; G];
+        // nodes), and [w₂₀, w₂₁, w₂₂, 0]: computed in lanes, then turned into one 4-float row per
+        // particle by shuffles ([`quads16`]; written per lane, the compiler made these stores
+        // scatters, which Zen 4 runs microcoded: 23 % of this kernel's samples).
+        let mut adx = [[[0.0f32; G]; 3]; 3];
+        let mut b0 = [[0.0f32; G]; 3];
         for l in 0..G {
-            let mut adx = [[0.0f32; 3]; 3];
             for a in 0..3 {
                 for b in 0..3 {
-                    adx[a][b] = al[a][b][l] * dx;
+                    adx[a][b][l] = al[a][b][l] * dx;
                 }
             }
-            let fx = [st.fx[0][l], st.fx[1][l], st.fx[2][l]];
-            let mut b0 = [0.0f32; 3];
             for a in 0..3 {
-                b0[a] = vl[a][l] * mass - (adx[a][0] * fx[0] + adx[a][1] * fx[1] + adx[a][2] * fx[2]);
+                b0[a][l] = vl[a][l] * mass
+                    - (adx[a][0][l] * st.fx[0][l] + adx[a][1][l] * st.fx[1][l] + adx[a][2][l] * st.fx[2][l]);
             }
-            quads[l][0] = [mass, b0[0], b0[1], b0[2]];
-            for c in 0..3 {
-                quads[l][c + 1] = [0.0, adx[0][c], adx[1][c], adx[2][c]];
+        }
+        let mut qb = [[0.0f32; 4]; G];
+        let mut qc = [[[0.0f32; 4]; G]; 3];
+        let mut qw = [[0.0f32; 4]; G];
+        let (vm, zero) = (_mm512_set1_ps(mass), _mm512_setzero_ps());
+        for h in (0..G).step_by(16) {
+            // SAFETY: 16 floats from lane `h` of `[f32; G]` rows (G is a multiple of 16).
+            let ld = |r: &[f32; G]| unsafe { _mm512_loadu_ps(r.as_ptr().add(h)) };
+            // SAFETY: 16 rows of four floats from row `h` of `[[f32; 4]; G]`.
+            unsafe {
+                quads16([vm, ld(&b0[0]), ld(&b0[1]), ld(&b0[2])], qb[h..].as_mut_ptr());
+                for c in 0..3 {
+                    quads16([zero, ld(&adx[0][c]), ld(&adx[1][c]), ld(&adx[2][c])], qc[c][h..].as_mut_ptr());
+                }
+                quads16([ld(&st.w[2][0]), ld(&st.w[2][1]), ld(&st.w[2][2]), zero], qw[h..].as_mut_ptr());
             }
-            w2[l] = [st.w[2][0][l], st.w[2][1][l], st.w[2][2][l], 0.0];
         }
         for q in 0..group.len() {
             let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
@@ -238,11 +251,11 @@ unsafe fn p2g_block_avx512(
                 (cur, cur_key) = (off, key);
             }
             // SAFETY (the loads): four floats from a `[f32; 4]`.
-            let [b0, c0, c1, c2] =
-                quads[q].map(|v| _mm512_broadcast_f32x4(unsafe { _mm_loadu_ps(v.as_ptr()) }));
+            let [b0, c0, c1, c2] = [&qb[q], &qc[0][q], &qc[1][q], &qc[2][q]]
+                .map(|v| _mm512_broadcast_f32x4(unsafe { _mm_loadu_ps(v.as_ptr()) }));
             let ck = _mm512_mul_ps(c2, kk);
             let w2 =
-                _mm512_permutexvar_ps(wpat, _mm512_castps128_ps512(unsafe { _mm_loadu_ps(w2[q].as_ptr()) }));
+                _mm512_permutexvar_ps(wpat, _mm512_castps128_ps512(unsafe { _mm_loadu_ps(qw[q].as_ptr()) }));
             let c1j = [0.0, 1.0, 2.0].map(|j| _mm512_mul_ps(c1, _mm512_set1_ps(j)));
             for i in 0..3 {
                 let bi = _mm512_add_ps(b0, _mm512_mul_ps(c0, _mm512_set1_ps(i as f32)));

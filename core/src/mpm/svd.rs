@@ -255,22 +255,42 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
     }
     let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
-    for (i, j) in [(0usize, 1usize), (0, 2), (1, 2)] {
-        let mut c = [false; W];
-        for (l, e) in c.iter_mut().enumerate() {
-            *e = rho[i][l] < rho[j][l];
-        }
-        for m in [&mut b, &mut v] {
-            for row in m.iter_mut() {
-                let (x, y) = (row[i], row[j]);
-                row[i] = map(|l| if c[l] { y[l] } else { x[l] });
-                row[j] = map(|l| if c[l] { -x[l] } else { y[l] });
+    // Each compare-and-swap with constant columns and the compare inside the select loops (as
+    // `rotate`): with the columns as loop variables and the mask in a `[bool; W]`, this compiled to
+    // scalar per-lane moves, 31 % of the material kernel's samples on Zen 4. Same selects.
+    #[inline(always)]
+    fn swap_cols<T: Real, const W: usize, const I: usize, const J: usize>(
+        m: &mut [[L<T, W>; 3]; 3],
+        ri: &L<T, W>,
+        rj: &L<T, W>,
+    ) {
+        for row in m.iter_mut() {
+            let (x, y) = (row[I], row[J]);
+            for l in 0..W {
+                let c = ri[l] < rj[l];
+                row[I][l] = core::hint::select_unpredictable(c, y[l], x[l]);
+                row[J][l] = core::hint::select_unpredictable(c, -x[l], y[l]);
             }
         }
-        let (x, y) = (rho[i], rho[j]);
-        rho[i] = map(|l| if c[l] { y[l] } else { x[l] });
-        rho[j] = map(|l| if c[l] { x[l] } else { y[l] });
     }
+    #[inline(always)]
+    fn sort_pair<T: Real, const W: usize, const I: usize, const J: usize>(
+        b: &mut [[L<T, W>; 3]; 3],
+        v: &mut [[L<T, W>; 3]; 3],
+        rho: &mut [L<T, W>; 3],
+    ) {
+        let (ri, rj) = (rho[I], rho[J]);
+        swap_cols::<T, W, I, J>(b, &ri, &rj);
+        swap_cols::<T, W, I, J>(v, &ri, &rj);
+        for l in 0..W {
+            let c = ri[l] < rj[l];
+            rho[I][l] = if c { rj[l] } else { ri[l] };
+            rho[J][l] = if c { ri[l] } else { rj[l] };
+        }
+    }
+    sort_pair::<T, W, 0, 1>(&mut b, &mut v, &mut rho);
+    sort_pair::<T, W, 0, 2>(&mut b, &mut v, &mut rho);
+    sort_pair::<T, W, 1, 2>(&mut b, &mut v, &mut rho);
     // QR of B by three Givens rotations (McAdams' listing).
     // A nested function, not a closure: a closure the compiler declines to inline runs without
     // the caller's AVX-512 (it did: 10 % of the decomposition in SSE).
