@@ -176,7 +176,7 @@ unsafe fn p2g_block_avx512(
     let mut acc = [_mm512_setzero_ps(); 9];
     let (mut cur, mut cur_key) = ([0; 3], usize::MAX);
     const G: usize = P2G_GATHER;
-    const _: () = assert!(G % 16 == 0, "quads16 takes lanes 16 at a time");
+    const _: () = assert!(G.is_multiple_of(16), "quads16 takes lanes 16 at a time");
     for group in order.chunks(G) {
         // Per group, in lanes (particle l of the group in lane l; spare lanes repeat particle 0):
         // the stencil (`LaneStencil`'s and `base_node`'s operations) and b0 = mv − A dx fx, A dx,
