@@ -626,8 +626,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             };
             let mut emit = |grp: PairGroup<'_>| {
                 let (xn, bad) = advect_lanes(&k32, limit32, grp.x, grp.g);
-                // Whether some `F` is not finite (tested per particle in the loop that writes, where
-                // it stays scalar loads; written in lanes, these loops compiled to gathers).
+                // Whether some `F` is not finite (tested per particle in the loop that names the
+                // particles, where it stays scalar loads; in lanes, these loops compiled to gathers).
                 let mut f_bad = false;
                 let mut ps = [0usize; PAIR_LANES];
                 for (l, p) in ps.iter_mut().enumerate().take(grp.n) {

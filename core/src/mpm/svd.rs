@@ -255,9 +255,10 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
     }
     let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
-    // Each compare-and-swap with constant columns and the compare inside the select loops (as
-    // `rotate`): with the columns as loop variables and the mask in a `[bool; W]`, this compiled to
-    // scalar per-lane moves, 31 % of the material kernel's samples on Zen 4. Same selects.
+    // Each compare-and-swap with constant columns (as `rotate`) and `select_unpredictable`, which
+    // keeps both loads: a plain `if` on two loaded values became a load from the selected address,
+    // scalar per lane with the columns as loop variables and vector gathers with constant ones
+    // (31 % of the material kernel's samples on Zen 4, which runs gathers microcoded). Same selects.
     #[inline(always)]
     fn swap_cols<T: Real, const W: usize, const I: usize, const J: usize>(
         m: &mut [[L<T, W>; 3]; 3],
