@@ -235,8 +235,10 @@ pub(crate) struct GatheredLanes<T, const L: usize> {
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 impl<T: Real, const L: usize> GatheredLanes<T, L> {
-    /// Every lane's [`Gathered`] (all `L` at once: a transposition in registers, where picking one
-    /// lane at a time from memory compiled to gathers stalled on the lanes' recent stores).
+    /// Every lane's [`Gathered`] (all `L` at once; picking one lane at a time from memory compiled
+    /// to gathers stalled on the lanes' recent stores). Inside AVX-512 code this compiles to
+    /// scatters to the stack, so the one-pass G2P's hot path writes its particles with
+    /// [`store_pair_group`] instead and uses this only for the verdict of a group with a bad lane.
     #[inline(always)]
     pub fn lanes(&self) -> [Gathered<T>; L] {
         let mut out = [Gathered::default(); L];
