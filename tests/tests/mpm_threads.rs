@@ -1,5 +1,6 @@
 //! Guards that the simulator gives identical bits on 1 and 2 rayon threads, forward and backward
-//! (the block scatter has no atomics and every reduction runs in a fixed order).
+//! (the block scatter has no atomics and every reduction runs in a fixed order), both under rayon's
+//! fork-join (called inside a pool) and on the step's thread team (called from outside one).
 #![cfg(not(target_family = "wasm"))]
 
 use dexdeform_core::digest::Fnv64;
@@ -46,4 +47,16 @@ fn one_and_two_threads_give_identical_bits_forward_and_backward() {
     let three = run(3);
     assert_eq!(one, two, "1 vs 2 threads");
     assert_eq!(one, three, "1 vs 3 threads");
+}
+
+/// Called from outside any pool, every environment step (forward, and the backward's reverse pass)
+/// runs on a team of the global pool's threads that claim chunks from a counter: which thread
+/// runs a chunk changes from run to run, the bits must not.
+#[test]
+fn the_step_team_gives_the_bits_of_one_thread() {
+    rayon::ThreadPoolBuilder::new().num_threads(2).build_global().unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(digest_of_run);
+    for run in 0..3 {
+        assert_eq!(digest_of_run(), one, "team run {run} vs 1 thread");
+    }
 }

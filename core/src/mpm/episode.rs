@@ -7,6 +7,7 @@
 use alloc::vec::Vec;
 
 use super::contact::ColliderPose;
+use super::grid::on_team;
 use super::real::Real;
 use super::sim::{Simulator, Tape, Watch};
 use super::{MpmError, State};
@@ -121,7 +122,7 @@ impl<T: Real> Episode<T> {
         // faulted in on every call (a 40-substep step holds 41 states).
         let mut scratch = core::mem::take(&mut sim.recompute);
         let mut g_run = core::mem::take(&mut sim.run_state);
-        let r = self.reverse(sim, seeds, &mut g, &mut g_poses, &mut scratch, &mut g_run);
+        let r = on_team(|| self.reverse(sim, seeds, &mut g, &mut g_poses, &mut scratch, &mut g_run));
         sim.recompute = scratch;
         sim.run_state = g_run;
         sim.leave_order();

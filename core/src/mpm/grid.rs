@@ -535,16 +535,106 @@ fn run_group<T: Real, V: Copy, O: Copy, const L: usize>(
     }
 }
 
-/// `(a(), b())`, the two run side by side with `rayon` (one after the other without it).
+/// `(a(), b())`, the two run side by side with `rayon` (one after the other without it). Inside an
+/// environment step's team (see [`super::team`]) `a` is offered to the other threads while this
+/// one runs `b`.
 #[inline]
 pub fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
     #[cfg(feature = "rayon")]
     {
-        rayon::join(a, b)
+        use super::team::{mode, Mode};
+        match mode() {
+            Mode::Team(t) => t.join(a, b),
+            Mode::Serial => (a(), b()),
+            Mode::Rayon => rayon::join(a, b),
+        }
     }
     #[cfg(not(feature = "rayon"))]
     {
         (a(), b())
+    }
+}
+
+/// Run `f` — a whole environment step — with the pool's threads as one team that spins between the
+/// step's parallel passes instead of forking and joining at each ([`super::team`]); just `f()`
+/// without `rayon`. Same results either way.
+#[inline]
+pub fn on_team<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    #[cfg(feature = "rayon")]
+    {
+        super::team::with_team(f)
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        f()
+    }
+}
+
+/// Run `f(i)` for every `i` in `0..count`, in parallel with `rayon` (on the step's team inside
+/// one); the smallest error any `i` reported (by `Ord`), so errors are deterministic too.
+#[inline]
+fn for_indices<E: Send + Ord, F>(count: usize, f: F) -> Option<E>
+where
+    F: Fn(usize) -> Option<E> + Sync + Send,
+{
+    #[cfg(feature = "rayon")]
+    {
+        use super::team::{mode, Mode, MAX_CHUNKS};
+        use rayon::prelude::*;
+        match mode() {
+            Mode::Team(t) if count <= MAX_CHUNKS => {
+                let first = std::sync::Mutex::new(None::<E>);
+                t.for_each(count, &|i| {
+                    if let Some(e) = f(i) {
+                        let mut m = first.lock().unwrap_or_else(|p| p.into_inner());
+                        if m.as_ref().is_none_or(|m| e < *m) {
+                            *m = Some(e);
+                        }
+                    }
+                });
+                first.into_inner().unwrap_or_else(|p| p.into_inner())
+            }
+            Mode::Serial => (0..count).filter_map(f).min(),
+            Mode::Team(_) | Mode::Rayon => (0..count).into_par_iter().filter_map(f).min(),
+        }
+    }
+    #[cfg(not(feature = "rayon"))]
+    {
+        (0..count).filter_map(f).min()
+    }
+}
+
+/// A slice handed out in disjoint chunks of `n` (the last one shorter) to parallel loops.
+struct Chunks<'a, A> {
+    ptr: *mut A,
+    len: usize,
+    n: usize,
+    _slice: core::marker::PhantomData<&'a mut [A]>,
+}
+
+// SAFETY: a `Chunks` only hands out disjoint `&mut` chunks of a slice of `Send` elements (see `get`).
+unsafe impl<A: Send> Sync for Chunks<'_, A> {}
+
+impl<'a, A> Chunks<'a, A> {
+    fn new(a: &'a mut [A], n: usize) -> Self {
+        assert!(n > 0, "chunk size must be positive");
+        Chunks { ptr: a.as_mut_ptr(), len: a.len(), n, _slice: core::marker::PhantomData }
+    }
+
+    fn count(&self) -> usize {
+        self.len.div_ceil(self.n)
+    }
+
+    /// Chunk `i` (`i < count()`).
+    ///
+    /// # Safety
+    /// No two live results may have the same `i`: the loops below pass each `i` once.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get(&self, i: usize) -> &'a mut [A] {
+        let s = i * self.n;
+        assert!(s < self.len, "chunk {i} past the end");
+        // SAFETY: in bounds (checked), and disjoint from every other chunk (the caller's promise).
+        unsafe { core::slice::from_raw_parts_mut(self.ptr.add(s), self.n.min(self.len - s)) }
     }
 }
 
@@ -555,15 +645,9 @@ pub fn for_chunks<A: Send, E: Send + Ord, F>(a: &mut [A], n: usize, f: F) -> Opt
 where
     F: Fn(usize, &mut [A]) -> Option<E> + Sync + Send,
 {
-    #[cfg(feature = "rayon")]
-    {
-        use rayon::prelude::*;
-        a.par_chunks_mut(n).enumerate().filter_map(|(i, c)| f(i, c)).min()
-    }
-    #[cfg(not(feature = "rayon"))]
-    {
-        a.chunks_mut(n).enumerate().filter_map(|(i, c)| f(i, c)).min()
-    }
+    let a = Chunks::new(a, n);
+    // SAFETY: `for_indices` passes each index once.
+    for_indices(a.count(), |i| f(i, unsafe { a.get(i) }))
 }
 
 /// Run `f(chunk_index)` for the chunks `0..n.div_ceil(chunk)` of `n` items, in parallel with
@@ -574,19 +658,10 @@ pub fn for_ranges<E: Send + Ord, F>(n: usize, chunk: usize, f: F) -> Option<E>
 where
     F: Fn(usize) -> Option<E> + Sync + Send,
 {
-    let count = n.div_ceil(chunk);
-    #[cfg(feature = "rayon")]
-    {
-        use rayon::prelude::*;
-        (0..count).into_par_iter().filter_map(f).min()
-    }
-    #[cfg(not(feature = "rayon"))]
-    {
-        (0..count).filter_map(f).min()
-    }
+    for_indices(n.div_ceil(chunk), f)
 }
 
-/// Like [`for_chunks`] over two arrays chunked in lock-step.
+/// Like [`for_chunks`] over two arrays chunked in lock-step (as many chunks as the shorter has).
 #[inline]
 pub fn for_chunks2<A: Send, B: Send, E: Send + Ord, F>(
     a: &mut [A],
@@ -598,15 +673,9 @@ pub fn for_chunks2<A: Send, B: Send, E: Send + Ord, F>(
 where
     F: Fn(usize, &mut [A], &mut [B]) -> Option<E> + Sync + Send,
 {
-    #[cfg(feature = "rayon")]
-    {
-        use rayon::prelude::*;
-        a.par_chunks_mut(na).zip(b.par_chunks_mut(nb)).enumerate().filter_map(|(i, (x, y))| f(i, x, y)).min()
-    }
-    #[cfg(not(feature = "rayon"))]
-    {
-        a.chunks_mut(na).zip(b.chunks_mut(nb)).enumerate().filter_map(|(i, (x, y))| f(i, x, y)).min()
-    }
+    let (a, b) = (Chunks::new(a, na), Chunks::new(b, nb));
+    // SAFETY: `for_indices` passes each index once.
+    for_indices(a.count().min(b.count()), |i| unsafe { f(i, a.get(i), b.get(i)) })
 }
 
 /// Like [`for_chunks`] over three arrays chunked in lock-step (`a` and `b` by `n`, `c` by `nc`).
@@ -622,23 +691,10 @@ pub fn for_chunks3<A: Send, B: Send, C: Send, E: Send + Ord, F>(
 where
     F: Fn(usize, &mut [A], &mut [B], &mut [C]) -> Option<E> + Sync + Send,
 {
-    #[cfg(feature = "rayon")]
-    {
-        use rayon::prelude::*;
-        a.par_chunks_mut(n)
-            .zip(b.par_chunks_mut(n).zip(c.par_chunks_mut(nc)))
-            .enumerate()
-            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
-            .min()
-    }
-    #[cfg(not(feature = "rayon"))]
-    {
-        a.chunks_mut(n)
-            .zip(b.chunks_mut(n).zip(c.chunks_mut(nc)))
-            .enumerate()
-            .filter_map(|(i, (a, (b, c)))| f(i, a, b, c))
-            .min()
-    }
+    let (a, b, c) = (Chunks::new(a, n), Chunks::new(b, n), Chunks::new(c, nc));
+    let count = a.count().min(b.count()).min(c.count());
+    // SAFETY: `for_indices` passes each index once.
+    for_indices(count, |i| unsafe { f(i, a.get(i), b.get(i), c.get(i)) })
 }
 
 /// Like [`for_chunks`] over four arrays chunked in lock-step.
@@ -654,25 +710,10 @@ pub fn for_chunks4<A: Send, B: Send, C: Send, D: Send, E: Send + Ord, F>(
 where
     F: Fn(usize, &mut [A], &mut [B], &mut [C], &mut [D]) -> Option<E> + Sync + Send,
 {
-    #[cfg(feature = "rayon")]
-    {
-        use rayon::prelude::*;
-        a.par_chunks_mut(n)
-            .zip(b.par_chunks_mut(n))
-            .zip(c.par_chunks_mut(n).zip(d.par_chunks_mut(n)))
-            .enumerate()
-            .filter_map(|(i, ((a, b), (c, d)))| f(i, a, b, c, d))
-            .min()
-    }
-    #[cfg(not(feature = "rayon"))]
-    {
-        a.chunks_mut(n)
-            .zip(b.chunks_mut(n))
-            .zip(c.chunks_mut(n).zip(d.chunks_mut(n)))
-            .enumerate()
-            .filter_map(|(i, ((a, b), (c, d)))| f(i, a, b, c, d))
-            .min()
-    }
+    let (a, b, c, d) = (Chunks::new(a, n), Chunks::new(b, n), Chunks::new(c, n), Chunks::new(d, n));
+    let count = a.count().min(b.count()).min(c.count()).min(d.count());
+    // SAFETY: `for_indices` passes each index once.
+    for_indices(count, |i| unsafe { f(i, a.get(i), b.get(i), c.get(i), d.get(i)) })
 }
 
 /// Position of grid node `g` in simulation units.

@@ -65,6 +65,8 @@ pub mod real;
 pub mod scenes;
 pub mod sim;
 pub mod svd;
+#[cfg(feature = "rayon")]
+mod team;
 
 #[cfg(test)]
 mod tests;

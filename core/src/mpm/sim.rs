@@ -7,7 +7,7 @@ use alloc::vec::Vec;
 use super::constitutive::{Lame, MaterialTape};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
-use super::grid::{join, node_in_block, Blocks, BLOCK, BLOCK_NODES};
+use super::grid::{join, node_in_block, on_team, Blocks, BLOCK, BLOCK_NODES};
 use super::kernel::base_node;
 use super::p2g::ScatterAdj;
 use super::real::{Real, M3, V3};
@@ -488,6 +488,17 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// Advance `state` by one environment step (`params.substeps` substeps) while the colliders move
     /// from `start` to `end` (one pose per collider). `first_substep` only labels errors.
     pub fn step(
+        &mut self,
+        state: &mut State<T>,
+        start: &[ColliderPose<T>],
+        end: &[ColliderPose<T>],
+        first_substep: usize,
+    ) -> Result<(), MpmError> {
+        on_team(|| self.step_here(state, start, end, first_substep))
+    }
+
+    /// [`Simulator::step`] on the calling thread (the team's leader).
+    fn step_here(
         &mut self,
         state: &mut State<T>,
         start: &[ColliderPose<T>],
