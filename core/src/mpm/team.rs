@@ -222,13 +222,24 @@ impl Team {
 
 /// Run `f` — an environment step, forward or backward — with the pool's threads as a team (see the
 /// module docs). Falls back to calling `f` directly on one thread, inside a rayon worker (a caller
-/// that is itself parallel keeps rayon's scheduling), or inside a team.
+/// that is itself parallel keeps rayon's scheduling), or inside a team. With a pool of one thread
+/// the step runs serially on the calling thread (a pass handed to a one-thread pool from outside
+/// it would cost a wake-up of the worker and of the caller, for nothing).
 pub(crate) fn with_team<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    if rayon::current_num_threads() < 2
-        || rayon::current_thread_index().is_some()
-        || !LEADING.with(Cell::get).is_null()
-        || IN_JOB.with(Cell::get)
+    if rayon::current_thread_index().is_some() || !LEADING.with(Cell::get).is_null() || IN_JOB.with(Cell::get)
     {
+        return f();
+    }
+    if rayon::current_num_threads() < 2 {
+        /// Clears the serial mark however `f` leaves.
+        struct Serial;
+        impl Drop for Serial {
+            fn drop(&mut self) {
+                IN_JOB.with(|j| j.set(false));
+            }
+        }
+        IN_JOB.with(|j| j.set(true));
+        let _serial = Serial;
         return f();
     }
     let team = Team {
