@@ -492,6 +492,7 @@ pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
             out: &mut MaterialLanes<T, W>,
             tape: Option<&mut MaterialTape<T, W>>,
         ) {
+            super::grid::realign_frame!();
             material_lanes(f, c, dt, mass, stress_scale, m, out, tape)
         }
         #[target_feature(enable = "avx2")]
@@ -506,6 +507,7 @@ pub(crate) fn material_lanes_simd<T: Real, const W: usize>(
             out: &mut MaterialLanes<T, W>,
             tape: Option<&mut MaterialTape<T, W>>,
         ) {
+            super::grid::realign_frame!();
             material_lanes(f, c, dt, mass, stress_scale, m, out, tape)
         }
         if std::is_x86_feature_detected!("avx512f") {
@@ -819,6 +821,7 @@ pub(crate) fn material_backward_lanes<T: Real, const L: usize>(
             g_f: &mut [[[T; L]; 3]; 3],
             g_c: &mut [[[T; L]; 3]; 3],
         ) {
+            super::grid::realign_frame!();
             material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
         }
         if std::is_x86_feature_detected!("avx512f") {

@@ -28,6 +28,23 @@ const BIN_CHUNK: usize = 16;
 /// Marks an absent block in the dense slot maps.
 pub const NONE: u32 = u32::MAX;
 
+/// A value on a 64-byte boundary. A hot SIMD kernel keeps one such local so that LLVM realigns
+/// its stack frame and its spilled 512-bit registers get aligned slots: otherwise their alignment
+/// is whatever the caller's stack depth leaves (16 bytes guaranteed), and spills that straddle
+/// cache lines made the same kernel 30 % slower on a rayon worker than on the main thread.
+#[repr(C, align(64))]
+pub(crate) struct Align64<T>(pub T);
+
+/// Make the enclosing function realign its stack frame to 64 bytes (see [`Align64`]): a 64-byte
+/// aligned local whose address escapes, so the compiler cannot drop it. Costs one store per call.
+macro_rules! realign_frame {
+    () => {
+        let frame = $crate::mpm::grid::Align64(0u8);
+        core::hint::black_box(&frame);
+    };
+}
+pub(crate) use realign_frame;
+
 /// Index of a node inside its block.
 #[inline(always)]
 pub fn node_in_block(l: [usize; 3]) -> usize {
@@ -410,6 +427,7 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
                 get: &impl Fn(usize) -> V,
                 each: &impl CellKernel<T, V, O>,
             ) {
+                realign_frame!();
                 cell_groups_chunk(blocks, xs, inv_dx, first, out, zero, get, each)
             }
             if std::is_x86_feature_detected!("avx2") {

@@ -162,6 +162,7 @@ unsafe fn p2g_block_avx512(
     use super::kernel::LaneStencil;
     use super::lanes512::quads16;
     use core::arch::x86_64::*;
+    super::grid::realign_frame!();
     *buf = [[0.0; 4]; LOCAL_NODES];
     let nodes = buf.as_mut_ptr().cast::<f32>();
     // The twelve lanes of a row; the top four are computed on but never loaded or stored.

@@ -33,7 +33,8 @@ pub(crate) const MAX_CHUNKS: usize = INDEX_MASK as usize;
 /// Idle polls of a follower before it starts yielding its core between polls.
 const SPINS_BEFORE_YIELD: u32 = 1 << 14;
 
-/// One published pass.
+/// One published pass (a cache line pair of its own: the followers poll it).
+#[repr(align(128))]
 struct Slot {
     /// `epoch << 36 | count << 18 | next`: one word, so a claim sees the count of its own pass.
     claim: AtomicU64,
@@ -117,6 +118,8 @@ pub(crate) struct Team {
     side: Slot,
     /// A side closure is published and not yet waited for.
     side_busy: Cell<bool>,
+    /// Threads of the pool (the leader and its possible followers).
+    threads: usize,
     exit: AtomicBool,
     panicked: AtomicBool,
 }
@@ -158,12 +161,18 @@ pub(crate) fn mode<'a>() -> Mode<'a> {
 }
 
 impl Team {
-    /// Run `f(i)` for `i in 0..count` on the team, `f` called once per `i`.
+    /// Run `f(i)` for `i in 0..count` on the team, `f` called once per `i`. The indices are claimed
+    /// in runs of `count / (4 × threads)` (a claim is a contended atomic: a grid pass has hundreds of
+    /// sub-microsecond chunks), and the runs fall to whichever thread is free.
     pub(crate) fn for_each(&self, count: usize, f: &(dyn Fn(usize) + Sync)) {
         match count {
             0 => {}
             1 => f(0),
-            _ => self.chunks.run(self, f, count),
+            _ => {
+                let grain = (count / (4 * self.threads)).max(1);
+                let run = |b: usize| (b * grain..count.min((b + 1) * grain)).for_each(f);
+                self.chunks.run(self, &run, count.div_ceil(grain));
+            }
         }
     }
 
@@ -246,6 +255,7 @@ pub(crate) fn with_team<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         chunks: Slot::new(),
         side: Slot::new(),
         side_busy: Cell::new(false),
+        threads: rayon::current_num_threads(),
         exit: AtomicBool::new(false),
         panicked: AtomicBool::new(false),
     };

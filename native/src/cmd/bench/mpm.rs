@@ -28,6 +28,11 @@ pub struct Args {
     /// least disturbed by other processes.
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// Run each scene inside the rayon pool, so every parallel pass is a rayon fork-join, instead
+    /// of from the main thread, where each environment step runs on one thread team (see
+    /// `dexdeform_core::mpm::grid::on_team`). For comparing the two schedules in one binary.
+    #[arg(long)]
+    pub in_pool: bool,
 }
 
 /// CPU time this process has used, in seconds (Linux `/proc/self/stat`; `None` elsewhere). Reported
@@ -175,6 +180,11 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
         "substeps": substeps,
         "substeps_per_env_step": params.substeps,
         "threads": rayon::current_num_threads(),
+        "schedule": match (a.in_pool, rayon::current_num_threads()) {
+            (true, _) => "rayon fork-join per pass",
+            (false, 1) => "serial on the calling thread",
+            (false, _) => "one thread team per environment step",
+        },
         "forward_ms_per_substep": 1e3 * fwd / substeps as f64,
         "backward_ms_per_substep": 1e3 * bwd / substeps as f64,
         "backward_over_forward": bwd / fwd,
@@ -201,9 +211,9 @@ pub fn run(a: Args) -> Result<()> {
             "rope" => scenes::rope(2023),
             other => anyhow::bail!("unknown scene {other:?} (folding, rope)"),
         };
-        // On a pool thread, as the simulator's callers inside the pool run it: the parallel stages
-        // then start without a cross-thread hand-off (and its wake-up) from the main thread.
-        let v = rayon::scope(|_| run_scene(&scene, &a))?;
+        // From the main thread, as the CLI's commands run the simulator: each environment step
+        // (forward or backward) then runs on a team of the pool's threads (`mpm::grid::on_team`).
+        let v = if a.in_pool { rayon::scope(|_| run_scene(&scene, &a))? } else { run_scene(&scene, &a)? };
         if a.json {
             println!("{v}");
         } else {
