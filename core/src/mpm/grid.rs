@@ -600,20 +600,23 @@ where
         use super::team::{mode, Mode, MAX_CHUNKS};
         use rayon::prelude::*;
         match mode() {
-            Mode::Team(t) if count <= MAX_CHUNKS => {
+            Mode::Team(t) => {
                 let first = std::sync::Mutex::new(None::<E>);
-                t.for_each(count, &|i| {
-                    if let Some(e) = f(i) {
-                        let mut m = first.lock().unwrap_or_else(|p| p.into_inner());
-                        if m.as_ref().is_none_or(|m| e < *m) {
-                            *m = Some(e);
+                // A pass of more chunks than a claim word counts goes out in pieces.
+                for base in (0..count).step_by(MAX_CHUNKS) {
+                    t.for_each(MAX_CHUNKS.min(count - base), &|i| {
+                        if let Some(e) = f(base + i) {
+                            let mut m = first.lock().unwrap_or_else(|p| p.into_inner());
+                            if m.as_ref().is_none_or(|m| e < *m) {
+                                *m = Some(e);
+                            }
                         }
-                    }
-                });
+                    });
+                }
                 first.into_inner().unwrap_or_else(|p| p.into_inner())
             }
             Mode::Serial => (0..count).filter_map(f).min(),
-            Mode::Team(_) | Mode::Rayon => (0..count).into_par_iter().filter_map(f).min(),
+            Mode::Rayon => (0..count).into_par_iter().filter_map(f).min(),
         }
     }
     #[cfg(not(feature = "rayon"))]

@@ -28,7 +28,7 @@ type Job<'a> = dyn Fn(usize) + Sync + 'a;
 /// Bits of the claim word holding the chunk count and the next chunk (the epoch takes the rest).
 const INDEX_BITS: u32 = 18;
 const INDEX_MASK: u64 = (1 << INDEX_BITS) - 1;
-/// The most chunks one pass may have in a team; larger passes run on rayon.
+/// The most chunks one published pass may have (larger passes go out in pieces of this many).
 pub(crate) const MAX_CHUNKS: usize = INDEX_MASK as usize;
 /// Idle polls of a follower before it starts yielding its core between polls.
 const SPINS_BEFORE_YIELD: u32 = 1 << 14;
@@ -355,6 +355,17 @@ mod tests {
             assert_eq!(h.load(Ordering::Relaxed), want, "chunk {i}");
         }
         assert!(helped.load(Ordering::Relaxed), "no follower ran any chunk of 3200 passes");
+        // More chunks than one claim word counts: published in pieces, each chunk still once.
+        let big = MAX_CHUNKS + 1000;
+        let seen: Vec<AtomicU32> = (0..big).map(|_| AtomicU32::new(0)).collect();
+        let err = with_team(|| {
+            for_ranges(big, 1, |i| {
+                seen[i].fetch_add(1, Ordering::Relaxed);
+                (i % 100_000 == 99_999).then_some(big - i)
+            })
+        });
+        assert!(seen.iter().all(|s| s.load(Ordering::Relaxed) == 1), "a chunk of a {big}-chunk pass");
+        assert_eq!(err, Some(big - 199_999), "the smallest error of a {big}-chunk pass");
         assert!(matches!(mode(), Mode::Rayon), "the team is gone after the step");
     }
 
