@@ -8,7 +8,7 @@ use super::grid::{
     for_cell_groups, for_chunks, for_chunks4, node_in_local, CellGroup, CellKernel, LOCAL_NODES,
 };
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-use super::grid::{for_ranges, gather_window, realign_frame, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
+use super::grid::{for_ranges, gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
 use super::kernel::{LaneStencil, Stencil};
 use super::real::{Real, M3, V3};
 use super::sim::{Consts, Issue, Simulator, PARTICLE_CHUNK};
@@ -299,7 +299,7 @@ unsafe fn gather_pairs_chunk(
 ) {
     const MAX: usize = 4 * PARTICLE_CHUNK;
     assert!(len <= MAX, "G2P chunk of {len} entries (at most {MAX})");
-    realign_frame!();
+    super::grid::realign_frame!();
     let mut win = [[0f32; 3]; LOCAL_NODES];
     let win = &mut win;
     let mut cell = [0u8; MAX];
@@ -1010,7 +1010,7 @@ unsafe fn g2p_scatter_avx512(
     k: &AdjConsts<f32>,
 ) {
     use core::arch::x86_64::*;
-    realign_frame!();
+    super::grid::realign_frame!();
     *buf = [[0.0; 3]; LOCAL_NODES];
     let nodes = buf.as_mut_ptr().cast::<f32>();
     // A row's nine floats (three nodes); the other lanes are computed on but never stored.

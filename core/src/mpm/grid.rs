@@ -32,17 +32,20 @@ pub const NONE: u32 = u32::MAX;
 /// its stack frame and its spilled 512-bit registers get aligned slots: otherwise their alignment
 /// is whatever the caller's stack depth leaves (16 bytes guaranteed), and spills that straddle
 /// cache lines made the same kernel 30 % slower on a rayon worker than on the main thread.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
 #[repr(C, align(64))]
 pub(crate) struct Align64<T>(pub T);
 
 /// Make the enclosing function realign its stack frame to 64 bytes (see [`Align64`]): a 64-byte
 /// aligned local whose address escapes, so the compiler cannot drop it. Costs one store per call.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
 macro_rules! realign_frame {
     () => {
         let frame = $crate::mpm::grid::Align64(0u8);
         core::hint::black_box(&frame);
     };
 }
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub(crate) use realign_frame;
 
 /// Index of a node inside its block.
