@@ -31,7 +31,7 @@ pub const NONE: u32 = u32::MAX;
 /// A value on a 64-byte boundary. A hot SIMD kernel keeps one such local so that LLVM realigns
 /// its stack frame and its spilled 512-bit registers get aligned slots: otherwise their alignment
 /// is whatever the caller's stack depth leaves (16 bytes guaranteed), and spills that straddle
-/// cache lines made the same kernel 30 % slower on a rayon worker than on the main thread.
+/// cache lines made the same kernel about 25 % slower on a rayon worker than on the main thread.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 #[repr(C, align(64))]
 pub(crate) struct Align64<T>(pub T);
