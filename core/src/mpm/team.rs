@@ -40,7 +40,7 @@ struct Slot {
     claim: AtomicU64,
     /// The pass (a `*const &Job` on the leader's stack), valid while its chunks are not all done.
     job: AtomicPtr<()>,
-    /// Chunks finished in this epoch.
+    /// Chunks finished in this epoch (a run adds its length).
     done: AtomicUsize,
 }
 
@@ -62,29 +62,37 @@ impl Slot {
         self.claim.store(epoch << (2 * INDEX_BITS) | (count as u64) << INDEX_BITS, Ordering::Release);
     }
 
-    /// Claim and run one chunk of the current pass; false when none is left to claim.
+    /// Claim a run of chunks of the current pass and run them; false when none is left to claim.
+    /// Runs shrink as the pass drains ("guided" scheduling: half of the rest per thread, but not
+    /// under 1/16 of the pass per thread), so there are few claims (each a contended atomic, and a
+    /// grid pass has hundreds of sub-microsecond chunks) and a short tail when chunks cost unequal
+    /// amounts (Rope's blocks).
     fn run_one(&self, team: &Team) -> bool {
         let c = self.claim.load(Ordering::Acquire);
-        let (count, next) = ((c >> INDEX_BITS) & INDEX_MASK, c & INDEX_MASK);
+        let (count, next) = (((c >> INDEX_BITS) & INDEX_MASK) as usize, (c & INDEX_MASK) as usize);
         if next >= count {
             return false;
         }
-        if self.claim.compare_exchange_weak(c, c + 1, Ordering::AcqRel, Ordering::Relaxed).is_err() {
-            return true; // someone else claimed it (or a new pass came): poll again
+        let grain = (count / (16 * team.threads)).max(1);
+        let size = ((count - next) / (2 * team.threads)).max(grain).min(count - next);
+        if self.claim.compare_exchange_weak(c, c + size as u64, Ordering::AcqRel, Ordering::Relaxed).is_err()
+        {
+            return true; // someone else claimed (or a new pass came): poll again
         }
-        // SAFETY: chunk `next` of this epoch is ours and not done, so the leader is still waiting
-        // in `run` for this pass, and the job it published (before the claim word we read) lives.
+        // SAFETY: chunks `next..next + size` of this epoch are ours and not done, so the leader is
+        // still waiting in `run` for this pass, and the job it published (before the claim word we
+        // read) lives.
         let job: &Job<'_> = unsafe { *(self.job.load(Ordering::Relaxed) as *const &Job<'_>) };
         let r = IN_JOB.with(|j| {
             let was = j.replace(true);
-            let r = catch_unwind(AssertUnwindSafe(|| job(next as usize)));
+            let r = catch_unwind(AssertUnwindSafe(|| (next..next + size).for_each(job)));
             j.set(was);
             r
         });
         if r.is_err() {
             team.panicked.store(true, Ordering::Relaxed);
         }
-        self.done.fetch_add(1, Ordering::Release);
+        self.done.fetch_add(size, Ordering::Release);
         true
     }
 
@@ -161,18 +169,13 @@ pub(crate) fn mode<'a>() -> Mode<'a> {
 }
 
 impl Team {
-    /// Run `f(i)` for `i in 0..count` on the team, `f` called once per `i`. The indices are claimed
-    /// in runs of `count / (4 × threads)` (a claim is a contended atomic: a grid pass has hundreds of
-    /// sub-microsecond chunks), and the runs fall to whichever thread is free.
+    /// Run `f(i)` for `i in 0..count` on the team, `f` called once per `i`, in runs of indices that
+    /// fall to whichever thread is free (see `Slot::run_one`).
     pub(crate) fn for_each(&self, count: usize, f: &(dyn Fn(usize) + Sync)) {
         match count {
             0 => {}
             1 => f(0),
-            _ => {
-                let grain = (count / (4 * self.threads)).max(1);
-                let run = |b: usize| (b * grain..count.min((b + 1) * grain)).for_each(f);
-                self.chunks.run(self, &run, count.div_ceil(grain));
-            }
+            _ => self.chunks.run(self, f, count),
         }
     }
 
