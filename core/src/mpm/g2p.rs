@@ -301,7 +301,6 @@ unsafe fn gather_pairs_chunk(
     assert!(len <= MAX, "G2P chunk of {len} entries (at most {MAX})");
     super::grid::realign_frame!();
     let mut win = [[0f32; 3]; LOCAL_NODES];
-    let win = &mut win;
     let mut cell = [0u8; MAX];
     let mut sorted = [0u16; MAX];
     let end = first + len;
@@ -310,7 +309,7 @@ unsafe fn gather_pairs_chunk(
     while j0 < end {
         slot = slot_of_rank(blocks, j0, slot);
         let j1 = (blocks.start[slot + 1] as usize).min(end);
-        gather_window(blocks, slot, get, [0.0; 3], win);
+        gather_window(blocks, slot, get, [0.0; 3], &mut win);
         let bc = blocks.coords(blocks.pblocks[slot]);
         let mut counts = [0u16; BLOCK_NODES + 1];
         for j in j0..j1 {
@@ -361,7 +360,7 @@ unsafe fn gather_pairs_chunk(
             let mut x = [[0f32; PAIR_LANES]; 3];
             lane_positions(xs, &blocks.order, &pos, &mut x);
             let st = LaneStencil::new_with_base(&x, &base, inv_dx);
-            let g = gather_stencil_lanes_shift(&st, win, off, &shift, four_inv_dx);
+            let g = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
             emit(PairGroup { n, rank: &pos, x: &x, g: &g });
             g0 = g1;
         }

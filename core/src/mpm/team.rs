@@ -108,14 +108,25 @@ impl Slot {
 
     /// Spin until `count` chunks of the current pass are done.
     fn wait(&self, count: usize) {
-        let mut spins = 0u32;
+        let mut idle = Idle::default();
         while self.done.load(Ordering::Acquire) < count {
-            spins = spins.saturating_add(1);
-            if spins < SPINS_BEFORE_YIELD {
-                core::hint::spin_loop();
-            } else {
-                std::thread::yield_now();
-            }
+            idle.poll();
+        }
+    }
+}
+
+/// Polls without work: a spin hint, then, after [`SPINS_BEFORE_YIELD`] of them, a yield of the core
+/// per poll (so an oversubscribed machine still runs the thread being waited for).
+#[derive(Default)]
+struct Idle(u32);
+
+impl Idle {
+    fn poll(&mut self) {
+        self.0 = self.0.saturating_add(1);
+        if self.0 < SPINS_BEFORE_YIELD {
+            core::hint::spin_loop();
+        } else {
+            std::thread::yield_now();
         }
     }
 }
@@ -212,21 +223,16 @@ impl Team {
     /// A follower: run whatever the leader publishes until it says the step is over.
     fn follow(&self) {
         IN_JOB.with(|j| j.set(true));
-        let mut spins = 0u32;
+        let mut idle = Idle::default();
         loop {
             if self.side.run_one(self) || self.chunks.run_one(self) {
-                spins = 0;
+                idle = Idle::default();
                 continue;
             }
             if self.exit.load(Ordering::Acquire) {
                 break;
             }
-            spins = spins.saturating_add(1);
-            if spins < SPINS_BEFORE_YIELD {
-                core::hint::spin_loop();
-            } else {
-                std::thread::yield_now();
-            }
+            idle.poll();
         }
         IN_JOB.with(|j| j.set(false));
     }
@@ -242,7 +248,8 @@ pub(crate) fn with_team<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     {
         return f();
     }
-    if rayon::current_num_threads() < 2 {
+    let threads = rayon::current_num_threads();
+    if threads < 2 {
         /// Clears the serial mark however `f` leaves.
         struct Serial;
         impl Drop for Serial {
@@ -258,7 +265,7 @@ pub(crate) fn with_team<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         chunks: Slot::new(),
         side: Slot::new(),
         side_busy: Cell::new(false),
-        threads: rayon::current_num_threads(),
+        threads,
         exit: AtomicBool::new(false),
         panicked: AtomicBool::new(false),
     };
