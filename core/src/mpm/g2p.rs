@@ -5,11 +5,15 @@
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
 use super::grid::{
-    for_cell_groups, for_chunks, for_chunks4, node_in_local, CellGroup, CellKernel, LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks4, node_in_local, row_lanes, CellGroup, CellKernel, LOCAL_NODES,
 };
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-use super::grid::{for_ranges, gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES};
+use super::grid::{for_ranges, Blocks};
 use super::kernel::{LaneStencil, Stencil};
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::pairs::{
+    gather_rows, lanes3, pair_groups_chunk, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES,
+};
 use super::real::{Real, M3, V3};
 use super::sim::{Consts, Issue, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
@@ -144,10 +148,6 @@ pub(crate) fn gather_stencil_lanes<T: Real, const L: usize>(
     out
 }
 
-/// Lanes of a cell-pair group of the AVX-512 G2P gather ([`gather_pairs_chunk`]).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PAIR_LANES: usize = 16;
-
 /// [`gather_stencil_lanes`] for lanes whose base nodes are `off` or, where `shift[l]`, `off` plus
 /// one along z (two neighbouring cells in one register): a shifted lane reads nodes 1..4 of each
 /// window row instead of 0..3, and otherwise runs exactly the scalar recipe (same operations, same
@@ -264,26 +264,29 @@ pub(crate) struct PairGroup<'a> {
     pub g: &'a GatheredLanes<f32, PAIR_LANES>,
 }
 
-/// Positions of `L` particles into lanes (not inlined: inside the AVX-512 code the compiler made
-/// these copies vector gathers, slower than the scalar moves).
+/// The forward G2P's [`PairKernel`]: each group's velocity and `C` gathered, handed to `emit`.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[inline(never)]
-fn lane_positions<const L: usize>(xs: &[[f32; 3]], order: &[u32], pos: &[usize; L], x: &mut [[f32; L]; 3]) {
-    for l in 0..L {
-        let p = order[pos[l]] as usize;
-        for a in 0..3 {
-            x[a][l] = xs[p][a];
-        }
+struct GatherPairs<'e, E> {
+    four_inv_dx: f32,
+    emit: &'e mut E,
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl<E: FnMut(PairGroup<'_>)> PairKernel<[f32; 3]> for GatherPairs<'_, E> {
+    #[inline(always)]
+    fn run(&mut self, c: &PairCell<'_, [f32; 3]>) {
+        let g = gather_stencil_lanes_shift(c.st, c.win, c.off, c.shift, self.four_inv_dx);
+        (self.emit)(PairGroup { n: c.n, rank: c.rank, x: c.x, g: &g });
     }
 }
 
 /// One chunk of the G2P gather (entries `first..first + len` in block order) in AVX-512 registers,
-/// handing each cell group's results to `emit` (in lanes, [`PairGroup`]): as [`for_cell_groups`] with
-/// [`GatherKernel`], but a group of [`PAIR_LANES`] lanes takes a cell's particles and, when they
-/// fit, those of the next cell along z (its lanes shifted, [`gather_stencil_lanes_shift`]): a cell
-/// holds 6.7 particles on average, so pairs fill
-/// a register about as well as single cells fill half of one. Per-particle results, so the
-/// grouping changes no bits.
+/// in cell-pair groups ([`pair_groups_chunk`], [`gather_stencil_lanes_shift`]), handing each
+/// group's results to `emit` (in lanes, [`PairGroup`]). Per-particle results, so the grouping
+/// changes no bits.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -297,75 +300,9 @@ unsafe fn gather_pairs_chunk(
     four_inv_dx: f32,
     emit: &mut impl FnMut(PairGroup<'_>),
 ) {
-    const MAX: usize = 4 * PARTICLE_CHUNK;
-    assert!(len <= MAX, "G2P chunk of {len} entries (at most {MAX})");
-    super::grid::realign_frame!();
-    let mut win = [[0f32; 3]; LOCAL_NODES];
-    let mut cell = [0u8; MAX];
-    let mut sorted = [0u16; MAX];
-    let end = first + len;
-    let mut j0 = first;
-    let mut slot = 0;
-    while j0 < end {
-        slot = slot_of_rank(blocks, j0, slot);
-        let j1 = (blocks.start[slot + 1] as usize).min(end);
-        gather_window(blocks, slot, get, [0.0; 3], &mut win);
-        let bc = blocks.coords(blocks.pblocks[slot]);
-        let mut counts = [0u16; BLOCK_NODES + 1];
-        for j in j0..j1 {
-            let c = blocks.cell[j] as usize;
-            cell[j - j0] = c as u8;
-            counts[c + 1] += 1;
-        }
-        for c in 0..BLOCK_NODES {
-            counts[c + 1] += counts[c];
-        }
-        for j in j0..j1 {
-            let c = &mut counts[cell[j - j0] as usize];
-            sorted[*c as usize] = (j - j0) as u16;
-            *c += 1;
-        }
-        // counts[c] is now the end of cell c's run.
-        let len = j1 - j0;
-        let mut g0 = 0;
-        while g0 < len {
-            let c = cell[sorted[g0] as usize] as usize;
-            let run_end = counts[c] as usize;
-            let mut g1 = run_end.min(g0 + PAIR_LANES);
-            let na = g1 - g0;
-            // The next cell along z, when the whole of it fits beside this one.
-            if g1 == run_end
-                && c % BLOCK != BLOCK - 1
-                && g1 < len
-                && cell[sorted[g1] as usize] as usize == c + 1
-            {
-                let nb_end = counts[c + 1] as usize;
-                if nb_end - g0 <= PAIR_LANES {
-                    g1 = nb_end;
-                }
-            }
-            let n = g1 - g0;
-            let off = [c / (BLOCK * BLOCK), (c / BLOCK) % BLOCK, c % BLOCK];
-            let mut pos = [0usize; PAIR_LANES];
-            let mut shift = [false; PAIR_LANES];
-            let mut base = [[0i32; PAIR_LANES]; 3];
-            for l in 0..PAIR_LANES {
-                let k = if l < n { l } else { 0 };
-                pos[l] = j0 + sorted[g0 + k] as usize;
-                shift[l] = k >= na;
-                for a in 0..3 {
-                    base[a][l] = (BLOCK * bc[a] + off[a]) as i32 + i32::from(a == 2 && shift[l]);
-                }
-            }
-            let mut x = [[0f32; PAIR_LANES]; 3];
-            lane_positions(xs, &blocks.order, &pos, &mut x);
-            let st = LaneStencil::new_with_base(&x, &base, inv_dx);
-            let g = gather_stencil_lanes_shift(&st, &win, off, &shift, four_inv_dx);
-            emit(PairGroup { n, rank: &pos, x: &x, g: &g });
-            g0 = g1;
-        }
-        j0 = j1;
-    }
+    let mut kernel = GatherPairs { four_inv_dx, emit };
+    // SAFETY: the caller's promise.
+    unsafe { pair_groups_chunk(blocks, xs, inv_dx, first, len, get, [0.0; 3], &mut kernel) }
 }
 
 /// Writes the first `n` lanes of a G2P cell group to their particles `ps[l]`: velocity, `C` and
@@ -552,7 +489,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
             && std::is_x86_feature_detected!("avx512f")
-            && !self.g2p_two_pass
+            && !self.portable
         {
             return self.g2p_fused(state, x_in, substep);
         }
@@ -748,16 +685,75 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let get = |i: usize| nodes[i].v.0;
         let ins = AdjInputs { x: &state.x, v_out, gx: &g.x, gv: &g.v, gc: &g.c };
         let ac = AdjConsts { dt: k.dt, lo: k.lo, hi: k.hi, inv_dx: k.inv_dx, four_inv_dx };
-        for_cell_groups(
-            blocks,
-            &state.x,
-            k.inv_dx,
-            4 * PARTICLE_CHUNK,
-            &mut self.g_particles,
-            [T::ZERO; 3],
-            get,
-            &GradXKernel { ins, c: ac },
-        );
+        // The AVX-512 cell pairs where they run, else the portable cell groups.
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let paired = if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx512f")
+            && !self.portable
+        {
+            for_chunks(&mut self.g_particles, MAX_PAIR_CHUNK, |ci, out| {
+                /// # Safety
+                /// `A` and `B` must be the same type.
+                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
+                    // SAFETY: the caller's promise.
+                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+                }
+                // SAFETY: T is f32 (checked just above), so the casts only rename the element
+                // type; the CPU supports AVX-512F (checked just above).
+                unsafe {
+                    let f = |t: T| *(&t as *const T).cast::<f32>();
+                    let first = ci * MAX_PAIR_CHUNK;
+                    let len = out.len();
+                    let get32 = |i: usize| *(&get(i) as *const [T; 3]).cast::<[f32; 3]>();
+                    let mut kernel = GradXPairs {
+                        ins: AdjInputs {
+                            x: cast(ins.x),
+                            v_out: cast(ins.v_out),
+                            gx: cast(ins.gx),
+                            gv: cast(ins.gv),
+                            gc: cast(ins.gc),
+                        },
+                        c: AdjConsts {
+                            dt: f(ac.dt),
+                            lo: f(ac.lo),
+                            hi: f(ac.hi),
+                            inv_dx: f(ac.inv_dx),
+                            four_inv_dx: f(ac.four_inv_dx),
+                        },
+                        out: core::slice::from_raw_parts_mut(out.as_mut_ptr().cast(), len),
+                        first,
+                    };
+                    pair_groups_chunk(
+                        blocks,
+                        cast(&state.x),
+                        f(k.inv_dx),
+                        first,
+                        len,
+                        &get32,
+                        [0.0; 3],
+                        &mut kernel,
+                    );
+                }
+                None::<()>
+            });
+            true
+        } else {
+            false
+        };
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let paired = false;
+        if !paired {
+            for_cell_groups(
+                blocks,
+                &state.x,
+                k.inv_dx,
+                4 * PARTICLE_CHUNK,
+                &mut self.g_particles,
+                [T::ZERO; 3],
+                get,
+                &GradXKernel { ins, c: ac },
+            );
+        }
         self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
         for_chunks(&mut self.g_local, LOCAL_NODES, |slot, buf| {
             let bc = blocks.coords(blocks.pblocks[slot]);
@@ -806,9 +802,8 @@ fn adj_setup<T: Real>(
 }
 
 /// [`adj_setup`] for `L` particles at once, lane `l` for particle `ps[l]` with stencil offset
-/// `fx[..][l]`, each lane on its own, in lane loops the compiler vectorises (one lane at a time,
-/// the setup was most of the scalar work of the cell-group pass). Returns `q0[e][l]`, the columns
-/// `gcols[col][e][l]` and `g_x0[e][l]`.
+/// `fx[..][l]` ([`adj_setup_soa`] on the particles' inputs in lanes). Returns `q0[e][l]`, the
+/// columns `gcols[col][e][l]` and `g_x0[e][l]`.
 #[inline(always)]
 #[allow(clippy::type_complexity)]
 fn adj_setup_lanes<T: Real, const L: usize>(
@@ -818,16 +813,40 @@ fn adj_setup_lanes<T: Real, const L: usize>(
     k: &AdjConsts<T>,
 ) -> ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3]) {
     let z = [T::ZERO; L];
-    let (mut x, mut v, mut gx, mut gv, mut gc) = ([z; 3], [z; 3], [z; 3], [z; 3], [z; 9]);
+    let mut a = AdjLanes { x: [z; 3], v: [z; 3], gx: [z; 3], gv: [z; 3], gc: [z; 9] };
     for (l, &p) in ps.iter().enumerate() {
-        for a in 0..3 {
-            (x[a][l], v[a][l], gx[a][l], gv[a][l]) =
-                (ins.x[p][a], ins.v_out[p][a], ins.gx[p][a], ins.gv[p][a]);
+        for e in 0..3 {
+            (a.x[e][l], a.v[e][l], a.gx[e][l], a.gv[e][l]) =
+                (ins.x[p][e], ins.v_out[p][e], ins.gx[p][e], ins.gv[p][e]);
         }
         for e in 0..9 {
-            gc[e][l] = ins.gc[p][e];
+            a.gc[e][l] = ins.gc[p][e];
         }
     }
+    adj_setup_soa(&a, fx, k)
+}
+
+/// [`AdjInputs`] of `L` particles, one per lane (`[entry][lane]`).
+struct AdjLanes<T, const L: usize> {
+    x: [[T; L]; 3],
+    v: [[T; L]; 3],
+    gx: [[T; L]; 3],
+    gv: [[T; L]; 3],
+    gc: [[T; L]; 9],
+}
+
+/// [`adj_setup`] of `L` particles from their inputs in lanes, each lane on its own, in lane loops
+/// the compiler vectorises (one lane at a time, the setup was most of the scalar work of the
+/// cell-group pass).
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+fn adj_setup_soa<T: Real, const L: usize>(
+    a: &AdjLanes<T, L>,
+    fx: &[[T; L]; 3],
+    k: &AdjConsts<T>,
+) -> ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3]) {
+    let z = [T::ZERO; L];
+    let (x, v, gx, gv, gc) = (&a.x, &a.v, &a.gx, &a.gv, &a.gc);
     let (mut gxm, mut g_v, mut gc4) = ([z; 3], [z; 3], [z; 9]);
     for a in 0..3 {
         for l in 0..L {
@@ -857,9 +876,74 @@ fn adj_setup_lanes<T: Real, const L: usize>(
     (q0, gcols, gx0)
 }
 
-/// The `dL/dx` side of the G2P adjoint as a [`for_cell_groups`] kernel: per lane, `dL/dx` through
-/// `∇wᵢ (vᵢ·qᵢ)` summed separably (per row along k, per plane along j, then along i), plus the
-/// direct part; each lane the per-particle recipe's operations in its order.
+/// The `dL/dx` side of the G2P adjoint for `L` particles, one per lane, with stencils `st` whose
+/// base node is `off` in the window of node velocities (or, where `shift[l]`, one above it along z:
+/// [`row_lanes`]), from their setup ([`adj_setup_soa`]): `dL/dx` through `∇wᵢ (vᵢ·qᵢ)` summed
+/// separably (per row along k, per plane along j, then along i), plus the direct part `gx0`. Each
+/// lane runs the per-particle recipe's operations in its order.
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+fn grad_x_lanes<T: Real, const L: usize>(
+    st: &LaneStencil<T, L>,
+    off: [usize; 3],
+    shift: &[bool; L],
+    win: &[[T; 3]; LOCAL_NODES],
+    (q0, gcols, gx0): ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3]),
+    inv_dx: T,
+) -> [[T; L]; 3] {
+    let (w, dw) = (&st.w, &st.dw);
+    let z = [T::ZERO; L];
+    let mut gs = [z; 3];
+    for ii in 0..3 {
+        let fi = T::from_i32(ii as i32);
+        let mut qi = [z; 3];
+        for e in 0..3 {
+            for l in 0..L {
+                qi[e][l] = q0[e][l] + gcols[0][e][l] * fi;
+            }
+        }
+        let (mut p_ww, mut p_dw, mut p_wd) = (z, z, z);
+        for jj in 0..3 {
+            let fj = T::from_i32(jj as i32);
+            let (mut q0j, mut q1j, mut q2j) = ([z; 3], [z; 3], [z; 3]);
+            for e in 0..3 {
+                for l in 0..L {
+                    q0j[e][l] = qi[e][l] + gcols[1][e][l] * fj;
+                    q1j[e][l] = q0j[e][l] + gcols[2][e][l];
+                    q2j[e][l] = q1j[e][l] + gcols[2][e][l];
+                }
+            }
+            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+            // n[component][node][lane].
+            let n: [[[T; L]; 3]; 3] = core::array::from_fn(|c| row_lanes(win, row, shift, |v| v[c]));
+            for l in 0..L {
+                let s0 = n[0][0][l] * q0j[0][l] + n[1][0][l] * q0j[1][l] + n[2][0][l] * q0j[2][l];
+                let s1 = n[0][1][l] * q1j[0][l] + n[1][1][l] * q1j[1][l] + n[2][1][l] * q1j[2][l];
+                let s2 = n[0][2][l] * q2j[0][l] + n[1][2][l] * q2j[1][l] + n[2][2][l] * q2j[2][l];
+                let t_w = s0 * w[2][0][l] + s1 * w[2][1][l] + s2 * w[2][2][l];
+                let t_d = s0 * dw[2][0][l] + s1 * dw[2][1][l] + s2 * dw[2][2][l];
+                p_ww[l] += t_w * w[1][jj][l];
+                p_dw[l] += t_w * dw[1][jj][l];
+                p_wd[l] += t_d * w[1][jj][l];
+            }
+        }
+        for l in 0..L {
+            gs[0][l] += p_ww[l] * dw[0][ii][l];
+            gs[1][l] += p_dw[l] * w[0][ii][l];
+            gs[2][l] += p_wd[l] * w[0][ii][l];
+        }
+    }
+    let mut out = [z; 3];
+    for l in 0..L {
+        let g = V3([gx0[0][l], gx0[1][l], gx0[2][l]]) + V3([gs[0][l], gs[1][l], gs[2][l]]).scale(inv_dx);
+        for e in 0..3 {
+            out[e][l] = g.0[e];
+        }
+    }
+    out
+}
+
+/// The `dL/dx` side of the G2P adjoint as a [`for_cell_groups`] kernel ([`grad_x_lanes`]).
 struct GradXKernel<'a, T> {
     ins: AdjInputs<'a, T>,
     c: AdjConsts<T>,
@@ -868,55 +952,73 @@ struct GradXKernel<'a, T> {
 impl<T: Real> CellKernel<T, [T; 3], V3<T>> for GradXKernel<'_, T> {
     #[inline(always)]
     fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [V3<T>; L] {
-        let (st, off) = (&g.st, g.off);
-        let (w, dw) = (&st.w, &st.dw);
-        let z = [T::ZERO; L];
-        let (q0, gcols, gx0) = adj_setup_lanes(&self.ins, &g.particle, &st.fx, &self.c);
-        let mut gs = [z; 3];
-        for ii in 0..3 {
-            let fi = T::from_i32(ii as i32);
-            let mut qi = [z; 3];
-            for e in 0..3 {
-                for l in 0..L {
-                    qi[e][l] = q0[e][l] + gcols[0][e][l] * fi;
-                }
-            }
-            let (mut p_ww, mut p_dw, mut p_wd) = (z, z, z);
-            for jj in 0..3 {
-                let fj = T::from_i32(jj as i32);
-                let (mut q0j, mut q1j, mut q2j) = ([z; 3], [z; 3], [z; 3]);
-                for e in 0..3 {
-                    for l in 0..L {
-                        q0j[e][l] = qi[e][l] + gcols[1][e][l] * fj;
-                        q1j[e][l] = q0j[e][l] + gcols[2][e][l];
-                        q2j[e][l] = q1j[e][l] + gcols[2][e][l];
-                    }
-                }
-                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                let (a, b, c) = (win[row], win[row + 1], win[row + 2]);
-                for l in 0..L {
-                    let s0 = a[0] * q0j[0][l] + a[1] * q0j[1][l] + a[2] * q0j[2][l];
-                    let s1 = b[0] * q1j[0][l] + b[1] * q1j[1][l] + b[2] * q1j[2][l];
-                    let s2 = c[0] * q2j[0][l] + c[1] * q2j[1][l] + c[2] * q2j[2][l];
-                    let t_w = s0 * w[2][0][l] + s1 * w[2][1][l] + s2 * w[2][2][l];
-                    let t_d = s0 * dw[2][0][l] + s1 * dw[2][1][l] + s2 * dw[2][2][l];
-                    p_ww[l] += t_w * w[1][jj][l];
-                    p_dw[l] += t_w * dw[1][jj][l];
-                    p_wd[l] += t_d * w[1][jj][l];
-                }
-            }
-            for l in 0..L {
-                gs[0][l] += p_ww[l] * dw[0][ii][l];
-                gs[1][l] += p_dw[l] * w[0][ii][l];
-                gs[2][l] += p_wd[l] * w[0][ii][l];
-            }
+        let setup = adj_setup_lanes(&self.ins, &g.particle, &g.st.fx, &self.c);
+        let o = grad_x_lanes(&g.st, g.off, &[false; L], win, setup, self.c.inv_dx);
+        core::array::from_fn(|l| V3([o[0][l], o[1][l], o[2][l]]))
+    }
+}
+
+/// The `dL/dx` side of the G2P adjoint as a [`PairKernel`] (f32, AVX-512): `dL/dC`, the gathered
+/// velocity and `dL/dx` of the particles into lanes by one 16 × 16 transposition ([`gather_rows`]),
+/// `dL/dv` by scalar moves ([`lanes3`]); the results back to rows through [`quads16`].
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+struct GradXPairs<'a> {
+    ins: AdjInputs<'a, f32>,
+    c: AdjConsts<f32>,
+    /// Entry `j − first` receives block-order position `j`'s result.
+    out: &'a mut [V3<f32>],
+    first: usize,
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl PairKernel<[f32; 3]> for GradXPairs<'_> {
+    #[inline(always)]
+    fn run(&mut self, g: &PairCell<'_, [f32; 3]>) {
+        use core::arch::x86_64::*;
+        let (ps, ins) = (g.particle, &self.ins);
+        let n = ins.x.len();
+        assert!(
+            ins.v_out.len() == n
+                && ins.gx.len() == n
+                && ins.gv.len() == n
+                && ins.gc.len() == n
+                && ps.iter().all(|&p| p < n),
+            "G2P adjoint: a particle out of range"
+        );
+        // SAFETY: every particle index is in range of every input (asserted); the CPU supports
+        // AVX-512F (this runs inside `pair_groups_chunk`, which requires it).
+        let t = unsafe {
+            super::lanes512::transpose16(gather_rows([9, 3, 3], |l| {
+                [ins.gc[ps[l]].as_ptr(), ins.v_out[ps[l]].as_ptr(), ins.gx[ps[l]].as_ptr()]
+            }))
+        };
+        let z = [0f32; PAIR_LANES];
+        let mut a = AdjLanes { x: *g.x, v: [z; 3], gx: [z; 3], gv: [z; 3], gc: [z; 9] };
+        // SAFETY: each store writes one `[f32; 16]`.
+        let st = |d: &mut [f32; PAIR_LANES], r: __m512| unsafe { _mm512_storeu_ps(d.as_mut_ptr(), r) };
+        for e in 0..9 {
+            st(&mut a.gc[e], t[e]);
         }
-        let mut out = [V3::zero(); L];
-        for (l, o) in out.iter_mut().enumerate() {
-            *o = V3([gx0[0][l], gx0[1][l], gx0[2][l]])
-                + V3([gs[0][l], gs[1][l], gs[2][l]]).scale(self.c.inv_dx);
+        for e in 0..3 {
+            st(&mut a.v[e], t[9 + e]);
+            st(&mut a.gx[e], t[12 + e]);
         }
-        out
+        lanes3(ins.gv, ps, &mut a.gv);
+        let setup = adj_setup_soa(&a, &g.st.fx, &self.c);
+        let o = grad_x_lanes(g.st, g.off, g.shift, g.win, setup, self.c.inv_dx);
+        let mut rows = [[0f32; 4]; PAIR_LANES];
+        // SAFETY: each load reads one `[f32; 16]`; `rows` holds 16 rows of four.
+        unsafe {
+            let ld = |s: &[f32; PAIR_LANES]| _mm512_loadu_ps(s.as_ptr());
+            super::lanes512::quads16(
+                [ld(&o[0]), ld(&o[1]), ld(&o[2]), _mm512_setzero_ps()],
+                rows.as_mut_ptr(),
+            );
+        }
+        for (l, r) in rows.iter().enumerate().take(g.n) {
+            let i = g.rank[l] - self.first;
+            self.out[i] = V3([r[0], r[1], r[2]]);
+        }
     }
 }
 
@@ -1287,6 +1389,34 @@ mod tests {
             }
         }
         assert!(groups >= 5, "{groups} cells with several particles");
+        // 16 lanes holding two cells next to each other along z, the upper one's lanes shifted (as
+        // the AVX-512 cell pairs run them).
+        let mut pairs = 0;
+        for cell in (0..64usize).filter(|c| c % 4 != 3) {
+            let base_of = |p: usize| crate::mpm::kernel::base_node(V3(x[p]), inv_dx);
+            let b0 = [0, 1, 2].map(|a| (4 * bc[a] + [cell / 16, (cell / 4) % 4, cell % 4][a]) as i32);
+            let b1 = [b0[0], b0[1], b0[2] + 1];
+            let lo: Vec<usize> = (0..np).filter(|&p| base_of(p) == b0).take(8).collect();
+            let hi: Vec<usize> = (0..np).filter(|&p| base_of(p) == b1).take(8).collect();
+            if lo.is_empty() || hi.is_empty() {
+                continue;
+            }
+            pairs += 1;
+            let ps: Vec<usize> = lo.iter().chain(&hi).copied().collect();
+            let particle: [usize; 16] = core::array::from_fn(|l| ps[if l < ps.len() { l } else { 0 }]);
+            let shift: [bool; 16] = core::array::from_fn(|l| l < ps.len() && l >= lo.len());
+            let xl: [[f32; 16]; 3] = core::array::from_fn(|a| particle.map(|p| x[p][a]));
+            let base: [[i32; 16]; 3] = core::array::from_fn(|a| shift.map(|s| if s { b1[a] } else { b0[a] }));
+            let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+            let off = [0, 1, 2].map(|a| b0[a] as usize - 4 * bc[a]);
+            let setup = adj_setup_lanes(&ins, &particle, &st.fx, &k);
+            let got = grad_x_lanes(&st, off, &shift, &win, setup, k.inv_dx);
+            for (l, &p) in ps.iter().enumerate() {
+                let g = [got[0][l], got[1][l], got[2][l]];
+                assert_eq!(g.map(f32::to_bits), want[p].0.map(f32::to_bits), "dL/dx of {p} in lane {l}");
+            }
+        }
+        assert!(pairs >= 3, "{pairs} cell pairs");
         // Scatter side, through the dispatch (AVX-512 where the CPU has it) and the plain loop.
         let mut got = alloc::vec![[f32::NAN; 3]; LOCAL_NODES];
         g2p_scatter_slot(&mut got, &order, bc, &ins, &k);

@@ -556,6 +556,30 @@ fn run_group<T: Real, V: Copy, O: Copy, const L: usize>(
     }
 }
 
+/// The values `get(node)` the lanes of a cell group read along one window row from `row`, in lanes: `[node][lane]` of nodes `row..row + 3`, or `row + 1..row + 4` for a shifted lane. (The fourth
+/// node exists whenever a lane is shifted, `off[2] ≤ 2` then; otherwise the last window node stands
+/// in.) One component at a time, so each register is a blend of two broadcasts and the kernels
+/// index nothing at run time (a `[node][component][lane]` array went through the stack).
+#[inline(always)]
+pub(crate) fn row_lanes<V: Copy, T: Copy, const L: usize>(
+    win: &[V; LOCAL_NODES],
+    row: usize,
+    shift: &[bool; L],
+    get: impl Fn(&V) -> T,
+) -> [[T; L]; 3] {
+    let n = [&win[row], &win[row + 1], &win[row + 2], &win[(row + 3).min(LOCAL_NODES - 1)]].map(get);
+    let mut out = [[n[0]; L]; 3];
+    for (k, o) in out.iter_mut().enumerate() {
+        // Both values splatted first: selecting between the two loads, the compiler selected
+        // between their addresses and gathered.
+        let (lo, hi) = ([n[k]; L], [n[k + 1]; L]);
+        for l in 0..L {
+            o[l] = if shift[l] { hi[l] } else { lo[l] };
+        }
+    }
+    out
+}
+
 /// `(a(), b())`, the two run side by side with `rayon` (one after the other without it). Inside an
 /// environment step's team (see [`super::team`]) `a` is offered to the other threads while this
 /// one runs `b`.

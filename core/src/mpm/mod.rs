@@ -61,6 +61,7 @@ pub mod grid_update;
 pub mod kernel;
 mod lanes512;
 pub mod p2g;
+mod pairs;
 pub mod real;
 pub mod scenes;
 pub mod sim;

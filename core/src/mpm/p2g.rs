@@ -8,10 +8,14 @@ use super::constitutive::{
     material_backward_lanes, material_lanes_simd, LameLanes, MaterialLanes, MaterialTape,
 };
 use super::grid::{
-    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, CellGroup, CellKernel,
-    LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, row_lanes, CellGroup,
+    CellKernel, LOCAL_NODES,
 };
-use super::kernel::Stencil;
+use super::kernel::{LaneStencil, Stencil};
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::lanes512::transpose16;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::pairs::{gather_rows, pair_groups_chunk, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
@@ -19,6 +23,7 @@ use super::State;
 
 /// The grid side of one particle's P2G adjoint (block order, see [`Simulator::p2g_backward`]).
 #[derive(Clone, Copy, Debug, Default)]
+#[repr(C)]
 pub(crate) struct ScatterAdj<T> {
     /// dL/dx, G2P's share plus P2G's grid side.
     pub g_x: V3<T>,
@@ -276,63 +281,89 @@ unsafe fn p2g_block_avx512(
     }
 }
 
-/// The grid side of the P2G adjoint for the particles of one cell ([`for_cell_groups`]), one per
-/// lane, from the window of node adjoints `[dL/dmᵢ, dL/d(mv)ᵢ]`: with dposᵢ = (i − fx) dx,
-/// mv + A dposᵢ = b0 + A dx (i, j, k) (adds in the loop); Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ −
-/// (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ = Aᵀ Σ wᵢ gᵢ. Separable sums (per row along k, per plane along j,
-/// then along i), with sᵢ = m·gmᵢ + gmvᵢ·(mv + A dposᵢ): Σ wᵢ gmvᵢ (plain and (i, j, k)-weighted) and
-/// Σ ∇wᵢ sᵢ = (1/dx)(Σ dw₀w₁w₂ s, Σ w₀dw₁w₂ s, Σ w₀w₁dw₂ s). Every lane runs the operations of
-/// the per-particle recipe in its order (the `s` sums and each component of the `gmv` sums are
-/// separate chains, taken one after the other), so the grouping changes no bits.
+/// The particle inputs of the P2G adjoint's grid side for `L` particles, one per lane: velocity,
+/// affine term and G2P's share of `dL/dx` (`[row][lane]`, `[row][col][lane]`).
+#[derive(Clone, Copy)]
+pub(crate) struct ScatterAdjIn<T, const L: usize> {
+    pub v: [[T; L]; 3],
+    pub a: [[[T; L]; 3]; 3],
+    pub gp: [[T; L]; 3],
+}
+
+/// [`ScatterAdj`] of `L` particles, one per lane.
+#[derive(Clone, Copy)]
+pub(crate) struct ScatterAdjLanes<T, const L: usize> {
+    pub g_x: [[T; L]; 3],
+    pub g_v: [[T; L]; 3],
+    pub g_a: [[[T; L]; 3]; 3],
+}
+
+/// The grid side of the P2G adjoint for `L` particles, one per lane, with stencils `st` whose base
+/// node is `off` in the window of node adjoints `[dL/dmᵢ, dL/d(mv)ᵢ]` (or, where `shift[l]`, one
+/// above it along z: [`row_lanes`]). With dposᵢ = (i − fx) dx, mv + A dposᵢ = b0 + A dx (i, j, k)
+/// (adds in the loop); Σ wᵢ gᵢ ⊗ dposᵢ = dx [Σ wᵢ gᵢ (i, j, k)ᵀ − (Σ wᵢ gᵢ) fxᵀ]; Σ wᵢ Aᵀgᵢ =
+/// Aᵀ Σ wᵢ gᵢ. Separable sums (per row along k, per plane along j, then along i), with
+/// sᵢ = m·gmᵢ + gmvᵢ·(mv + A dposᵢ): Σ wᵢ gmvᵢ (plain and (i, j, k)-weighted) and Σ ∇wᵢ sᵢ =
+/// (1/dx)(Σ dw₀w₁w₂ s, Σ w₀dw₁w₂ s, Σ w₀w₁dw₂ s). Every lane runs the operations of the
+/// per-particle recipe in its order (the `s` sums and each component of the `gmv` sums are separate
+/// chains, taken one after the other), so neither the grouping nor the lane count changes a bit.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn scatter_adj_lanes<T: Real, const L: usize>(
-    g: &CellGroup<T, L>,
+    st: &LaneStencil<T, L>,
+    off: [usize; 3],
+    shift: &[bool; L],
     win: &[[T; 4]; LOCAL_NODES],
-    v: &[[T; 3]],
-    affine: &[M3<T>],
-    gp: &[V3<T>],
+    ins: &ScatterAdjIn<T, L>,
     mass: T,
     dx: T,
     inv_dx: T,
-) -> [ScatterAdj<T>; L] {
-    let (st, off) = (&g.st, g.off);
+) -> ScatterAdjLanes<T, L> {
     let (w, dw) = (&st.w, &st.dw);
     let two = T::from_f64(2.0);
-    // Per lane: b0 = mv − A dx fx and the columns of A dx, as in the per-particle recipe.
-    let mut b0 = [[T::ZERO; L]; 3];
-    let mut cols = [[[T::ZERO; L]; 3]; 3];
-    for l in 0..L {
-        let p = g.particle[l];
-        let mv = V3(v[p]).scale(mass);
-        let adx = affine[p].scale(dx);
-        let fx = V3([st.fx[0][l], st.fx[1][l], st.fx[2][l]]);
-        let b = mv - adx.mulv(fx);
+    let z = [T::ZERO; L];
+    // Per lane: b0 = mv − A dx fx and the columns of A dx, as in the per-particle recipe. (Written
+    // as lane loops throughout: per-lane `V3`/`M3` arithmetic stayed scalar at 16 lanes.)
+    let mut cols = [[z; 3]; 3];
+    for e in 0..3 {
         for c in 0..3 {
-            b0[c][l] = b.0[c];
-            let col = adx.col(c);
-            for e in 0..3 {
-                cols[c][e][l] = col.0[e];
+            for l in 0..L {
+                cols[c][e][l] = ins.a[e][c][l] * dx;
             }
         }
     }
+    let mut b0 = [z; 3];
+    for e in 0..3 {
+        for l in 0..L {
+            let m = cols[0][e][l] * st.fx[0][l] + cols[1][e][l] * st.fx[1][l] + cols[2][e][l] * st.fx[2][l];
+            b0[e][l] = ins.v[e][l] * mass - m;
+        }
+    }
     // The `s` chains: Σᵢ of (dw₀ w₁w₂ s, w₀ dw₁w₂ s, w₀ w₁dw₂ s).
-    let mut gs = [[T::ZERO; L]; 3];
+    let mut gs = [z; 3];
     for ii in 0..3 {
-        let (mut p_ww, mut p_dw, mut p_wd) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        let (mut p_ww, mut p_dw, mut p_wd) = (z, z, z);
         let fi = T::from_i32(ii as i32);
         for jj in 0..3 {
             let fj = T::from_i32(jj as i32);
             let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-            let (n0, n1, n2) = (win[row], win[row + 1], win[row + 2]);
+            let n: [[[T; L]; 3]; 4] = core::array::from_fn(|c| row_lanes(win, row, shift, |v| v[c]));
+            let (mut bij, mut v1, mut v2) = ([z; 3], [z; 3], [z; 3]);
+            for e in 0..3 {
+                for l in 0..L {
+                    bij[e][l] = (b0[e][l] + cols[0][e][l] * fi) + cols[1][e][l] * fj;
+                    v1[e][l] = bij[e][l] + cols[2][e][l];
+                    v2[e][l] = v1[e][l] + cols[2][e][l];
+                }
+            }
             for l in 0..L {
-                let bi = [0, 1, 2].map(|e| b0[e][l] + cols[0][e][l] * fi);
-                let bij = [0, 1, 2].map(|e| bi[e] + cols[1][e][l] * fj);
-                let v1 = [0, 1, 2].map(|e| bij[e] + cols[2][e][l]);
-                let v2 = [0, 1, 2].map(|e| v1[e] + cols[2][e][l]);
-                let s0 = mass * n0[0] + (n0[1] * bij[0] + n0[2] * bij[1] + n0[3] * bij[2]);
-                let s1 = mass * n1[0] + (n1[1] * v1[0] + n1[2] * v1[1] + n1[3] * v1[2]);
-                let s2 = mass * n2[0] + (n2[1] * v2[0] + n2[2] * v2[1] + n2[3] * v2[2]);
+                let (bij, v1, v2) =
+                    ([0, 1, 2].map(|e| bij[e][l]), [0, 1, 2].map(|e| v1[e][l]), [0, 1, 2].map(|e| v2[e][l]));
+                // n[component][node][lane].
+                let s0 =
+                    mass * n[0][0][l] + (n[1][0][l] * bij[0] + n[2][0][l] * bij[1] + n[3][0][l] * bij[2]);
+                let s1 = mass * n[0][1][l] + (n[1][1][l] * v1[0] + n[2][1][l] * v1[1] + n[3][1][l] * v1[2]);
+                let s2 = mass * n[0][2][l] + (n[1][2][l] * v2[0] + n[2][2][l] * v2[1] + n[3][2][l] * v2[2]);
                 let t_w = s0 * w[2][0][l] + s1 * w[2][1][l] + s2 * w[2][2][l];
                 let t_d = s0 * dw[2][0][l] + s1 * dw[2][1][l] + s2 * dw[2][2][l];
                 p_ww[l] += t_w * w[1][jj][l];
@@ -347,17 +378,18 @@ pub(crate) fn scatter_adj_lanes<T: Real, const L: usize>(
         }
     }
     // The `gmv` chains, one component at a time.
-    let mut sum_wg = [[T::ZERO; L]; 3];
-    let mut s_cols = [[[T::ZERO; L]; 3]; 3];
+    let mut sum_wg = [z; 3];
+    let mut s_cols = [[z; 3]; 3];
     for e in 0..3 {
-        let (mut sw, mut c0, mut c1, mut c2) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+        let (mut sw, mut c0, mut c1, mut c2) = (z, z, z, z);
         for ii in 0..3 {
-            let (mut p, mut pj, mut pk) = ([T::ZERO; L], [T::ZERO; L], [T::ZERO; L]);
+            let (mut p, mut pj, mut pk) = (z, z, z);
             for jj in 0..3 {
                 let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                let (g0, g1, g2) = (win[row][1 + e], win[row + 1][1 + e], win[row + 2][1 + e]);
+                let [g0, g1, g2] = row_lanes(win, row, shift, |v| v[1 + e]);
                 let fj = T::from_i32(jj as i32);
                 for l in 0..L {
+                    let (g0, g1, g2) = (g0[l], g1[l], g2[l]);
                     let r = g0 * w[2][0][l] + g1 * w[2][1][l] + g2 * w[2][2][l];
                     let rk = g1 * w[2][1][l] + g2 * (two * w[2][2][l]);
                     p[l] += r * w[1][jj][l];
@@ -376,22 +408,18 @@ pub(crate) fn scatter_adj_lanes<T: Real, const L: usize>(
         sum_wg[e] = sw;
         (s_cols[0][e], s_cols[1][e], s_cols[2][e]) = (c0, c1, c2);
     }
-    let mut out = [ScatterAdj::default(); L];
-    for (l, o) in out.iter_mut().enumerate() {
-        let p = g.particle[l];
-        let a = affine[p];
-        let swg = V3([sum_wg[0][l], sum_wg[1][l], sum_wg[2][l]]);
-        let mut g_x = gp[g.rank[l]];
-        g_x += V3([gs[0][l], gs[1][l], gs[2][l]]).scale(inv_dx);
-        g_x -= a.tmulv(swg);
-        let g_v = swg.scale(mass);
-        let mut g_a = M3::zero();
-        for r in 0..3 {
+    let mut out = ScatterAdjLanes { g_x: [z; 3], g_v: [z; 3], g_a: [[z; 3]; 3] };
+    let (a, swg) = (&ins.a, &sum_wg);
+    for r in 0..3 {
+        for l in 0..L {
+            // gp + (1/dx) gs − Aᵀ Σ wᵢ gᵢ.
+            let at = a[0][r][l] * swg[0][l] + a[1][r][l] * swg[1][l] + a[2][r][l] * swg[2][l];
+            out.g_x[r][l] = (ins.gp[r][l] + gs[r][l] * inv_dx) - at;
+            out.g_v[r][l] = swg[r][l] * mass;
             for col in 0..3 {
-                g_a.0[r][col] = (s_cols[col][r][l] - swg.0[r] * st.fx[col][l]) * dx;
+                out.g_a[r][col][l] = (s_cols[col][r][l] - swg[r][l] * st.fx[col][l]) * dx;
             }
         }
-        *o = ScatterAdj { g_x, g_v, g_a };
     }
     out
 }
@@ -409,7 +437,98 @@ struct ScatterAdjKernel<'a, T> {
 impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
     #[inline(always)]
     fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 4]; LOCAL_NODES]) -> [ScatterAdj<T>; L] {
-        scatter_adj_lanes(g, win, self.v, self.affine, self.gp, self.mass, self.dx, self.inv_dx)
+        let z = [T::ZERO; L];
+        let mut ins = ScatterAdjIn { v: [z; 3], a: [[z; 3]; 3], gp: [z; 3] };
+        for l in 0..L {
+            let p = g.particle[l];
+            for r in 0..3 {
+                (ins.v[r][l], ins.gp[r][l]) = (self.v[p][r], self.gp[g.rank[l]].0[r]);
+                for c in 0..3 {
+                    ins.a[r][c][l] = self.affine[p].0[r][c];
+                }
+            }
+        }
+        let o = scatter_adj_lanes(&g.st, g.off, &[false; L], win, &ins, self.mass, self.dx, self.inv_dx);
+        let mut out = [ScatterAdj::default(); L];
+        for (l, s) in out.iter_mut().enumerate() {
+            let v3 = |a: &[[T; L]; 3]| V3([a[0][l], a[1][l], a[2][l]]);
+            let g_a = M3([0, 1, 2].map(|r| [0, 1, 2].map(|c| o.g_a[r][c][l])));
+            *s = ScatterAdj { g_x: v3(&o.g_x), g_v: v3(&o.g_v), g_a };
+        }
+        out
+    }
+}
+
+/// The P2G adjoint's grid side as a [`PairKernel`] (f32, AVX-512): the particles' inputs into lanes
+/// and the results back to rows by 16 × 16 transpositions ([`gather_rows`], [`transpose16`]), one
+/// masked store of the 15 floats of a [`ScatterAdj`] per particle.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+struct ScatterAdjPairs<'a> {
+    v: &'a [[f32; 3]],
+    affine: &'a [M3<f32>],
+    gp: &'a [V3<f32>],
+    mass: f32,
+    dx: f32,
+    inv_dx: f32,
+    /// Entry `j − first` receives block-order position `j`'s result.
+    out: &'a mut [ScatterAdj<f32>],
+    first: usize,
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl PairKernel<[f32; 4]> for ScatterAdjPairs<'_> {
+    #[inline(always)]
+    fn run(&mut self, g: &PairCell<'_, [f32; 4]>) {
+        use core::arch::x86_64::*;
+        let (ps, rank) = (g.particle, g.rank);
+        let n = self.v.len();
+        assert!(
+            self.affine.len() == n
+                && self.gp.len() == n
+                && ps.iter().zip(rank).all(|(&p, &j)| p < n && j < n),
+            "P2G adjoint: a particle or block-order position out of range"
+        );
+        // SAFETY: every particle index and block-order position is in range (asserted); the CPU
+        // supports AVX-512F (this runs inside `pair_groups_chunk`, which requires it).
+        let t = unsafe {
+            transpose16(gather_rows([3, 9, 3], |l| {
+                [
+                    self.v.as_ptr().add(ps[l]).cast::<f32>(),
+                    self.affine.as_ptr().add(ps[l]).cast::<f32>(),
+                    self.gp.as_ptr().add(rank[l]).cast::<f32>(),
+                ]
+            }))
+        };
+        let z = [0f32; PAIR_LANES];
+        let mut ins = ScatterAdjIn { v: [z; 3], a: [[z; 3]; 3], gp: [z; 3] };
+        // SAFETY: each store writes one `[f32; 16]`.
+        let st = |d: &mut [f32; PAIR_LANES], r: __m512| unsafe { _mm512_storeu_ps(d.as_mut_ptr(), r) };
+        for r in 0..3 {
+            st(&mut ins.v[r], t[r]);
+            st(&mut ins.gp[r], t[12 + r]);
+            for c in 0..3 {
+                st(&mut ins.a[r][c], t[3 + 3 * r + c]);
+            }
+        }
+        let o = scatter_adj_lanes(g.st, g.off, g.shift, g.win, &ins, self.mass, self.dx, self.inv_dx);
+        // SAFETY: each load reads one `[f32; 16]`.
+        let ld = |s: &[f32; PAIR_LANES]| unsafe { _mm512_loadu_ps(s.as_ptr()) };
+        let mut rows = [ld(&z); PAIR_LANES];
+        for r in 0..3 {
+            (rows[r], rows[3 + r]) = (ld(&o.g_x[r]), ld(&o.g_v[r]));
+            for c in 0..3 {
+                rows[6 + 3 * r + c] = ld(&o.g_a[r][c]);
+            }
+        }
+        // SAFETY: as above, inside `pair_groups_chunk`.
+        let t = unsafe { transpose16(rows) };
+        for l in 0..g.n {
+            let i = rank[l] - self.first;
+            assert!(i < self.out.len(), "P2G adjoint: entry {} outside its chunk", rank[l]);
+            // SAFETY: entry `i` is in bounds (asserted); `ScatterAdj<f32>` is `repr(C)`, 15
+            // floats (g_x, g_v, g_a row-major), which the masked store writes and nothing more.
+            unsafe { _mm512_mask_storeu_ps(self.out.as_mut_ptr().add(i).cast::<f32>(), 0x7fff, t[l]) };
+        }
     }
 }
 
@@ -508,16 +627,59 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             [n.g_m, n.g_mv.0[0], n.g_mv.0[1], n.g_mv.0[2]]
         };
         let xs = &state.x;
-        for_cell_groups(
-            blocks,
-            xs,
-            inv_dx,
-            4 * PARTICLE_CHUNK,
-            &mut self.scatter_adj,
-            [T::ZERO; 4],
-            get,
-            &ScatterAdjKernel { v: &state.v, affine, gp, mass, dx, inv_dx },
-        );
+        let kernel = ScatterAdjKernel { v: &state.v, affine, gp, mass, dx, inv_dx };
+        // The AVX-512 cell pairs where they run, else the portable cell groups.
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let paired = if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx512f")
+            && !self.portable
+        {
+            for_chunks(&mut self.scatter_adj, MAX_PAIR_CHUNK, |ci, out| {
+                /// # Safety
+                /// `A` and `B` must be the same type.
+                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
+                    // SAFETY: the caller's promise.
+                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+                }
+                // SAFETY: T is f32 (checked just above), so the casts only rename the element
+                // type; the CPU supports AVX-512F (checked just above).
+                unsafe {
+                    let f = |t: T| *(&t as *const T).cast::<f32>();
+                    let first = ci * MAX_PAIR_CHUNK;
+                    let len = out.len();
+                    let get32 = |i: usize| *(&get(i) as *const [T; 4]).cast::<[f32; 4]>();
+                    let mut k = ScatterAdjPairs {
+                        v: cast(kernel.v),
+                        affine: cast(kernel.affine),
+                        gp: cast(kernel.gp),
+                        mass: f(mass),
+                        dx: f(dx),
+                        inv_dx: f(inv_dx),
+                        out: core::slice::from_raw_parts_mut(out.as_mut_ptr().cast(), len),
+                        first,
+                    };
+                    pair_groups_chunk(blocks, cast(xs), f(inv_dx), first, len, &get32, [0.0; 4], &mut k);
+                }
+                None::<()>
+            });
+            true
+        } else {
+            false
+        };
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let paired = false;
+        if !paired {
+            for_cell_groups(
+                blocks,
+                xs,
+                inv_dx,
+                4 * PARTICLE_CHUNK,
+                &mut self.scatter_adj,
+                [T::ZERO; 4],
+                get,
+                &kernel,
+            );
+        }
         self.times.p2g_backward += watch.lap();
         // Material side, in particle order.
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
@@ -680,7 +842,8 @@ mod tests {
             }
             let g = CellGroup { st: LaneStencil::new(&x, base, inv_dx), n: used, off, rank, particle };
             let gpr: Vec<V3<f32>> = (0..n).map(|j| gp[n - 1 - j]).collect();
-            let got = scatter_adj_lanes(&g, &win, &v, &affine, &gpr, mass, dx, inv_dx);
+            let kernel = ScatterAdjKernel { v: &v, affine: &affine, gp: &gpr, mass, dx, inv_dx };
+            let got = kernel.run(&g, &win);
             for l in 0..CELL_LANES {
                 let p = particle[l];
                 let st = Stencil::new(V3([x[0][l], x[1][l], x[2][l]]), inv_dx);
@@ -691,6 +854,51 @@ mod tests {
                 };
                 assert_eq!(bits(&got[l]), bits(&want), "lane {l}, off {off:?}");
             }
+        }
+    }
+
+    /// With 16 lanes, the later ones in the cell one above along z (`shift`, as the AVX-512 cell
+    /// pairs run it), every lane still gets the per-particle recipe's bits.
+    #[test]
+    fn shifted_lane_scatter_adjoint_matches_per_particle_bits() {
+        const L: usize = 16;
+        let mut rng = Pcg32::new(8, 1);
+        let mut win = [[0f32; 4]; LOCAL_NODES];
+        for n in win.iter_mut() {
+            *n = [0; 4].map(|_| rng.range_f32(-3.0, 3.0));
+        }
+        let (inv_dx, mass) = (64.0f32, 1.3e-5f32);
+        let dx = 1.0 / inv_dx;
+        let off = [2usize, 1, 2];
+        let z = [0f32; L];
+        let mut ins = ScatterAdjIn { v: [z; 3], a: [[z; 3]; 3], gp: [z; 3] };
+        let mut x = [[0f32; L]; 3];
+        let mut base = [[0i32; L]; 3];
+        let shift: [bool; L] = core::array::from_fn(|l| l >= 9);
+        for l in 0..L {
+            for a in 0..3 {
+                base[a][l] = (8 + off[a]) as i32 + i32::from(a == 2 && shift[l]);
+                x[a][l] = (base[a][l] as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx;
+                ins.v[a][l] = rng.range_f32(-1.0, 1.0);
+                ins.gp[a][l] = rng.range_f32(-1.0, 1.0);
+                for c in 0..3 {
+                    ins.a[a][c][l] = rng.range_f32(-50.0, 50.0);
+                }
+            }
+        }
+        let st = LaneStencil::new_with_base(&x, &base, inv_dx);
+        let got = scatter_adj_lanes(&st, off, &shift, &win, &ins, mass, dx, inv_dx);
+        for l in 0..L {
+            let sp = Stencil::new(V3([x[0][l], x[1][l], x[2][l]]), inv_dx);
+            assert_eq!(sp.base, [0, 1, 2].map(|a| base[a][l]), "lane {l} left its cell");
+            let o = [off[0], off[1], off[2] + usize::from(shift[l])];
+            let lane = |a: &[[f32; L]; 3]| V3([a[0][l], a[1][l], a[2][l]]);
+            let a = M3([0, 1, 2].map(|r| [0, 1, 2].map(|c| ins.a[r][c][l])));
+            let want = scatter_adj_particle(&sp, o, &win, lane(&ins.v).0, a, lane(&ins.gp), mass, dx, inv_dx);
+            let got_a = M3([0, 1, 2].map(|r| [0, 1, 2].map(|c| got.g_a[r][c][l])));
+            assert_eq!(lane(&got.g_x).0.map(f32::to_bits), want.g_x.0.map(f32::to_bits), "dL/dx, lane {l}");
+            assert_eq!(lane(&got.g_v).0.map(f32::to_bits), want.g_v.0.map(f32::to_bits), "dL/dv, lane {l}");
+            assert_eq!(got_a.to_array().map(f32::to_bits), want.g_a.to_array().map(f32::to_bits), "lane {l}");
         }
     }
 

@@ -102,9 +102,10 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// The positions before the substep while the one-pass G2P writes the new ones in place.
     #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
     pub(crate) x_old: Vec<[T; 3]>,
-    /// Run G2P in two passes even where the one-pass version runs (tests compare the two).
+    /// Run the portable passes (G2P in two passes, the adjoints' grid sides in cell groups) even
+    /// where the AVX-512 ones run (one-pass G2P, cell pairs): tests compare the two.
     #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
-    pub(crate) g2p_two_pass: bool,
+    pub(crate) portable: bool,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
@@ -402,7 +403,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_particles: Vec::new(),
             gathered: Vec::new(),
             x_old: Vec::new(),
-            g2p_two_pass: false,
+            portable: false,
             scatter_adj: Vec::new(),
             times: StageTimes::default(),
             tape_affine: Vec::new(),

@@ -638,7 +638,7 @@ fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
     };
     let mut b = a.clone();
     let step = |sim: &mut Simulator<32>, s: &mut State<f32>, two: bool, sub: usize| {
-        sim.g2p_two_pass = two;
+        sim.portable = two;
         sim.substep(s, &start, &end, sub, sub)
     };
     for sub in 0..params.substeps {
@@ -673,5 +673,54 @@ fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
             d.map(|d| f32::from_bits(ba[d])),
             d.map(|d| f32::from_bits(bb[d]))
         );
+    }
+}
+
+/// Where the CPU has AVX-512, the adjoints' grid sides (the G2P `dL/dx` side and the P2G side) run
+/// in cell pairs, 16 lanes ([`super::pairs`]); elsewhere in cell groups of at most 8. A two-step
+/// episode's gradients, of the initial state and of every pose, must be the same bits either way
+/// (on a CPU without AVX-512 both runs take the cell groups).
+#[test]
+fn the_pair_adjoints_match_the_cell_group_adjoints_bits() {
+    let (_, mut sim, start, end, s) = pressed_block(4, 23, 8);
+    let n = s.len();
+    let mut rng = Pcg32::new(11, 4);
+    let mut seed = State::zeros(n);
+    for p in 0..n {
+        for e in seed.x[p].iter_mut().chain(seed.v[p].iter_mut()) {
+            *e = rng.range_f32(-1.0, 1.0);
+        }
+        for e in seed.f[p].iter_mut().chain(seed.c[p].iter_mut()) {
+            *e = rng.range_f32(-0.1, 0.1);
+        }
+    }
+    let lower = [pose::<f32>([0.5, 0.27, 0.5], Quat::from_rotation_y(0.2))];
+    let mut run = |portable: bool| {
+        sim.portable = portable;
+        let mut ep = Episode::new_with_poses(s.clone(), start.to_vec());
+        ep.advance(&mut sim, &end).unwrap();
+        ep.advance(&mut sim, &lower).unwrap();
+        ep.backward(&mut sim, &[(2, seed.clone())]).unwrap()
+    };
+    let (pairs, cells) = (run(false), run(true));
+    let bits = |s: &State<f32>| -> Vec<u32> {
+        [s.x.as_flattened(), s.v.as_flattened(), s.f.as_flattened(), s.c.as_flattened()]
+            .concat()
+            .iter()
+            .map(|e| e.to_bits())
+            .collect()
+    };
+    let (a, b) = (bits(&pairs.initial), bits(&cells.initial));
+    let d = a.iter().zip(&b).position(|(x, y)| x != y);
+    assert!(d.is_none(), "dL/d(initial state) differs at word {d:?} of {}", a.len());
+    assert!(a.iter().any(|&w| w != 0), "a gradient that is all zeros proves nothing");
+    for (k, (pa, pb)) in pairs.poses.iter().zip(&cells.poses).enumerate() {
+        for (c, (ga, gb)) in pa.iter().zip(pb).enumerate() {
+            assert_eq!(
+                ga.position.map(f32::to_bits),
+                gb.position.map(f32::to_bits),
+                "pose gradient of collider {c}, step {k}"
+            );
+        }
     }
 }
