@@ -7,6 +7,8 @@
 use super::constitutive::{
     material_backward_lanes, material_lanes_simd, LameLanes, MaterialLanes, MaterialTape,
 };
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::grid::for_ranges;
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, row_lanes, CellGroup,
     CellKernel, LOCAL_NODES,
@@ -15,7 +17,9 @@ use super::kernel::{LaneStencil, Stencil};
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 use super::lanes512::transpose16;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-use super::pairs::{gather_rows, pair_groups_chunk, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES};
+use super::pairs::{
+    gather_rows, pair_groups_chunk, Disjoint, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES,
+};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
@@ -470,9 +474,9 @@ struct ScatterAdjPairs<'a> {
     mass: f32,
     dx: f32,
     inv_dx: f32,
-    /// Entry `j − first` receives block-order position `j`'s result.
-    out: &'a mut [ScatterAdj<f32>],
-    first: usize,
+    /// Entry `p` receives particle `p`'s result (particle order, so the material side reads them
+    /// in sequence). Chunks of block order write disjoint particles ([`Disjoint`]).
+    out: &'a Disjoint<ScatterAdj<f32>>,
 }
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -522,12 +526,12 @@ impl PairKernel<[f32; 4]> for ScatterAdjPairs<'_> {
         }
         // SAFETY: as above, inside `pair_groups_chunk`.
         let t = unsafe { transpose16(rows) };
-        for l in 0..g.n {
-            let i = rank[l] - self.first;
-            assert!(i < self.out.len(), "P2G adjoint: entry {} outside its chunk", rank[l]);
-            // SAFETY: entry `i` is in bounds (asserted); `ScatterAdj<f32>` is `repr(C)`, 15
-            // floats (g_x, g_v, g_a row-major), which the masked store writes and nothing more.
-            unsafe { _mm512_mask_storeu_ps(self.out.as_mut_ptr().add(i).cast::<f32>(), 0x7fff, t[l]) };
+        assert!(self.out.len == n, "P2G adjoint: {} results for {n} particles", self.out.len);
+        for (&p, r) in ps.iter().zip(t).take(g.n) {
+            // SAFETY: `p < n` (asserted above), the length of `out`; no other group or chunk
+            // writes particle `p` (`Disjoint`); `ScatterAdj<f32>` is `repr(C)`, 15 floats (g_x,
+            // g_v, g_a row-major), which the masked store writes and nothing more.
+            unsafe { _mm512_mask_storeu_ps(self.out.ptr().add(p).cast::<f32>(), 0x7fff, r) };
         }
     }
 }
@@ -634,7 +638,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             && std::is_x86_feature_detected!("avx512f")
             && !self.portable
         {
-            for_chunks(&mut self.scatter_adj, MAX_PAIR_CHUNK, |ci, out| {
+            let n = self.scatter_adj.len();
+            let out = Disjoint::new(&mut self.scatter_adj);
+            for_ranges(n, MAX_PAIR_CHUNK, |ci| {
                 /// # Safety
                 /// `A` and `B` must be the same type.
                 unsafe fn cast<A, B>(s: &[A]) -> &[B] {
@@ -646,8 +652,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 unsafe {
                     let f = |t: T| *(&t as *const T).cast::<f32>();
                     let first = ci * MAX_PAIR_CHUNK;
-                    let len = out.len();
                     let get32 = |i: usize| *(&get(i) as *const [T; 4]).cast::<[f32; 4]>();
+                    let out32 = out.cast::<ScatterAdj<f32>>();
                     let mut k = ScatterAdjPairs {
                         v: cast(kernel.v),
                         affine: cast(kernel.affine),
@@ -655,9 +661,9 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                         mass: f(mass),
                         dx: f(dx),
                         inv_dx: f(inv_dx),
-                        out: core::slice::from_raw_parts_mut(out.as_mut_ptr().cast(), len),
-                        first,
+                        out: &out32,
                     };
+                    let len = MAX_PAIR_CHUNK.min(n - first);
                     pair_groups_chunk(blocks, cast(xs), f(inv_dx), first, len, &get32, [0.0; 4], &mut k);
                 }
                 None::<()>
@@ -681,8 +687,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             );
         }
         self.times.p2g_backward += watch.lap();
-        // Material side, in particle order.
+        // Material side, in particle order (the cell pairs left the grid side's results in particle
+        // order, the cell groups in block order).
         let (sa, rank) = (&self.scatter_adj, &blocks.rank);
+        let at = |p: usize| if paired { p } else { rank[p] as usize };
         let State { x: gx, v: gv, f: gf, c: gc } = g;
         // In the material pass's groups of LANES particles, one per SIMD lane, with its tape (the
         // spare lanes of a short group hold F = I, C = 0 and are ignored).
@@ -691,22 +699,49 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             let z9 = [T::ZERO; 9];
             let soa = || [[[T::ZERO; LANES]; 3]; 3];
             let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
-            let (mut g_f, mut g_c) = (soa(), soa());
-            let mut g_a = [M3::zero(); LANES];
+            let (mut g_f, mut g_c, mut g_a, mut g_cn) = (soa(), soa(), soa(), soa());
             let mut i = 0;
             while i < gx.len() {
                 let w = (gx.len() - i).min(LANES);
                 let p0 = ci * PARTICLE_CHUNK + i;
-                for l in 0..w {
-                    let ScatterAdj { g_x, g_v, g_a: ga } = sa[rank[p0 + l] as usize];
-                    gx[i + l] = g_x.0;
-                    gv[i + l] = g_v.0;
-                    g_a[l] = ga;
+                let mut done = false;
+                #[cfg(all(feature = "std", target_arch = "x86_64"))]
+                if paired {
+                    /// # Safety
+                    /// `A` and `B` must be the same type.
+                    unsafe fn cast<A, B>(s: &mut [A]) -> &mut [B] {
+                        // SAFETY: the caller's promise.
+                        unsafe { core::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<B>(), s.len()) }
+                    }
+                    // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
+                    // casts only rename the element type.
+                    unsafe {
+                        let sa32 = core::slice::from_raw_parts(sa[p0..p0 + w].as_ptr().cast(), w);
+                        let lanes =
+                            |a: &mut [[[T; LANES]; 3]; 3]| &mut *(a as *mut [[[T; LANES]; 3]; 3]).cast();
+                        scatter_adj_into_lanes(
+                            sa32,
+                            *(&ss as *const T).cast(),
+                            cast(&mut gx[i..i + w]),
+                            cast(&mut gv[i..i + w]),
+                            lanes(&mut g_a),
+                            lanes(&mut g_stress),
+                        );
+                    }
+                    done = true;
                 }
-                for (l, ga) in g_a.iter().enumerate() {
-                    for r in 0..3 {
-                        for col in 0..3 {
-                            g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                if !done {
+                    for l in 0..LANES {
+                        let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
+                        if l < w {
+                            gx[i + l] = g_x.0;
+                            gv[i + l] = g_v.0;
+                        }
+                        for r in 0..3 {
+                            for col in 0..3 {
+                                g_a[r][col][l] = ga.0[r][col];
+                                g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                            }
                         }
                     }
                 }
@@ -717,18 +752,73 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let tape = &mps[p0 / LANES];
                 material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
                 soa_to_rows(&g_f, &mut gf[i..i + w]);
-                for l in 0..w {
-                    for r in 0..3 {
-                        for col in 0..3 {
-                            gc[i + l][3 * r + col] = g_a[l].0[r][col] * mass + g_c[r][col][l];
+                for r in 0..3 {
+                    for col in 0..3 {
+                        for l in 0..LANES {
+                            g_cn[r][col][l] = g_a[r][col][l] * mass + g_c[r][col][l];
                         }
                     }
                 }
+                soa_to_rows(&g_cn, &mut gc[i..i + w]);
                 i += w;
             }
             None::<Issue>
         });
         self.times.material_backward += watch.lap();
+    }
+}
+
+/// The material side's inputs for the `w = sa.len() ≤ LANES` particles of one material group, from
+/// the grid side's results in particle order (f32, AVX-512): `dL/dx` and `dL/dv` into the rows
+/// `gx`, `gv`; `dL/d(affine)` into lanes `g_a[row][col][lane]` and, times `ss`, `g_stress` (0 in
+/// the spare lanes). Two 16 × 16 transpositions instead of per-lane copies (the closure around
+/// this ran in baseline SSE, reading the results one float at a time). Data movement and the one
+/// product per entry, as the portable loop does them: the same bits.
+///
+/// # Safety
+/// The CPU must support AVX-512F; `gx` and `gv` must hold `sa.len()` rows.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f")]
+unsafe fn scatter_adj_into_lanes(
+    sa: &[ScatterAdj<f32>],
+    ss: f32,
+    gx: &mut [[f32; 3]],
+    gv: &mut [[f32; 3]],
+    g_a: &mut [[[f32; LANES]; 3]; 3],
+    g_stress: &mut [[[f32; LANES]; 3]; 3],
+) {
+    use core::arch::x86_64::*;
+    let w = sa.len();
+    assert!(w <= LANES && gx.len() == w && gv.len() == w, "material group of {w} particles");
+    super::grid::realign_frame!();
+    for half in 0..LANES / 16 {
+        let mut rows = [_mm512_setzero_ps(); 16];
+        let real = w.saturating_sub(16 * half).min(16);
+        for (l, row) in rows.iter_mut().enumerate().take(real) {
+            let k = 16 * half + l;
+            // SAFETY: `k < w`: entry `k` of `sa` (15 floats, `repr(C)`) and rows `k` of `gx`, `gv`.
+            unsafe {
+                let r = _mm512_maskz_loadu_ps(0x7fff, sa.as_ptr().add(k).cast::<f32>());
+                *row = r;
+                _mm512_mask_storeu_ps(gx.as_mut_ptr().add(k).cast::<f32>(), 0x7, r);
+                let ri = _mm512_castps_si512(r);
+                let v = _mm512_castsi512_ps(_mm512_alignr_epi32::<3>(ri, ri));
+                _mm512_mask_storeu_ps(gv.as_mut_ptr().add(k).cast::<f32>(), 0x7, v);
+            }
+        }
+        let t = transpose16(rows);
+        let valid = ((1u32 << real) - 1) as u16;
+        for r in 0..3 {
+            for c in 0..3 {
+                let a = t[6 + 3 * r + c];
+                // SAFETY: each store writes 16 of the 32 floats of one lane row.
+                unsafe {
+                    _mm512_storeu_ps(g_a[r][c][16 * half..].as_mut_ptr(), a);
+                    let st = _mm512_maskz_mul_ps(valid, a, _mm512_set1_ps(ss));
+                    _mm512_storeu_ps(g_stress[r][c][16 * half..].as_mut_ptr(), st);
+                }
+            }
+        }
     }
 }
 

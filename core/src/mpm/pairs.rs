@@ -44,6 +44,40 @@ pub(crate) trait PairKernel<V> {
     fn run(&mut self, g: &PairCell<'_, V>);
 }
 
+/// A destination written through a raw pointer by several threads at once, each at indices no
+/// other writes (chunks of block order write the particles of their own ranks, which a permutation
+/// keeps disjoint).
+pub(crate) struct Disjoint<T> {
+    ptr: *mut T,
+    pub len: usize,
+}
+
+// SAFETY: the users write disjoint indices only (see above).
+unsafe impl<T: Send> Sync for Disjoint<T> {}
+// SAFETY: as above.
+unsafe impl<T: Send> Send for Disjoint<T> {}
+
+impl<T> Disjoint<T> {
+    /// The whole of `s` (borrowed mutably for as long as the `Disjoint` is used).
+    pub(crate) fn new(s: &mut [T]) -> Self {
+        Self { ptr: s.as_mut_ptr(), len: s.len() }
+    }
+
+    /// The destination's first element (a method, so that a closure captures the whole
+    /// `Disjoint`, which is `Sync`, rather than its pointer).
+    pub(crate) fn ptr(&self) -> *mut T {
+        self.ptr
+    }
+
+    /// The same destination with elements of type `U`.
+    ///
+    /// # Safety
+    /// `U` must be `T` under another name.
+    pub(crate) unsafe fn cast<U>(&self) -> Disjoint<U> {
+        Disjoint { ptr: self.ptr.cast(), len: self.len }
+    }
+}
+
 /// Positions of the particles of block-order positions `pos` into lanes, and the particles (not
 /// inlined: inside the AVX-512 code the compiler made these copies vector gathers, slower than the
 /// scalar moves).
