@@ -704,9 +704,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             while i < gx.len() {
                 let w = (gx.len() - i).min(LANES);
                 let p0 = ci * PARTICLE_CHUNK + i;
-                let mut done = false;
                 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-                if paired {
+                let done = if paired {
                     /// # Safety
                     /// `A` and `B` must be the same type.
                     unsafe fn cast<A, B>(s: &mut [A]) -> &mut [B] {
@@ -728,8 +727,12 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                             lanes(&mut g_stress),
                         );
                     }
-                    done = true;
-                }
+                    true
+                } else {
+                    false
+                };
+                #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+                let done = false;
                 if !done {
                     for l in 0..LANES {
                         let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
