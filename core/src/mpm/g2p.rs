@@ -254,12 +254,12 @@ impl<T: Real, const L: usize> GatheredLanes<T, L> {
     }
 }
 
-/// One cell group of [`gather_pairs_chunk`]: its first `n` lanes hold the particles of block-order
-/// ranks `rank[..n]` (the rest repeat lane 0), at positions `x[axis][lane]`, with what they gathered.
+/// One cell group of [`gather_pairs_chunk`]: its first `n` lanes hold the particles `particle[..n]`
+/// (the rest repeat lane 0), at positions `x[axis][lane]`, with what they gathered.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub(crate) struct PairGroup<'a> {
     pub n: usize,
-    pub rank: &'a [usize; PAIR_LANES],
+    pub particle: &'a [usize; PAIR_LANES],
     pub x: &'a [[f32; PAIR_LANES]; 3],
     pub g: &'a GatheredLanes<f32, PAIR_LANES>,
 }
@@ -276,7 +276,7 @@ impl<E: FnMut(PairGroup<'_>)> PairKernel<[f32; 3]> for GatherPairs<'_, E> {
     #[inline(always)]
     fn run(&mut self, c: &PairCell<'_, [f32; 3]>) {
         let g = gather_stencil_lanes_shift(c.st, c.win, c.off, c.shift, self.four_inv_dx);
-        (self.emit)(PairGroup { n: c.n, rank: c.rank, x: c.x, g: &g });
+        (self.emit)(PairGroup { n: c.n, particle: c.particle, x: c.x, g: &g });
     }
 }
 
@@ -569,21 +569,20 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 // Whether some `F` is not finite (tested per particle in the loop that names the
                 // particles, where it stays scalar loads; in lanes, these loops compiled to gathers).
                 let mut f_bad = false;
-                let mut ps = [0usize; PAIR_LANES];
-                for (l, p) in ps.iter_mut().enumerate().take(grp.n) {
-                    *p = blocks.order[grp.rank[l]] as usize;
-                    assert!(*p < n, "binning names particle {p} of {n}");
-                    f_bad |= !all_finite(&fs[*p]);
+                let ps = grp.particle;
+                for &p in ps.iter().take(grp.n) {
+                    assert!(p < n, "binning names particle {p} of {n}");
+                    f_bad |= !all_finite(&fs[p]);
                 }
                 // SAFETY: the CPU supports AVX-512F (checked by the caller); T is f32 (checked by the
                 // caller), so the casts only rename the type; every `ps[..n]` < n, the length of each
                 // destination (asserted above), and no other chunk writes those particles (`Out`).
                 let (ox, ov, oc) = out.ptrs();
-                unsafe { store_pair_group(grp.g, &xn, &ps, grp.n, ox.cast(), ov.cast(), oc.cast()) };
+                unsafe { store_pair_group(grp.g, &xn, ps, grp.n, ox.cast(), ov.cast(), oc.cast()) };
                 if bad || f_bad {
                     // The verdict, per particle, from the scalar recipe (its position the same).
                     for (l, g) in grp.g.lanes().iter().enumerate().take(grp.n) {
-                        let p = blocks.order[grp.rank[l]] as usize;
+                        let p = ps[l];
                         // SAFETY: T is f32 (checked by the caller), so this only renames the type.
                         let g = unsafe { *(g as *const Gathered<f32>).cast::<Gathered<T>>() };
                         let (_, flag) = advect(&k, limit, xs[p], &g, &fs[p]);
@@ -1498,7 +1497,7 @@ mod tests {
                     let mut keep = |grp: PairGroup<'_>| {
                         let gs = grp.g.lanes();
                         for l in 0..grp.n {
-                            got[grp.rank[l]] = gs[l];
+                            got[blocks.rank[grp.particle[l]] as usize] = gs[l];
                         }
                     };
                     gather_pairs_chunk(&blocks, &xs, inv_dx, 0, h, &get, four_inv_dx, &mut keep);
