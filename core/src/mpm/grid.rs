@@ -478,26 +478,14 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
         let j1 = (blocks.start[slot + 1] as usize).min(end);
         gather_window(blocks, slot, get, zero, &mut win);
         let bc = blocks.coords(blocks.pblocks[slot]);
-        let mut counts = [0u16; BLOCK_NODES + 1];
+        // The binning's cell of each particle: `xs` are the positions it binned.
+        #[cfg(debug_assertions)]
         for j in j0..j1 {
-            // The binning's cell of this particle: `xs` are the positions it binned.
-            let c = blocks.cell[j] as usize;
-            debug_assert_eq!(c, {
-                let b = super::kernel::base_node(V3(xs[blocks.order[j] as usize]), inv_dx);
-                node_in_block([0, 1, 2].map(|a| b[a] as usize - BLOCK * bc[a]))
-            });
-            cell[j - j0] = c as u8;
-            counts[c + 1] += 1;
+            let b = super::kernel::base_node(V3(xs[blocks.order[j] as usize]), inv_dx);
+            let c = node_in_block([0, 1, 2].map(|a| b[a] as usize - BLOCK * bc[a]));
+            assert_eq!(blocks.cell[j] as usize, c, "binning's cell of block-order entry {j}");
         }
-        for c in 0..BLOCK_NODES {
-            counts[c + 1] += counts[c];
-        }
-        for j in j0..j1 {
-            let c = &mut counts[cell[j - j0] as usize];
-            sorted[*c as usize] = (j - j0) as u16;
-            *c += 1;
-        }
-        // counts[c] is now the end of cell c's run.
+        let counts = sort_segment_by_cell(blocks, j0, j1, &mut cell, &mut sorted);
         let mut g0 = 0;
         while g0 < j1 - j0 {
             let c = cell[sorted[g0] as usize] as usize;
@@ -521,6 +509,35 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
         }
         j0 = j1;
     }
+}
+
+/// Sorts the block-order entries `j0..j1`, all of one particle block, by the binning's cell of each
+/// (stable: rank order inside a cell): `cell[j − j0]` receives entry `j`'s cell and `sorted` the
+/// entries' offsets from `j0` by cell. Returns `counts`, whose entry `c` is the end of cell `c`'s
+/// run in `sorted` (a counting sort; the cell-group and cell-pair passes share it).
+#[inline(always)]
+pub(crate) fn sort_segment_by_cell(
+    blocks: &Blocks,
+    j0: usize,
+    j1: usize,
+    cell: &mut [u8],
+    sorted: &mut [u16],
+) -> [u16; BLOCK_NODES + 1] {
+    let mut counts = [0u16; BLOCK_NODES + 1];
+    for j in j0..j1 {
+        let c = blocks.cell[j] as usize;
+        cell[j - j0] = c as u8;
+        counts[c + 1] += 1;
+    }
+    for c in 0..BLOCK_NODES {
+        counts[c + 1] += counts[c];
+    }
+    for j in j0..j1 {
+        let c = &mut counts[cell[j - j0] as usize];
+        sorted[*c as usize] = (j - j0) as u16;
+        *c += 1;
+    }
+    counts
 }
 
 /// `each` on the [`CellGroup`] of the particles at block-order positions `pos(0..L)` with base node

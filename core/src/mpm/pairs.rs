@@ -12,7 +12,7 @@
 
 use core::arch::x86_64::*;
 
-use super::grid::{gather_window, slot_of_rank, Blocks, BLOCK, BLOCK_NODES, LOCAL_NODES};
+use super::grid::{gather_window, slot_of_rank, sort_segment_by_cell, Blocks, BLOCK, LOCAL_NODES};
 use super::kernel::LaneStencil;
 use super::sim::PARTICLE_CHUNK;
 
@@ -166,8 +166,7 @@ pub(crate) unsafe fn pair_groups_chunk<V: Copy>(
     assert!(len <= MAX_PAIR_CHUNK, "pair-group chunk of {len} entries (at most {MAX_PAIR_CHUNK})");
     super::grid::realign_frame!();
     let mut win = [zero; LOCAL_NODES];
-    // Per entry of a block segment: its cell in the block (0..64); then the entries sorted by cell
-    // (stable: rank order inside a cell).
+    // Per entry of a block segment: its cell in the block (0..64); then the entries sorted by cell.
     let mut cell = [0u8; MAX_PAIR_CHUNK];
     let mut sorted = [0u16; MAX_PAIR_CHUNK];
     let end = first + len;
@@ -178,22 +177,7 @@ pub(crate) unsafe fn pair_groups_chunk<V: Copy>(
         let j1 = (blocks.start[slot + 1] as usize).min(end);
         gather_window(blocks, slot, get, zero, &mut win);
         let bc = blocks.coords(blocks.pblocks[slot]);
-        let mut counts = [0u16; BLOCK_NODES + 1];
-        for j in j0..j1 {
-            // The binning's cell of this particle: `xs` are the positions it binned.
-            let c = blocks.cell[j] as usize;
-            cell[j - j0] = c as u8;
-            counts[c + 1] += 1;
-        }
-        for c in 0..BLOCK_NODES {
-            counts[c + 1] += counts[c];
-        }
-        for j in j0..j1 {
-            let c = &mut counts[cell[j - j0] as usize];
-            sorted[*c as usize] = (j - j0) as u16;
-            *c += 1;
-        }
-        // counts[c] is now the end of cell c's run.
+        let counts = sort_segment_by_cell(blocks, j0, j1, &mut cell, &mut sorted);
         let seg = j1 - j0;
         let mut g0 = 0;
         while g0 < seg {
