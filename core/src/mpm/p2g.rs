@@ -476,7 +476,7 @@ struct ScatterAdjPairs<'a> {
     inv_dx: f32,
     /// Entry `p` receives particle `p`'s result (particle order, so the material side reads them
     /// in sequence). Chunks of block order write disjoint particles ([`Disjoint`]).
-    out: &'a Disjoint<ScatterAdj<f32>>,
+    out: &'a Disjoint<'a, ScatterAdj<f32>>,
 }
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]

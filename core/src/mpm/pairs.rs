@@ -47,20 +47,22 @@ pub(crate) trait PairKernel<V> {
 /// A destination written through a raw pointer by several threads at once, each at indices no
 /// other writes (chunks of block order write the particles of their own ranks, which a permutation
 /// keeps disjoint).
-pub(crate) struct Disjoint<T> {
+pub(crate) struct Disjoint<'a, T> {
     ptr: *mut T,
     pub len: usize,
+    /// The slice stays mutably borrowed while this lives.
+    _borrow: core::marker::PhantomData<&'a mut [T]>,
 }
 
 // SAFETY: the users write disjoint indices only (see above).
-unsafe impl<T: Send> Sync for Disjoint<T> {}
+unsafe impl<T: Send> Sync for Disjoint<'_, T> {}
 // SAFETY: as above.
-unsafe impl<T: Send> Send for Disjoint<T> {}
+unsafe impl<T: Send> Send for Disjoint<'_, T> {}
 
-impl<T> Disjoint<T> {
-    /// The whole of `s` (borrowed mutably for as long as the `Disjoint` is used).
-    pub(crate) fn new(s: &mut [T]) -> Self {
-        Self { ptr: s.as_mut_ptr(), len: s.len() }
+impl<'a, T> Disjoint<'a, T> {
+    /// The whole of `s`.
+    pub(crate) fn new(s: &'a mut [T]) -> Self {
+        Self { ptr: s.as_mut_ptr(), len: s.len(), _borrow: core::marker::PhantomData }
     }
 
     /// The destination's first element (a method, so that a closure captures the whole
@@ -73,8 +75,8 @@ impl<T> Disjoint<T> {
     ///
     /// # Safety
     /// `U` must be `T` under another name.
-    pub(crate) unsafe fn cast<U>(&self) -> Disjoint<U> {
-        Disjoint { ptr: self.ptr.cast(), len: self.len }
+    pub(crate) unsafe fn cast<U>(&self) -> Disjoint<'a, U> {
+        Disjoint { ptr: self.ptr.cast(), len: self.len, _borrow: core::marker::PhantomData }
     }
 }
 
