@@ -824,9 +824,29 @@ pub(crate) fn material_backward_lanes<T: Real, const L: usize>(
             super::grid::realign_frame!();
             material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
         }
+        #[target_feature(enable = "avx2")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx2<T: Real, const L: usize>(
+            f: &[[[T; L]; 3]; 3],
+            c: &[[[T; L]; 3]; 3],
+            dt: T,
+            m: &LameLanes<T, L>,
+            tape: &MaterialTape<T, L>,
+            g_f_new: &[[[T; L]; 3]; 3],
+            g_stress: &[[[T; L]; 3]; 3],
+            g_f: &mut [[[T; L]; 3]; 3],
+            g_c: &mut [[[T; L]; 3]; 3],
+        ) {
+            super::grid::realign_frame!();
+            material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
+        }
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports AVX-512F (checked just above).
             return unsafe { avx512(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { avx2(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c) };
         }
     }
     material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)

@@ -5,7 +5,8 @@
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
 use super::grid::{
-    for_cell_groups, for_chunks, for_chunks4, node_in_local, row_lanes, CellGroup, CellKernel, LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks4, node_in_local, row_lanes, with_avx2, CellGroup, CellKernel,
+    LOCAL_NODES,
 };
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 use super::grid::{for_ranges, Blocks};
@@ -647,21 +648,23 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let perm = &self.order.perm[..];
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
-            let mut first: Option<Issue> = None;
-            for i in 0..xs.len() {
-                let p = ci * PARTICLE_CHUNK + i;
-                let x = match x_in {
-                    Some(x_in) => x_in[p],
-                    None => xs[i],
-                };
-                let g = &gathered[rank[p] as usize];
-                let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
-                keep_lowest(&mut first, perm, p, flag);
-                xs[i] = xn;
-                vs[i] = g.v.0;
-                cs[i] = g.c.to_array();
-            }
-            first
+            with_avx2(|| {
+                let mut first: Option<Issue> = None;
+                for i in 0..xs.len() {
+                    let p = ci * PARTICLE_CHUNK + i;
+                    let x = match x_in {
+                        Some(x_in) => x_in[p],
+                        None => xs[i],
+                    };
+                    let g = &gathered[rank[p] as usize];
+                    let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
+                    keep_lowest(&mut first, perm, p, flag);
+                    xs[i] = xn;
+                    vs[i] = g.v.0;
+                    cs[i] = g.c.to_array();
+                }
+                first
+            })
         });
         match issue {
             Some(is) => Err(is.into_error(substep, self.params.cfl)),
@@ -1069,31 +1072,64 @@ fn g2p_scatter_slot<T: Real>(
         }
         return;
     }
-    buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
-    for &p in order {
-        let p = p as usize;
-        let st = Stencil::new(V3(ins.x[p]), k.inv_dx);
-        let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-        let (q0, gcols, _) = adj_setup(ins, p, st.fx, k);
-        let w = &st.w;
-        for ii in 0..3 {
-            let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
-            for jj in 0..3 {
-                let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
-                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                let wij = w[0][ii] * w[1][jj];
-                for kk in 0..3 {
-                    // (Rounds like the separate scatter pass this replaced: golden bits.)
-                    let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
-                    let val = q.scale(wij * w[2][kk]);
-                    let d = &mut buf[row + kk];
-                    d[0] += val.0[0];
-                    d[1] += val.0[1];
-                    d[2] += val.0[2];
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() && std::is_x86_feature_detected!("avx2")
+    {
+        // SAFETY: as above, with AVX2.
+        unsafe {
+            let f = |t: T| *(&t as *const T).cast::<f32>();
+            let c = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
+            let ins32 = AdjInputs {
+                x: c(ins.x),
+                v_out: c(ins.v_out),
+                gx: c(ins.gx),
+                gv: c(ins.gv),
+                gc: core::slice::from_raw_parts(ins.gc.as_ptr().cast::<[f32; 9]>(), ins.gc.len()),
+            };
+            let k32 = AdjConsts {
+                dt: f(k.dt),
+                lo: f(k.lo),
+                hi: f(k.hi),
+                inv_dx: f(k.inv_dx),
+                four_inv_dx: f(k.four_inv_dx),
+            };
+            g2p_scatter_avx2(
+                &mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(),
+                order,
+                bc,
+                &ins32,
+                &k32,
+            );
+        }
+        return;
+    }
+    with_avx2(|| {
+        buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+        for &p in order {
+            let p = p as usize;
+            let st = Stencil::new(V3(ins.x[p]), k.inv_dx);
+            let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+            let (q0, gcols, _) = adj_setup(ins, p, st.fx, k);
+            let w = &st.w;
+            for ii in 0..3 {
+                let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
+                for jj in 0..3 {
+                    let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
+                    let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                    let wij = w[0][ii] * w[1][jj];
+                    for kk in 0..3 {
+                        // (Rounds like the separate scatter pass this replaced: golden bits.)
+                        let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
+                        let val = q.scale(wij * w[2][kk]);
+                        let d = &mut buf[row + kk];
+                        d[0] += val.0[0];
+                        d[1] += val.0[1];
+                        d[2] += val.0[2];
+                    }
                 }
             }
         }
-    }
+    });
 }
 
 /// [`g2p_scatter_slot`] in AVX-512 registers (f32), the same operations, so the same bits: per
@@ -1190,6 +1226,79 @@ unsafe fn g2p_scatter_avx512(
         for (r, a) in acc.iter().enumerate() {
             // SAFETY: nine floats inside `buf` (see `row`).
             unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+        }
+    }
+}
+
+/// [`g2p_scatter_slot`] for CPUs with AVX2 but not AVX-512: per group of [`GATHER`] particles the
+/// stencils and the setup in lanes ([`adj_setup_lanes`], the per-particle recipe's operations), then
+/// per particle its 27 nodes through [`scatter27`](super::rows256::scatter27) (a row's first eight
+/// floats in a 256-bit register, the ninth alone, added to the buffer in memory). Same bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+unsafe fn g2p_scatter_avx2(
+    buf: &mut [[f32; 3]; LOCAL_NODES],
+    order: &[u32],
+    bc: [usize; 3],
+    ins: &AdjInputs<'_, f32>,
+    k: &AdjConsts<f32>,
+) {
+    use super::rows256::{quads8, scatter27};
+    use core::arch::x86_64::*;
+    super::grid::realign_frame!();
+    *buf = [[0.0; 3]; LOCAL_NODES];
+    let nodes = buf.as_mut_ptr().cast::<f32>();
+    const G: usize = GATHER;
+    const _: () = assert!(G.is_multiple_of(8), "quads8 takes lanes 8 at a time");
+    for group in order.chunks(G) {
+        let ps: [usize; G] = core::array::from_fn(|l| group[if l < group.len() { l } else { 0 }] as usize);
+        let mut xl = [[0.0f32; G]; 3];
+        for l in 0..G {
+            for a in 0..3 {
+                xl[a][l] = ins.x[ps[l]][a];
+            }
+        }
+        let mut base = [[0i32; G]; 3];
+        for a in 0..3 {
+            for l in 0..G {
+                base[a][l] = (xl[a][l] * k.inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
+            }
+        }
+        let st = LaneStencil::new_with_base(&xl, &base, k.inv_dx);
+        let (q0, gcols, _) = adj_setup_lanes(ins, &ps, &st.fx, k);
+        let mut qq = [[0.0f32; 4]; G];
+        let mut qc = [[[0.0f32; 4]; G]; 3];
+        let mut qw = [[0.0f32; 4]; G];
+        let zero = _mm256_setzero_ps();
+        for h in (0..G).step_by(8) {
+            // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
+            let ld = |r: &[f32; G]| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
+            // SAFETY: 8 rows of four floats from row `h` of `[[f32; 4]; G]`.
+            unsafe {
+                quads8([ld(&q0[0]), ld(&q0[1]), ld(&q0[2]), zero], qq[h..].as_mut_ptr());
+                for c in 0..3 {
+                    let g = &gcols[c];
+                    quads8([ld(&g[0]), ld(&g[1]), ld(&g[2]), zero], qc[c][h..].as_mut_ptr());
+                }
+                quads8([ld(&st.w[2][0]), ld(&st.w[2][1]), ld(&st.w[2][2]), zero], qw[h..].as_mut_ptr());
+            }
+        }
+        for q in 0..group.len() {
+            let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+            // SAFETY (the loads): four floats from a `[f32; 4]`. The stencil's nodes lie in the
+            // window (the particle is in block `bc`), which `buf` holds whole.
+            unsafe {
+                let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
+                scatter27::<3>(
+                    nodes,
+                    off,
+                    ld(&qq[q]),
+                    [ld(&qc[0][q]), ld(&qc[1][q]), ld(&qc[2][q])],
+                    [st.w[0][0][q], st.w[0][1][q], st.w[0][2][q]],
+                    [st.w[1][0][q], st.w[1][1][q], st.w[1][2][q]],
+                    ld(&qw[q]),
+                );
+            }
         }
     }
 }
@@ -1429,6 +1538,15 @@ mod tests {
             unsafe { g2p_scatter_avx512(&mut got, &order, bc, &ins, &k) };
             for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
                 assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "AVX-512 node {i}");
+            }
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            let mut got = [[f32::NAN; 3]; LOCAL_NODES];
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { g2p_scatter_avx2(&mut got, &order, bc, &ins, &k) };
+            for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
+                assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "AVX2 node {i}");
             }
         }
     }

@@ -48,6 +48,28 @@ macro_rules! realign_frame {
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub(crate) use realign_frame;
 
+/// Runs `f` compiled for AVX2 where the CPU has it (x86-64 with std), else as it is: for the
+/// portable passes, which are otherwise built for the baseline target (SSE2, two-operand code) and
+/// ran so on CPUs without AVX-512 (Zen 3: P2G 0.55 ms per substep at 1 thread). Nothing is fused
+/// or reassociated at any width, so the bits do not depend on the path. `f` is called once from
+/// the wrapper, which lets LLVM inline it there and compile its body with the wider registers.
+#[inline(always)]
+pub(crate) fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            realign_frame!();
+            f()
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
 /// Index of a node inside its block.
 #[inline(always)]
 pub fn node_in_block(l: [usize; 3]) -> usize {

@@ -63,6 +63,7 @@ mod lanes512;
 pub mod p2g;
 mod pairs;
 pub mod real;
+mod rows256;
 pub mod scenes;
 pub mod sim;
 pub mod svd;

@@ -10,8 +10,8 @@ use super::constitutive::{
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 use super::grid::for_ranges;
 use super::grid::{
-    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, row_lanes, CellGroup,
-    CellKernel, LOCAL_NODES,
+    for_cell_groups, for_chunks, for_chunks2, for_chunks3, for_chunks4, node_in_local, row_lanes, with_avx2,
+    CellGroup, CellKernel, LOCAL_NODES,
 };
 use super::kernel::{LaneStencil, Stencil};
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -80,7 +80,27 @@ fn p2g_slot<T: Real>(
         };
         return;
     }
-    p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx);
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() && std::is_x86_feature_detected!("avx2")
+    {
+        // SAFETY: as above, with AVX2.
+        unsafe {
+            let f = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
+            p2g_block_avx2(
+                &mut *buf.as_mut_ptr().cast::<[[f32; 4]; LOCAL_NODES]>(),
+                order,
+                bc,
+                f(x),
+                f(v),
+                core::slice::from_raw_parts(affine.as_ptr().cast::<M3<f32>>(), affine.len()),
+                *(&mass as *const T).cast::<f32>(),
+                *(&dx as *const T).cast::<f32>(),
+                *(&inv_dx as *const T).cast::<f32>(),
+            )
+        };
+        return;
+    }
+    with_avx2(|| p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx));
 }
 
 /// [`p2g_slot`] in plain code: per particle, per stencil node.
@@ -281,6 +301,102 @@ unsafe fn p2g_block_avx512(
         for (r, a) in acc.iter().enumerate() {
             // SAFETY: twelve floats inside `buf` (see `row`).
             unsafe { _mm512_mask_storeu_ps(nodes.add(row(cur, r)), ROW, *a) };
+        }
+    }
+}
+
+/// [`p2g_block_avx512`] for CPUs with AVX2 but not AVX-512: the same per-group setup in lanes, then
+/// per particle its 27 nodes through [`scatter27`] (a row's first two nodes in a 256-bit register,
+/// the third in a 128-bit one, added to the buffer in memory: sixteen registers cannot hold the
+/// cell's nine rows). The loop's operations in its order, so the same bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn p2g_block_avx2(
+    buf: &mut [[f32; 4]; LOCAL_NODES],
+    order: &[u32],
+    bc: [usize; 3],
+    x: &[[f32; 3]],
+    v: &[[f32; 3]],
+    affine: &[M3<f32>],
+    mass: f32,
+    dx: f32,
+    inv_dx: f32,
+) {
+    use super::kernel::LaneStencil;
+    use super::rows256::{quads8, scatter27};
+    use core::arch::x86_64::*;
+    super::grid::realign_frame!();
+    *buf = [[0.0; 4]; LOCAL_NODES];
+    let nodes = buf.as_mut_ptr().cast::<f32>();
+    const G: usize = P2G_GATHER;
+    const _: () = assert!(G.is_multiple_of(8), "quads8 takes lanes 8 at a time");
+    for group in order.chunks(G) {
+        // The setup of `p2g_block_avx512`, line for line.
+        let mut xl = [[0.0f32; G]; 3];
+        let mut vl = [[0.0f32; G]; 3];
+        let mut al = [[[0.0f32; G]; 3]; 3];
+        for l in 0..G {
+            let p = group[if l < group.len() { l } else { 0 }] as usize;
+            for a in 0..3 {
+                (xl[a][l], vl[a][l]) = (x[p][a], v[p][a]);
+                for b in 0..3 {
+                    al[a][b][l] = affine[p].0[a][b];
+                }
+            }
+        }
+        let mut base = [[0i32; G]; 3];
+        for a in 0..3 {
+            for l in 0..G {
+                base[a][l] = (xl[a][l] * inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
+            }
+        }
+        let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+        let mut adx = [[[0.0f32; G]; 3]; 3];
+        let mut b0 = [[0.0f32; G]; 3];
+        for l in 0..G {
+            for a in 0..3 {
+                for b in 0..3 {
+                    adx[a][b][l] = al[a][b][l] * dx;
+                }
+            }
+            for a in 0..3 {
+                b0[a][l] = vl[a][l] * mass
+                    - (adx[a][0][l] * st.fx[0][l] + adx[a][1][l] * st.fx[1][l] + adx[a][2][l] * st.fx[2][l]);
+            }
+        }
+        let mut qb = [[0.0f32; 4]; G];
+        let mut qc = [[[0.0f32; 4]; G]; 3];
+        let mut qw = [[0.0f32; 4]; G];
+        let (vm, zero) = (_mm256_set1_ps(mass), _mm256_setzero_ps());
+        for h in (0..G).step_by(8) {
+            // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
+            let ld = |r: &[f32; G]| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
+            // SAFETY: 8 rows of four floats from row `h` of `[[f32; 4]; G]`.
+            unsafe {
+                quads8([vm, ld(&b0[0]), ld(&b0[1]), ld(&b0[2])], qb[h..].as_mut_ptr());
+                for c in 0..3 {
+                    quads8([zero, ld(&adx[0][c]), ld(&adx[1][c]), ld(&adx[2][c])], qc[c][h..].as_mut_ptr());
+                }
+                quads8([ld(&st.w[2][0]), ld(&st.w[2][1]), ld(&st.w[2][2]), zero], qw[h..].as_mut_ptr());
+            }
+        }
+        for q in 0..group.len() {
+            let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+            // SAFETY (the loads): four floats from a `[f32; 4]`. The stencil's nodes lie in the
+            // window (the particle is in block `bc`), which `buf` holds whole.
+            unsafe {
+                let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
+                scatter27::<4>(
+                    nodes,
+                    off,
+                    ld(&qb[q]),
+                    [ld(&qc[0][q]), ld(&qc[1][q]), ld(&qc[2][q])],
+                    [st.w[0][0][q], st.w[0][1][q], st.w[0][2][q]],
+                    [st.w[1][0][q], st.w[1][1][q], st.w[1][2][q]],
+                    ld(&qw[q]),
+                );
+            }
         }
     }
 }
@@ -557,26 +673,28 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                    fo: &mut [[T; 9]],
                    ao: &mut [M3<T>],
                    mut keep: Option<&mut [MaterialTape<T, LANES>]>| {
-            let identity = M3::<T>::identity().to_array();
-            let mut fs = [[[T::ZERO; LANES]; 3]; 3];
-            let mut cs = [[[T::ZERO; LANES]; 3]; 3];
-            let mut out = MaterialLanes::<T, LANES>::zeroed();
-            let mut g = 0;
-            while g < fo.len() {
-                let w = (fo.len() - g).min(LANES);
-                let p0 = first + g;
-                match f_in {
-                    Some(fi) => rows_to_soa(&fi[p0..p0 + w], identity, &mut fs),
-                    None => rows_to_soa(&fo[g..g + w], identity, &mut fs),
+            with_avx2(|| {
+                let identity = M3::<T>::identity().to_array();
+                let mut fs = [[[T::ZERO; LANES]; 3]; 3];
+                let mut cs = [[[T::ZERO; LANES]; 3]; 3];
+                let mut out = MaterialLanes::<T, LANES>::zeroed();
+                let mut g = 0;
+                while g < fo.len() {
+                    let w = (fo.len() - g).min(LANES);
+                    let p0 = first + g;
+                    match f_in {
+                        Some(fi) => rows_to_soa(&fi[p0..p0 + w], identity, &mut fs),
+                        None => rows_to_soa(&fo[g..g + w], identity, &mut fs),
+                    }
+                    rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
+                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                    let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
+                    material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out, tape);
+                    soa_to_rows(&out.f_new, &mut fo[g..g + w]);
+                    soa_to_m3(&out.affine, &mut ao[g..g + w]);
+                    g += w;
                 }
-                rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
-                let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
-                material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out, tape);
-                soa_to_rows(&out.f_new, &mut fo[g..g + w]);
-                soa_to_m3(&out.affine, &mut ao[g..g + w]);
-                g += w;
-            }
+            })
         };
         self.affine.resize(n, M3::zero());
         if cache {
@@ -695,76 +813,78 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // In the material pass's groups of LANES particles, one per SIMD lane, with its tape (the
         // spare lanes of a short group hold F = I, C = 0 and are ignored).
         for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
-            let identity = M3::<T>::identity().to_array();
-            let z9 = [T::ZERO; 9];
-            let soa = || [[[T::ZERO; LANES]; 3]; 3];
-            let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
-            let (mut g_f, mut g_c, mut g_a, mut g_cn) = (soa(), soa(), soa(), soa());
-            let mut i = 0;
-            while i < gx.len() {
-                let w = (gx.len() - i).min(LANES);
-                let p0 = ci * PARTICLE_CHUNK + i;
-                #[cfg(all(feature = "std", target_arch = "x86_64"))]
-                let done = if paired {
-                    /// # Safety
-                    /// `A` and `B` must be the same type.
-                    unsafe fn cast<A, B>(s: &mut [A]) -> &mut [B] {
-                        // SAFETY: the caller's promise.
-                        unsafe { core::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<B>(), s.len()) }
-                    }
-                    // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
-                    // casts only rename the element type.
-                    unsafe {
-                        let sa32 = core::slice::from_raw_parts(sa[p0..p0 + w].as_ptr().cast(), w);
-                        let lanes =
-                            |a: &mut [[[T; LANES]; 3]; 3]| &mut *(a as *mut [[[T; LANES]; 3]; 3]).cast();
-                        scatter_adj_into_lanes(
-                            sa32,
-                            *(&ss as *const T).cast(),
-                            cast(&mut gx[i..i + w]),
-                            cast(&mut gv[i..i + w]),
-                            lanes(&mut g_a),
-                            lanes(&mut g_stress),
-                        );
-                    }
-                    true
-                } else {
-                    false
-                };
-                #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
-                let done = false;
-                if !done {
-                    for l in 0..LANES {
-                        let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
-                        if l < w {
-                            gx[i + l] = g_x.0;
-                            gv[i + l] = g_v.0;
+            with_avx2(|| {
+                let identity = M3::<T>::identity().to_array();
+                let z9 = [T::ZERO; 9];
+                let soa = || [[[T::ZERO; LANES]; 3]; 3];
+                let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
+                let (mut g_f, mut g_c, mut g_a, mut g_cn) = (soa(), soa(), soa(), soa());
+                let mut i = 0;
+                while i < gx.len() {
+                    let w = (gx.len() - i).min(LANES);
+                    let p0 = ci * PARTICLE_CHUNK + i;
+                    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+                    let done = if paired {
+                        /// # Safety
+                        /// `A` and `B` must be the same type.
+                        unsafe fn cast<A, B>(s: &mut [A]) -> &mut [B] {
+                            // SAFETY: the caller's promise.
+                            unsafe { core::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<B>(), s.len()) }
                         }
-                        for r in 0..3 {
-                            for col in 0..3 {
-                                g_a[r][col][l] = ga.0[r][col];
-                                g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                        // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
+                        // casts only rename the element type.
+                        unsafe {
+                            let sa32 = core::slice::from_raw_parts(sa[p0..p0 + w].as_ptr().cast(), w);
+                            let lanes =
+                                |a: &mut [[[T; LANES]; 3]; 3]| &mut *(a as *mut [[[T; LANES]; 3]; 3]).cast();
+                            scatter_adj_into_lanes(
+                                sa32,
+                                *(&ss as *const T).cast(),
+                                cast(&mut gx[i..i + w]),
+                                cast(&mut gv[i..i + w]),
+                                lanes(&mut g_a),
+                                lanes(&mut g_stress),
+                            );
+                        }
+                        true
+                    } else {
+                        false
+                    };
+                    #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+                    let done = false;
+                    if !done {
+                        for l in 0..LANES {
+                            let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
+                            if l < w {
+                                gx[i + l] = g_x.0;
+                                gv[i + l] = g_v.0;
+                            }
+                            for r in 0..3 {
+                                for col in 0..3 {
+                                    g_a[r][col][l] = ga.0[r][col];
+                                    g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                                }
                             }
                         }
                     }
-                }
-                rows_to_soa(&state.f[p0..p0 + w], identity, &mut f);
-                rows_to_soa(&state.c[p0..p0 + w], z9, &mut c);
-                rows_to_soa(&gf[i..i + w], z9, &mut g_fnew);
-                let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                let tape = &mps[p0 / LANES];
-                material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
-                soa_to_rows(&g_f, &mut gf[i..i + w]);
-                for r in 0..3 {
-                    for col in 0..3 {
-                        for l in 0..LANES {
-                            g_cn[r][col][l] = g_a[r][col][l] * mass + g_c[r][col][l];
+                    rows_to_soa(&state.f[p0..p0 + w], identity, &mut f);
+                    rows_to_soa(&state.c[p0..p0 + w], z9, &mut c);
+                    rows_to_soa(&gf[i..i + w], z9, &mut g_fnew);
+                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                    let tape = &mps[p0 / LANES];
+                    material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
+                    soa_to_rows(&g_f, &mut gf[i..i + w]);
+                    for r in 0..3 {
+                        for col in 0..3 {
+                            for l in 0..LANES {
+                                g_cn[r][col][l] = g_a[r][col][l] * mass + g_c[r][col][l];
+                            }
                         }
                     }
+                    soa_to_rows(&g_cn, &mut gc[i..i + w]);
+                    i += w;
                 }
-                soa_to_rows(&g_cn, &mut gc[i..i + w]);
-                i += w;
-            }
+            });
             None::<Issue>
         });
         self.times.material_backward += watch.lap();
@@ -995,11 +1115,11 @@ mod tests {
         }
     }
 
-    /// The AVX-512 P2G of a block gives every node the plain loop's bits: particles of several
+    /// The AVX-512 and AVX2 P2G of a block give every node the plain loop's bits: particles of several
     /// cells, mostly grouped by cell but with interleaved stragglers (so the register rows go back
     /// to the buffer and come again), more than one gather group, large and tiny affine terms.
     #[test]
-    fn p2g_block_avx512_matches_plain_bits() {
+    fn p2g_block_simd_matches_plain_bits() {
         let mut rng = Pcg32::new(5, 3);
         let (inv_dx, dx, mass) = (64.0f32, 1.0 / 64.0f32, 1.3e-5f32);
         let bc = [2usize, 1, 3];
@@ -1030,6 +1150,15 @@ mod tests {
             unsafe { p2g_block_avx512(&mut got, &order, bc, &x, &v, &affine, mass, dx, inv_dx) };
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
                 assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "node {i}");
+            }
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            let mut got = [[f32::NAN; 4]; LOCAL_NODES];
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { p2g_block_avx2(&mut got, &order, bc, &x, &v, &affine, mass, dx, inv_dx) };
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "AVX2 node {i}");
             }
         }
     }
