@@ -385,7 +385,8 @@ fn soa_in<T: Real, const W: usize>(a: &[M3<T>; W], out: &mut [[[T; W]; 3]; 3]) {
 
 /// Row-major matrices `src` (at most `W`) to structure-of-arrays form, lanes past `src.len()` set
 /// to `pad` (not inlined, see [`soa_in`]). A full group of 32 four-byte matrices goes through
-/// AVX-512 permutes where the CPU has them (the scalar copy was 6 % of the simulator's time).
+/// AVX-512 permutes, or AVX2 shuffles, where the CPU has them (the scalar copy was 6 % of the
+/// simulator's time).
 #[inline(never)]
 pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], out: &mut [[[T; W]; 3]; 3]) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -394,6 +395,12 @@ pub(crate) fn rows_to_soa<T: Real, const W: usize>(src: &[[T; 9]], pad: [T; 9], 
         // SAFETY: AVX-512F is present; `src` holds 32 × 9 and `out` 9 × 32 four-byte words, and
         // the permutes move bits without reading them as numbers.
         unsafe { transpose512::rows_to_soa32(src.as_ptr().cast(), (out as *mut [[[T; W]; 3]; 3]).cast()) };
+        return;
+    }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::mem::size_of::<T>() == 4 && W == 32 && src.len() == W && std::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; as above.
+        unsafe { transpose256::rows_to_soa32(src.as_ptr().cast(), (out as *mut [[[T; W]; 3]; 3]).cast()) };
         return;
     }
     for l in 0..W {
@@ -424,6 +431,14 @@ pub(crate) fn soa_to_rows<T: Real, const W: usize>(src: &[[[T; W]; 3]; 3], out: 
         // SAFETY: as in `rows_to_soa`.
         unsafe {
             transpose512::soa_to_rows32((src as *const [[[T; W]; 3]; 3]).cast(), out.as_mut_ptr().cast())
+        };
+        return;
+    }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if core::mem::size_of::<T>() == 4 && W == 32 && out.len() == W && std::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; as above.
+        unsafe {
+            transpose256::soa_to_rows32((src as *const [[[T; W]; 3]; 3]).cast(), out.as_mut_ptr().cast())
         };
         return;
     }
@@ -532,6 +547,89 @@ mod transpose512 {
     }
 }
 
+/// [`transpose512`] for CPUs with AVX2 but not AVX-512, 8 matrices at a time: their first eight
+/// words go through an 8 × 8 transpose (unpacks, shuffles, 128-bit swaps), the ninth through a
+/// gather (or, back, single stores). Moves only. (The scalar copy had been 6 % of the simulator's
+/// time on Zen 3.)
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod transpose256 {
+    use core::arch::x86_64::*;
+
+    /// 8 × 8 transpose: lane `l` of output `k` is lane `k` of input `l`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn t8(r: [__m256; 8]) -> [__m256; 8] {
+        let t = [
+            _mm256_unpacklo_ps(r[0], r[1]),
+            _mm256_unpackhi_ps(r[0], r[1]),
+            _mm256_unpacklo_ps(r[2], r[3]),
+            _mm256_unpackhi_ps(r[2], r[3]),
+            _mm256_unpacklo_ps(r[4], r[5]),
+            _mm256_unpackhi_ps(r[4], r[5]),
+            _mm256_unpacklo_ps(r[6], r[7]),
+            _mm256_unpackhi_ps(r[6], r[7]),
+        ];
+        let u = [
+            _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+            _mm256_shuffle_ps::<0xee>(t[0], t[2]),
+            _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+            _mm256_shuffle_ps::<0xee>(t[1], t[3]),
+            _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+            _mm256_shuffle_ps::<0xee>(t[4], t[6]),
+            _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+            _mm256_shuffle_ps::<0xee>(t[5], t[7]),
+        ];
+        [
+            _mm256_permute2f128_ps::<0x20>(u[0], u[4]),
+            _mm256_permute2f128_ps::<0x20>(u[1], u[5]),
+            _mm256_permute2f128_ps::<0x20>(u[2], u[6]),
+            _mm256_permute2f128_ps::<0x20>(u[3], u[7]),
+            _mm256_permute2f128_ps::<0x31>(u[0], u[4]),
+            _mm256_permute2f128_ps::<0x31>(u[1], u[5]),
+            _mm256_permute2f128_ps::<0x31>(u[2], u[6]),
+            _mm256_permute2f128_ps::<0x31>(u[3], u[7]),
+        ]
+    }
+
+    /// `src`: 32 × 9 words (row-major matrices); `out`: 9 rows of 32 lanes.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn rows_to_soa32(src: *const f32, out: *mut f32) {
+        let ninth = _mm256_setr_epi32(8, 17, 26, 35, 44, 53, 62, 71);
+        for g in 0..4 {
+            // SAFETY: the caller gives 288 words at `src` and at `out`; matrix 8g + l's words are
+            // 72g + 9l + (0..9).
+            unsafe {
+                let m = src.add(72 * g);
+                let t = t8(core::array::from_fn(|l| _mm256_loadu_ps(m.add(9 * l))));
+                for (k, t) in t.iter().enumerate() {
+                    _mm256_storeu_ps(out.add(32 * k + 8 * g), *t);
+                }
+                _mm256_storeu_ps(out.add(32 * 8 + 8 * g), _mm256_i32gather_ps::<4>(m, ninth));
+            }
+        }
+    }
+
+    /// `src`: 9 rows of 32 lanes; `out`: 32 × 9 words (row-major matrices).
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn soa_to_rows32(src: *const f32, out: *mut f32) {
+        for g in 0..4 {
+            // SAFETY: as above.
+            unsafe {
+                let m = out.add(72 * g);
+                let t = t8(core::array::from_fn(|k| _mm256_loadu_ps(src.add(32 * k + 8 * g))));
+                for (l, t) in t.iter().enumerate() {
+                    _mm256_storeu_ps(m.add(9 * l), *t);
+                }
+                let mut ninth = [0.0f32; 8];
+                _mm256_storeu_ps(ninth.as_mut_ptr(), _mm256_loadu_ps(src.add(32 * 8 + 8 * g)));
+                for (l, w) in ninth.iter().enumerate() {
+                    *m.add(9 * l + 8) = *w;
+                }
+            }
+        }
+    }
+}
+
 /// The decompositions back from structure-of-arrays form (not inlined, see [`soa_in`]).
 #[inline(never)]
 fn soa_out<T: Real, const W: usize>(
@@ -604,7 +702,7 @@ mod tests {
     use super::*;
     use crate::rng::Pcg32;
 
-    /// The transpositions (AVX-512 for full groups of 32 f32 matrices where the CPU has it, scalar
+    /// The transpositions (AVX-512 or AVX2 for full groups of 32 f32 matrices where the CPU has it, scalar
     /// otherwise) move every word, NaN payloads included, to where the definition puts it, for
     /// full and partial groups.
     #[test]
