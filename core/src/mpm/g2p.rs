@@ -15,6 +15,8 @@ use super::kernel::{LaneStencil, Stencil};
 use super::pairs::{
     gather_rows, lanes3, pair_groups_chunk, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES,
 };
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::real::{same_type, same_type_mut};
 use super::real::{Real, M3, V3};
 use super::sim::{Consts, Issue, Simulator, PARTICLE_CHUNK};
 use super::{MpmError, State};
@@ -554,12 +556,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let limit = T::from_f64(f64::from(self.params.cfl));
         let chunk = 4 * PARTICLE_CHUNK;
         let issue = for_ranges(n, chunk, |ci| {
-            /// # Safety
-            /// `A` and `B` must be the same type.
-            unsafe fn cast<A, B>(s: &[A]) -> &[B] {
-                // SAFETY: the caller's promise.
-                unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
-            }
             let mut first: Option<Issue> = None;
             // SAFETY: T is f32 (checked by the caller), so the casts only rename the type.
             let (k32, limit32) = unsafe {
@@ -599,7 +595,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let get32 = |i: usize| *(&nodes[i].v.0 as *const [T; 3]).cast::<[f32; 3]>();
                 gather_pairs_chunk(
                     blocks,
-                    cast(xs),
+                    same_type(xs),
                     f(k.inv_dx),
                     j0,
                     chunk.min(n - j0),
@@ -694,12 +690,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             && !self.portable
         {
             for_chunks(&mut self.g_particles, MAX_PAIR_CHUNK, |ci, out| {
-                /// # Safety
-                /// `A` and `B` must be the same type.
-                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
-                    // SAFETY: the caller's promise.
-                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
-                }
                 // SAFETY: T is f32 (checked just above), so the casts only rename the element
                 // type; the CPU supports AVX-512F (checked just above).
                 unsafe {
@@ -709,11 +699,11 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     let get32 = |i: usize| *(&get(i) as *const [T; 3]).cast::<[f32; 3]>();
                     let mut kernel = GradXPairs {
                         ins: AdjInputs {
-                            x: cast(ins.x),
-                            v_out: cast(ins.v_out),
-                            gx: cast(ins.gx),
-                            gv: cast(ins.gv),
-                            gc: cast(ins.gc),
+                            x: same_type(ins.x),
+                            v_out: same_type(ins.v_out),
+                            gx: same_type(ins.gx),
+                            gv: same_type(ins.gv),
+                            gc: same_type(ins.gc),
                         },
                         c: AdjConsts {
                             dt: f(ac.dt),
@@ -727,7 +717,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     };
                     pair_groups_chunk(
                         blocks,
-                        cast(&state.x),
+                        same_type(&state.x),
                         f(k.inv_dx),
                         first,
                         len,
@@ -1035,25 +1025,24 @@ fn g2p_scatter_slot<T: Real>(
 ) {
     assert_eq!(buf.len(), LOCAL_NODES, "G2P adjoint buffer of {} nodes", buf.len());
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
-        && std::is_x86_feature_detected!("avx512f")
-    {
-        /// # Safety
-        /// `A` and `B` must be the same type.
-        unsafe fn cast<A, B>(s: &[A]) -> &[B] {
-            // SAFETY: the caller's promise.
-            unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
-        }
-        // SAFETY: T is f32 (checked just above), so the casts only rename the element type;
-        // `buf` holds LOCAL_NODES nodes (asserted); the CPU supports AVX-512F.
-        unsafe {
-            let f = |t: T| *(&t as *const T).cast::<f32>();
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() {
+        type Kernel =
+            unsafe fn(&mut [[f32; 3]; LOCAL_NODES], &[u32], [usize; 3], &AdjInputs<'_, f32>, &AdjConsts<f32>);
+        let kernel: Option<Kernel> = if std::is_x86_feature_detected!("avx512f") {
+            Some(g2p_scatter_avx512)
+        } else if std::is_x86_feature_detected!("avx2") {
+            Some(g2p_scatter_avx2)
+        } else {
+            None
+        };
+        if let Some(kernel) = kernel {
+            let f = |t: T| same_type::<T, f32>(&[t])[0];
             let ins32 = AdjInputs {
-                x: cast(ins.x),
-                v_out: cast(ins.v_out),
-                gx: cast(ins.gx),
-                gv: cast(ins.gv),
-                gc: cast(ins.gc),
+                x: same_type(ins.x),
+                v_out: same_type(ins.v_out),
+                gx: same_type(ins.gx),
+                gv: same_type(ins.gv),
+                gc: same_type(ins.gc),
             };
             let k32 = AdjConsts {
                 dt: f(k.dt),
@@ -1062,46 +1051,14 @@ fn g2p_scatter_slot<T: Real>(
                 inv_dx: f(k.inv_dx),
                 four_inv_dx: f(k.four_inv_dx),
             };
-            g2p_scatter_avx512(
-                &mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(),
-                order,
-                bc,
-                &ins32,
-                &k32,
-            );
-        }
-        return;
-    }
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() && std::is_x86_feature_detected!("avx2")
-    {
-        // SAFETY: as above, with AVX2.
-        unsafe {
-            let f = |t: T| *(&t as *const T).cast::<f32>();
-            let c = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
-            let ins32 = AdjInputs {
-                x: c(ins.x),
-                v_out: c(ins.v_out),
-                gx: c(ins.gx),
-                gv: c(ins.gv),
-                gc: core::slice::from_raw_parts(ins.gc.as_ptr().cast::<[f32; 9]>(), ins.gc.len()),
+            let buf: &mut [[f32; 3]] = same_type_mut(buf);
+            // SAFETY: the CPU supports the kernel's instructions (checked just above); `buf` holds
+            // LOCAL_NODES nodes (asserted above).
+            unsafe {
+                kernel(&mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(), order, bc, &ins32, &k32)
             };
-            let k32 = AdjConsts {
-                dt: f(k.dt),
-                lo: f(k.lo),
-                hi: f(k.hi),
-                inv_dx: f(k.inv_dx),
-                four_inv_dx: f(k.four_inv_dx),
-            };
-            g2p_scatter_avx2(
-                &mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(),
-                order,
-                bc,
-                &ins32,
-                &k32,
-            );
+            return;
         }
-        return;
     }
     with_avx2(|| {
         buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);

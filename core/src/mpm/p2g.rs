@@ -20,6 +20,8 @@ use super::lanes512::transpose16;
 use super::pairs::{
     gather_rows, pair_groups_chunk, Disjoint, PairCell, PairKernel, MAX_PAIR_CHUNK, PAIR_LANES,
 };
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::real::{same_type, same_type_mut};
 use super::real::{Real, M3, V3};
 use super::sim::{Issue, Simulator, Watch, PARTICLE_CHUNK};
 use super::svd::{rows_to_soa, soa_to_m3, soa_to_rows, LANES};
@@ -59,46 +61,45 @@ fn p2g_slot<T: Real>(
 ) {
     assert_eq!(buf.len(), LOCAL_NODES, "P2G buffer of {} nodes", buf.len());
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
-        && std::is_x86_feature_detected!("avx512f")
-    {
-        // SAFETY: T is f32 (checked just above), so the casts only rename the element type;
-        // `buf` holds LOCAL_NODES nodes (asserted above); the CPU supports AVX-512F.
-        unsafe {
-            let f = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
-            p2g_block_avx512(
-                &mut *buf.as_mut_ptr().cast::<[[f32; 4]; LOCAL_NODES]>(),
-                order,
-                bc,
-                f(x),
-                f(v),
-                core::slice::from_raw_parts(affine.as_ptr().cast::<M3<f32>>(), affine.len()),
-                *(&mass as *const T).cast::<f32>(),
-                *(&dx as *const T).cast::<f32>(),
-                *(&inv_dx as *const T).cast::<f32>(),
-            )
+    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() {
+        type Kernel = unsafe fn(
+            &mut [[f32; 4]; LOCAL_NODES],
+            &[u32],
+            [usize; 3],
+            &[[f32; 3]],
+            &[[f32; 3]],
+            &[M3<f32>],
+            f32,
+            f32,
+            f32,
+        );
+        let kernel: Option<Kernel> = if std::is_x86_feature_detected!("avx512f") {
+            Some(p2g_block_avx512)
+        } else if std::is_x86_feature_detected!("avx2") {
+            Some(p2g_block_avx2)
+        } else {
+            None
         };
-        return;
-    }
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() && std::is_x86_feature_detected!("avx2")
-    {
-        // SAFETY: as above, with AVX2.
-        unsafe {
-            let f = |s: &[[T; 3]]| core::slice::from_raw_parts(s.as_ptr().cast::<[f32; 3]>(), s.len());
-            p2g_block_avx2(
-                &mut *buf.as_mut_ptr().cast::<[[f32; 4]; LOCAL_NODES]>(),
-                order,
-                bc,
-                f(x),
-                f(v),
-                core::slice::from_raw_parts(affine.as_ptr().cast::<M3<f32>>(), affine.len()),
-                *(&mass as *const T).cast::<f32>(),
-                *(&dx as *const T).cast::<f32>(),
-                *(&inv_dx as *const T).cast::<f32>(),
-            )
-        };
-        return;
+        if let Some(kernel) = kernel {
+            let f = |t: T| same_type::<T, f32>(&[t])[0];
+            let buf: &mut [[f32; 4]] = same_type_mut(buf);
+            // SAFETY: the CPU supports the kernel's instructions (checked just above); `buf` holds
+            // LOCAL_NODES nodes (asserted above).
+            unsafe {
+                kernel(
+                    &mut *buf.as_mut_ptr().cast::<[[f32; 4]; LOCAL_NODES]>(),
+                    order,
+                    bc,
+                    same_type(x),
+                    same_type(v),
+                    same_type(affine),
+                    f(mass),
+                    f(dx),
+                    f(inv_dx),
+                )
+            };
+            return;
+        }
     }
     with_avx2(|| p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx));
 }
@@ -759,12 +760,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             let n = self.scatter_adj.len();
             let out = Disjoint::new(&mut self.scatter_adj);
             for_ranges(n, MAX_PAIR_CHUNK, |ci| {
-                /// # Safety
-                /// `A` and `B` must be the same type.
-                unsafe fn cast<A, B>(s: &[A]) -> &[B] {
-                    // SAFETY: the caller's promise.
-                    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
-                }
                 // SAFETY: T is f32 (checked just above), so the casts only rename the element
                 // type; the CPU supports AVX-512F (checked just above).
                 unsafe {
@@ -773,16 +768,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     let get32 = |i: usize| *(&get(i) as *const [T; 4]).cast::<[f32; 4]>();
                     let out32 = out.cast::<ScatterAdj<f32>>();
                     let mut k = ScatterAdjPairs {
-                        v: cast(kernel.v),
-                        affine: cast(kernel.affine),
-                        gp: cast(kernel.gp),
+                        v: same_type(kernel.v),
+                        affine: same_type(kernel.affine),
+                        gp: same_type(kernel.gp),
                         mass: f(mass),
                         dx: f(dx),
                         inv_dx: f(inv_dx),
                         out: &out32,
                     };
                     let len = MAX_PAIR_CHUNK.min(n - first);
-                    pair_groups_chunk(blocks, cast(xs), f(inv_dx), first, len, &get32, [0.0; 4], &mut k);
+                    pair_groups_chunk(blocks, same_type(xs), f(inv_dx), first, len, &get32, [0.0; 4], &mut k);
                 }
                 None::<()>
             });
@@ -825,12 +820,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                     let p0 = ci * PARTICLE_CHUNK + i;
                     #[cfg(all(feature = "std", target_arch = "x86_64"))]
                     let done = if paired {
-                        /// # Safety
-                        /// `A` and `B` must be the same type.
-                        unsafe fn cast<A, B>(s: &mut [A]) -> &mut [B] {
-                            // SAFETY: the caller's promise.
-                            unsafe { core::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<B>(), s.len()) }
-                        }
                         // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
                         // casts only rename the element type.
                         unsafe {
@@ -840,8 +829,8 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                             scatter_adj_into_lanes(
                                 sa32,
                                 *(&ss as *const T).cast(),
-                                cast(&mut gx[i..i + w]),
-                                cast(&mut gv[i..i + w]),
+                                same_type_mut(&mut gx[i..i + w]),
+                                same_type_mut(&mut gv[i..i + w]),
                                 lanes(&mut g_a),
                                 lanes(&mut g_stress),
                             );

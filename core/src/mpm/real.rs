@@ -8,6 +8,25 @@
 use core::fmt::Debug;
 use core::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
+/// `s` as a slice of `B`, which must be `A` itself (checked): for the SIMD paths of generic
+/// kernels, which run only where `T` is `f32` and see their slices as `f32` ones.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(always)]
+pub(crate) fn same_type<A: 'static, B: 'static>(s: &[A]) -> &[B] {
+    assert!(core::any::TypeId::of::<A>() == core::any::TypeId::of::<B>(), "slice of another element type");
+    // SAFETY: `A` and `B` are the same type (asserted just above).
+    unsafe { core::slice::from_raw_parts(s.as_ptr().cast::<B>(), s.len()) }
+}
+
+/// [`same_type`] for a mutable slice.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(always)]
+pub(crate) fn same_type_mut<A: 'static, B: 'static>(s: &mut [A]) -> &mut [B] {
+    assert!(core::any::TypeId::of::<A>() == core::any::TypeId::of::<B>(), "slice of another element type");
+    // SAFETY: `A` and `B` are the same type (asserted just above).
+    unsafe { core::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<B>(), s.len()) }
+}
+
 /// A floating-point scalar the kernels can run in (`f32` or `f64`).
 pub trait Real:
     Copy

@@ -730,6 +730,34 @@ mod tests {
                     assert_eq!(m3[l].0[k / 3][k % 3].to_bits(), src[l][k].to_bits());
                 }
             }
+            // The AVX2 transpositions directly (the dispatch above takes AVX-512 where it runs).
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            if w == 32 && std::is_x86_feature_detected!("avx2") {
+                let mut soa2 = [[[f32::NAN; 32]; 3]; 3];
+                let mut rows2 = alloc::vec![[f32::NAN; 9]; 32];
+                // SAFETY: AVX2 is present; 288 words at each pointer.
+                unsafe {
+                    transpose256::rows_to_soa32(
+                        src.as_ptr().cast(),
+                        (&mut soa2 as *mut [[[f32; 32]; 3]; 3]).cast(),
+                    );
+                    transpose256::soa_to_rows32(
+                        (&soa2 as *const [[[f32; 32]; 3]; 3]).cast(),
+                        rows2.as_mut_ptr().cast(),
+                    );
+                }
+                let bits = |a: &[[[f32; 32]; 3]; 3]| {
+                    a.as_flattened().as_flattened().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                assert_eq!(bits(&soa2), bits(&soa), "AVX2 rows to lanes");
+                for l in 0..32 {
+                    assert_eq!(
+                        rows2[l].map(f32::to_bits),
+                        src[l].map(f32::to_bits),
+                        "AVX2 lanes to rows, matrix {l}"
+                    );
+                }
+            }
         }
     }
 
