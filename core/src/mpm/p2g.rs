@@ -545,6 +545,165 @@ pub(crate) fn scatter_adj_lanes<T: Real, const L: usize>(
     out
 }
 
+/// [`scatter_adj_lanes`] for 8 unshifted lanes in AVX2 intrinsics (f32): the same operations in
+/// the same order per lane, so the same bits, arranged for sixteen registers. Compiled from the
+/// lane loops, the kernel kept a row's twelve node values and nine `b` terms live at once and
+/// spilled (a quarter of its samples were stack reloads and stores, 1.3 ms per substep at 1
+/// thread on Zen 3); here a row's three nodes go one after the other, `b` advancing by `(A dx)₂`,
+/// and each node value is a broadcast from the window (`m·gm` is the same in every lane, so one
+/// scalar product).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn scatter_adj_avx2(
+    st: &LaneStencil<f32, 8>,
+    off: [usize; 3],
+    win: &[[f32; 4]; LOCAL_NODES],
+    ins: &ScatterAdjIn<f32, 8>,
+    mass: f32,
+    dx: f32,
+    inv_dx: f32,
+) -> ScatterAdjLanes<f32, 8> {
+    use core::arch::x86_64::*;
+    // SAFETY (every `ld`, `sto`): eight floats of an `[f32; 8]`.
+    let ld = |a: &[f32; 8]| unsafe { _mm256_loadu_ps(a.as_ptr()) };
+    let sto = |a: &mut [f32; 8], v: __m256| unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
+    let (add, mul, sub) = (_mm256_add_ps, _mm256_mul_ps, _mm256_sub_ps);
+    let set = _mm256_set1_ps;
+    let (w, dw) = (&st.w, &st.dw);
+    let z = [0.0f32; 8];
+    let mut cols = [[z; 3]; 3];
+    for e in 0..3 {
+        for c in 0..3 {
+            sto(&mut cols[c][e], mul(ld(&ins.a[e][c]), set(dx)));
+        }
+    }
+    let mut b0 = [z; 3];
+    for e in 0..3 {
+        let m = add(
+            add(mul(ld(&cols[0][e]), ld(&st.fx[0])), mul(ld(&cols[1][e]), ld(&st.fx[1]))),
+            mul(ld(&cols[2][e]), ld(&st.fx[2])),
+        );
+        sto(&mut b0[e], sub(mul(ld(&ins.v[e]), set(mass)), m));
+    }
+    // The `s` chains.
+    let mut gs = [_mm256_setzero_ps(); 3];
+    for ii in 0..3 {
+        let fi = set(ii as f32);
+        let (mut p_ww, mut p_dw, mut p_wd) = (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
+        for jj in 0..3 {
+            let fj = set(jj as f32);
+            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+            let mut b: [__m256; 3] = core::array::from_fn(|e| {
+                add(add(ld(&b0[e]), mul(ld(&cols[0][e]), fi)), mul(ld(&cols[1][e]), fj))
+            });
+            let (mut t_w, mut t_d) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            for k in 0..3 {
+                if k > 0 {
+                    for (e, b) in b.iter_mut().enumerate() {
+                        *b = add(*b, ld(&cols[2][e]));
+                    }
+                }
+                let n = &win[row + k];
+                let dot = add(add(mul(set(n[1]), b[0]), mul(set(n[2]), b[1])), mul(set(n[3]), b[2]));
+                let s = add(set(mass * n[0]), dot);
+                let (sw, sd) = (mul(s, ld(&w[2][k])), mul(s, ld(&dw[2][k])));
+                (t_w, t_d) = if k == 0 { (sw, sd) } else { (add(t_w, sw), add(t_d, sd)) };
+            }
+            p_ww = add(p_ww, mul(t_w, ld(&w[1][jj])));
+            p_dw = add(p_dw, mul(t_w, ld(&dw[1][jj])));
+            p_wd = add(p_wd, mul(t_d, ld(&w[1][jj])));
+        }
+        gs[0] = add(gs[0], mul(p_ww, ld(&dw[0][ii])));
+        gs[1] = add(gs[1], mul(p_dw, ld(&w[0][ii])));
+        gs[2] = add(gs[2], mul(p_wd, ld(&w[0][ii])));
+    }
+    // The `gmv` chains, one component at a time.
+    let mut sum_wg = [z; 3];
+    let mut s_cols = [[z; 3]; 3];
+    let w22x2 = mul(set(2.0), ld(&w[2][2]));
+    for e in 0..3 {
+        let (mut sw, mut c0, mut c1, mut c2) =
+            (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
+        for ii in 0..3 {
+            let (mut p, mut pj, mut pk) = (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
+            for jj in 0..3 {
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let [g0, g1, g2] = [0, 1, 2].map(|k| set(win[row + k][1 + e]));
+                let r = add(add(mul(g0, ld(&w[2][0])), mul(g1, ld(&w[2][1]))), mul(g2, ld(&w[2][2])));
+                let rk = add(mul(g1, ld(&w[2][1])), mul(g2, w22x2));
+                let w1 = ld(&w[1][jj]);
+                p = add(p, mul(r, w1));
+                pj = add(pj, mul(r, mul(w1, set(jj as f32))));
+                pk = add(pk, mul(rk, w1));
+            }
+            let w0 = ld(&w[0][ii]);
+            sw = add(sw, mul(p, w0));
+            c0 = add(c0, mul(p, mul(w0, set(ii as f32))));
+            c1 = add(c1, mul(pj, w0));
+            c2 = add(c2, mul(pk, w0));
+        }
+        sto(&mut sum_wg[e], sw);
+        sto(&mut s_cols[0][e], c0);
+        sto(&mut s_cols[1][e], c1);
+        sto(&mut s_cols[2][e], c2);
+    }
+    let mut out = ScatterAdjLanes { g_x: [z; 3], g_v: [z; 3], g_a: [[z; 3]; 3] };
+    let (a, swg) = (&ins.a, &sum_wg);
+    for r in 0..3 {
+        let at = add(
+            add(mul(ld(&a[0][r]), ld(&swg[0])), mul(ld(&a[1][r]), ld(&swg[1]))),
+            mul(ld(&a[2][r]), ld(&swg[2])),
+        );
+        sto(&mut out.g_x[r], sub(add(ld(&ins.gp[r]), mul(gs[r], set(inv_dx))), at));
+        sto(&mut out.g_v[r], mul(ld(&swg[r]), set(mass)));
+        for col in 0..3 {
+            sto(
+                &mut out.g_a[r][col],
+                mul(sub(ld(&s_cols[col][r]), mul(ld(&swg[r]), ld(&st.fx[col]))), set(dx)),
+            );
+        }
+    }
+    out
+}
+
+/// [`scatter_adj_lanes`] of a cell group (no lane shifted): [`scatter_adj_avx2`] for 8 f32 lanes
+/// where the CPU has AVX2, else the lane loops. Same bits either way.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn scatter_adj_group<T: Real, const L: usize>(
+    st: &LaneStencil<T, L>,
+    off: [usize; 3],
+    win: &[[T; 4]; LOCAL_NODES],
+    ins: &ScatterAdjIn<T, L>,
+    mass: T,
+    dx: T,
+    inv_dx: T,
+) -> ScatterAdjLanes<T, L> {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if L == 8
+        && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+        && std::is_x86_feature_detected!("avx2")
+    {
+        let f = |t: T| same_type::<T, f32>(&[t])[0];
+        // SAFETY: T is f32 and L is 8 (checked just above), so each cast only renames the type;
+        // the CPU supports AVX2 (checked just above).
+        unsafe {
+            let o = scatter_adj_avx2(
+                &*(st as *const LaneStencil<T, L>).cast::<LaneStencil<f32, 8>>(),
+                off,
+                &*(win as *const [[T; 4]; LOCAL_NODES]).cast::<[[f32; 4]; LOCAL_NODES]>(),
+                &*(ins as *const ScatterAdjIn<T, L>).cast::<ScatterAdjIn<f32, 8>>(),
+                f(mass),
+                f(dx),
+                f(inv_dx),
+            );
+            return core::mem::transmute_copy(&o);
+        }
+    }
+    scatter_adj_lanes(st, off, &[false; L], win, ins, mass, dx, inv_dx)
+}
+
 /// The P2G adjoint's grid side as a [`for_cell_groups`] kernel ([`scatter_adj_lanes`]).
 struct ScatterAdjKernel<'a, T> {
     v: &'a [[T; 3]],
@@ -569,7 +728,7 @@ impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
                 }
             }
         }
-        let o = scatter_adj_lanes(&g.st, g.off, &[false; L], win, &ins, self.mass, self.dx, self.inv_dx);
+        let o = scatter_adj_group(&g.st, g.off, win, &ins, self.mass, self.dx, self.inv_dx);
         let mut out = [ScatterAdj::default(); L];
         for (l, s) in out.iter_mut().enumerate() {
             let v3 = |a: &[[T; L]; 3]| V3([a[0][l], a[1][l], a[2][l]]);
@@ -1101,6 +1260,51 @@ mod tests {
             assert_eq!(lane(&got.g_x).0.map(f32::to_bits), want.g_x.0.map(f32::to_bits), "dL/dx, lane {l}");
             assert_eq!(lane(&got.g_v).0.map(f32::to_bits), want.g_v.0.map(f32::to_bits), "dL/dv, lane {l}");
             assert_eq!(got_a.to_array().map(f32::to_bits), want.g_a.to_array().map(f32::to_bits), "lane {l}");
+        }
+    }
+
+    /// The AVX2 kernel of the P2G adjoint's grid side gives every lane the bits of the lane loops
+    /// (which a test above ties to the per-particle recipe), with tiny and large affine terms.
+    #[test]
+    fn avx2_scatter_adjoint_matches_lane_loop_bits() {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            const L: usize = 8;
+            let mut rng = Pcg32::new(9, 4);
+            let mut win = [[0f32; 4]; LOCAL_NODES];
+            for n in win.iter_mut() {
+                *n = [0; 4].map(|_| rng.range_f32(-3.0, 3.0));
+            }
+            let (inv_dx, mass) = (64.0f32, 1.3e-5f32);
+            let dx = 1.0 / inv_dx;
+            for (t, off) in [[2usize, 1, 2], [0, 0, 0], [3, 3, 3]].into_iter().enumerate() {
+                let z = [0f32; L];
+                let mut ins = ScatterAdjIn { v: [z; 3], a: [[z; 3]; 3], gp: [z; 3] };
+                let mut x = [[0f32; L]; 3];
+                let base = off.map(|o| (8 + o) as i32);
+                let scale = if t == 1 { 1e-6 } else { 50.0 };
+                for l in 0..L {
+                    for a in 0..3 {
+                        x[a][l] = (base[a] as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx;
+                        ins.v[a][l] = rng.range_f32(-1.0, 1.0);
+                        ins.gp[a][l] = rng.range_f32(-1.0, 1.0);
+                        for c in 0..3 {
+                            ins.a[a][c][l] = rng.range_f32(-scale, scale);
+                        }
+                    }
+                }
+                let st = LaneStencil::new(&x, base, inv_dx);
+                let want = scatter_adj_lanes(&st, off, &[false; L], &win, &ins, mass, dx, inv_dx);
+                // SAFETY: the CPU supports AVX2 (checked above).
+                let got = unsafe { scatter_adj_avx2(&st, off, &win, &ins, mass, dx, inv_dx) };
+                let bits = |o: &ScatterAdjLanes<f32, L>| {
+                    let mut v: Vec<u32> = o.g_x.as_flattened().iter().map(|e| e.to_bits()).collect();
+                    v.extend(o.g_v.as_flattened().iter().map(|e| e.to_bits()));
+                    v.extend(o.g_a.as_flattened().as_flattened().iter().map(|e| e.to_bits()));
+                    v
+                };
+                assert_eq!(bits(&got), bits(&want), "window offset {off:?}");
+            }
         }
     }
 
