@@ -935,6 +935,95 @@ fn grad_x_lanes<T: Real, const L: usize>(
     out
 }
 
+/// [`grad_x_lanes`] for 8 unshifted lanes in AVX2 intrinsics (f32): the same operations in the
+/// same order per lane, so the same bits, with a row's three nodes one after the other (`q`
+/// advancing by the third column) and each node value a broadcast from the window, as
+/// [`scatter_adj_avx2`](super::p2g) does for the P2G adjoint: compiled from the lane loops, the
+/// row's nine node values and nine `q` terms were live at once and spilled.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn grad_x_avx2(
+    st: &LaneStencil<f32, 8>,
+    off: [usize; 3],
+    win: &[[f32; 3]; LOCAL_NODES],
+    (q0, gcols, gx0): &([[f32; 8]; 3], [[[f32; 8]; 3]; 3], [[f32; 8]; 3]),
+    inv_dx: f32,
+) -> [[f32; 8]; 3] {
+    use core::arch::x86_64::*;
+    // SAFETY (every `ld`, `sto`): eight floats of an `[f32; 8]`.
+    let ld = |a: &[f32; 8]| unsafe { _mm256_loadu_ps(a.as_ptr()) };
+    let sto = |a: &mut [f32; 8], v: __m256| unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
+    let (add, mul, set) = (_mm256_add_ps, _mm256_mul_ps, _mm256_set1_ps);
+    let (w, dw) = (&st.w, &st.dw);
+    let mut gs = [_mm256_setzero_ps(); 3];
+    for ii in 0..3 {
+        let fi = set(ii as f32);
+        let qi: [__m256; 3] = core::array::from_fn(|e| add(ld(&q0[e]), mul(ld(&gcols[0][e]), fi)));
+        let (mut p_ww, mut p_dw, mut p_wd) = (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
+        for jj in 0..3 {
+            let fj = set(jj as f32);
+            let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+            let mut q: [__m256; 3] = core::array::from_fn(|e| add(qi[e], mul(ld(&gcols[1][e]), fj)));
+            let (mut t_w, mut t_d) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            for k in 0..3 {
+                if k > 0 {
+                    for (e, q) in q.iter_mut().enumerate() {
+                        *q = add(*q, ld(&gcols[2][e]));
+                    }
+                }
+                let n = &win[row + k];
+                let s = add(add(mul(set(n[0]), q[0]), mul(set(n[1]), q[1])), mul(set(n[2]), q[2]));
+                let (sw, sd) = (mul(s, ld(&w[2][k])), mul(s, ld(&dw[2][k])));
+                (t_w, t_d) = if k == 0 { (sw, sd) } else { (add(t_w, sw), add(t_d, sd)) };
+            }
+            p_ww = add(p_ww, mul(t_w, ld(&w[1][jj])));
+            p_dw = add(p_dw, mul(t_w, ld(&dw[1][jj])));
+            p_wd = add(p_wd, mul(t_d, ld(&w[1][jj])));
+        }
+        gs[0] = add(gs[0], mul(p_ww, ld(&dw[0][ii])));
+        gs[1] = add(gs[1], mul(p_dw, ld(&w[0][ii])));
+        gs[2] = add(gs[2], mul(p_wd, ld(&w[0][ii])));
+    }
+    let mut out = [[0.0f32; 8]; 3];
+    for e in 0..3 {
+        sto(&mut out[e], add(ld(&gx0[e]), mul(gs[e], set(inv_dx))));
+    }
+    out
+}
+
+/// [`grad_x_lanes`] of a cell group (no lane shifted): [`grad_x_avx2`] for 8 f32 lanes where the
+/// CPU has AVX2, else the lane loops. Same bits either way.
+#[inline(always)]
+#[allow(clippy::type_complexity)]
+fn grad_x_group<T: Real, const L: usize>(
+    st: &LaneStencil<T, L>,
+    off: [usize; 3],
+    win: &[[T; 3]; LOCAL_NODES],
+    setup: ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3]),
+    inv_dx: T,
+) -> [[T; L]; 3] {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if L == 8
+        && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+        && std::is_x86_feature_detected!("avx2")
+    {
+        type Setup32 = ([[f32; 8]; 3], [[[f32; 8]; 3]; 3], [[f32; 8]; 3]);
+        // SAFETY: T is f32 and L is 8 (checked just above), so each cast only renames the type;
+        // the CPU supports AVX2 (checked just above).
+        unsafe {
+            let o = grad_x_avx2(
+                &*(st as *const LaneStencil<T, L>).cast::<LaneStencil<f32, 8>>(),
+                off,
+                &*(win as *const [[T; 3]; LOCAL_NODES]).cast::<[[f32; 3]; LOCAL_NODES]>(),
+                &*(&setup as *const ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3])).cast::<Setup32>(),
+                same_type::<T, f32>(&[inv_dx])[0],
+            );
+            return core::mem::transmute_copy(&o);
+        }
+    }
+    grad_x_lanes(st, off, &[false; L], win, setup, inv_dx)
+}
+
 /// The `dL/dx` side of the G2P adjoint as a [`for_cell_groups`] kernel ([`grad_x_lanes`]).
 struct GradXKernel<'a, T> {
     ins: AdjInputs<'a, T>,
@@ -945,7 +1034,7 @@ impl<T: Real> CellKernel<T, [T; 3], V3<T>> for GradXKernel<'_, T> {
     #[inline(always)]
     fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [V3<T>; L] {
         let setup = adj_setup_lanes(&self.ins, &g.particle, &g.st.fx, &self.c);
-        let o = grad_x_lanes(&g.st, g.off, &[false; L], win, setup, self.c.inv_dx);
+        let o = grad_x_group(&g.st, g.off, win, setup, self.c.inv_dx);
         core::array::from_fn(|l| V3([o[0][l], o[1][l], o[2][l]]))
     }
 }
@@ -1299,6 +1388,45 @@ mod tests {
                     want.c.to_array().map(f32::to_bits),
                     "C, lane {l}, off {off:?}"
                 );
+            }
+        }
+    }
+
+    /// The AVX2 kernel of the G2P adjoint's `dL/dx` side gives every lane the bits of the lane
+    /// loops (which the test below ties to the per-particle recipe).
+    #[test]
+    fn avx2_grad_x_matches_lane_loop_bits() {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            const L: usize = 8;
+            let mut rng = Pcg32::new(12, 5);
+            let mut win = [[0f32; 3]; LOCAL_NODES];
+            for n in win.iter_mut() {
+                *n = [0; 3].map(|_| rng.range_f32(-3.0, 3.0));
+            }
+            let inv_dx = 64.0f32;
+            for (t, off) in [[1usize, 2, 0], [0, 0, 0], [3, 3, 3]].into_iter().enumerate() {
+                let base = off.map(|o| (8 + o) as i32);
+                let x: [[f32; L]; 3] = core::array::from_fn(|a| {
+                    core::array::from_fn(|_| (base[a] as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx)
+                });
+                let scale = if t == 1 { 1e-6 } else { 20.0 };
+                let mut lanes = || -> [f32; L] { core::array::from_fn(|_| rng.range_f32(-scale, scale)) };
+                let q0 = [lanes(), lanes(), lanes()];
+                let gcols =
+                    [[lanes(), lanes(), lanes()], [lanes(), lanes(), lanes()], [lanes(), lanes(), lanes()]];
+                let gx0 = [lanes(), lanes(), lanes()];
+                let st = LaneStencil::new(&x, base, inv_dx);
+                let want = grad_x_lanes(&st, off, &[false; L], &win, (q0, gcols, gx0), inv_dx);
+                // SAFETY: the CPU supports AVX2 (checked above).
+                let got = unsafe { grad_x_avx2(&st, off, &win, &(q0, gcols, gx0), inv_dx) };
+                for e in 0..3 {
+                    assert_eq!(
+                        got[e].map(f32::to_bits),
+                        want[e].map(f32::to_bits),
+                        "component {e}, offset {off:?}"
+                    );
+                }
             }
         }
     }
