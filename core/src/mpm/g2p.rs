@@ -464,6 +464,85 @@ fn keep_lowest(first: &mut Option<Issue>, perm: &[u32], p: usize, flag: Option<O
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 const GATHER: usize = 32;
 
+/// [`gather_stencil_lanes`] for 8 lanes in AVX2 intrinsics (f32): the same operations in the same
+/// order per lane, so the same bits, each node value a broadcast from the window and the weights
+/// read from the stencil as memory operands (the lane loops' build kept them in registers and
+/// spilled the sums).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn gather_avx2(
+    st: &LaneStencil<f32, 8>,
+    win: &[[f32; 3]; LOCAL_NODES],
+    off: [usize; 3],
+    four_inv_dx: f32,
+) -> [Gathered<f32>; 8] {
+    use core::arch::x86_64::*;
+    // SAFETY (every `ld`, `sto`): eight floats of an `[f32; 8]`.
+    let ld = |a: &[f32; 8]| unsafe { _mm256_loadu_ps(a.as_ptr()) };
+    let sto = |a: &mut [f32; 8], v: __m256| unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
+    let (add, mul, sub, set) = (_mm256_add_ps, _mm256_mul_ps, _mm256_sub_ps, _mm256_set1_ps);
+    let w = &st.w;
+    let two = set(2.0);
+    let mut twice = [[0.0f32; 8]; 3];
+    for (a, t) in twice.iter_mut().enumerate() {
+        sto(t, mul(two, ld(&w[a][2])));
+    }
+    // kw = [w₂₁, 2w₂₂], jw = [w₁₁, 2w₁₂], iw = [w₀₁, 2w₀₂].
+    let pick = |a: usize, i: usize| if i == 0 { ld(&w[a][1]) } else { ld(&twice[a]) };
+    let z = [0.0f32; 8];
+    let (mut v, mut ci, mut cj, mut ck) = ([z; 3], [z; 3], [z; 3], [z; 3]);
+    for e in 0..3 {
+        let zero = _mm256_setzero_ps();
+        let (mut ve, mut cie, mut cje, mut cke) = (zero, zero, zero, zero);
+        for ii in 0..3 {
+            let (mut sm, mut sj, mut sk) = (zero, zero, zero);
+            for jj in 0..3 {
+                let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                let (a, b, c) = (set(win[row][e]), set(win[row + 1][e]), set(win[row + 2][e]));
+                let r = add(add(mul(a, ld(&w[2][0])), mul(b, ld(&w[2][1]))), mul(c, ld(&w[2][2])));
+                let rk = add(mul(b, pick(2, 0)), mul(c, pick(2, 1)));
+                let w1 = ld(&w[1][jj]);
+                sm = add(sm, mul(r, w1));
+                sk = add(sk, mul(rk, w1));
+                if jj > 0 {
+                    sj = add(sj, mul(r, pick(1, jj - 1)));
+                }
+            }
+            let w0 = ld(&w[0][ii]);
+            ve = add(ve, mul(sm, w0));
+            cje = add(cje, mul(sj, w0));
+            cke = add(cke, mul(sk, w0));
+            if ii > 0 {
+                cie = add(cie, mul(sm, pick(0, ii - 1)));
+            }
+        }
+        sto(&mut v[e], ve);
+        sto(&mut ci[e], cie);
+        sto(&mut cj[e], cje);
+        sto(&mut ck[e], cke);
+    }
+    let cols = [ci, cj, ck];
+    let mut c = [[z; 3]; 3];
+    for r in 0..3 {
+        for col in 0..3 {
+            sto(
+                &mut c[r][col],
+                mul(sub(ld(&cols[col][r]), mul(ld(&v[r]), ld(&st.fx[col]))), set(four_inv_dx)),
+            );
+        }
+    }
+    let mut out = [Gathered::default(); 8];
+    for (l, o) in out.iter_mut().enumerate() {
+        for r in 0..3 {
+            o.v.0[r] = v[r][l];
+            for col in 0..3 {
+                o.c.0[r][col] = c[r][col][l];
+            }
+        }
+    }
+    out
+}
+
 /// G2P's gather as a [`for_cell_groups`] kernel.
 struct GatherKernel<T> {
     four_inv_dx: T,
@@ -472,6 +551,23 @@ struct GatherKernel<T> {
 impl<T: Real> CellKernel<T, [T; 3], Gathered<T>> for GatherKernel<T> {
     #[inline(always)]
     fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [Gathered<T>; L] {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if L == 8
+            && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx2")
+        {
+            // SAFETY: T is f32 and L is 8 (checked just above), so each cast only renames the
+            // type; the CPU supports AVX2 (checked just above).
+            unsafe {
+                let o = gather_avx2(
+                    &*(&g.st as *const LaneStencil<T, L>).cast::<LaneStencil<f32, 8>>(),
+                    &*(win as *const [[T; 3]; LOCAL_NODES]).cast::<[[f32; 3]; LOCAL_NODES]>(),
+                    g.off,
+                    same_type::<T, f32>(&[self.four_inv_dx])[0],
+                );
+                return core::mem::transmute_copy(&o);
+            }
+        }
         gather_stencil_lanes(&g.st, win, g.off, self.four_inv_dx)
     }
 }
@@ -1425,6 +1521,39 @@ mod tests {
                         got[e].map(f32::to_bits),
                         want[e].map(f32::to_bits),
                         "component {e}, offset {off:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The AVX2 gather gives every lane the bits of the lane loops (tied to the scalar recipe above).
+    #[test]
+    fn avx2_gather_matches_lane_loop_bits() {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            const L: usize = 8;
+            let mut rng = Pcg32::new(13, 2);
+            let mut win = [[0f32; 3]; LOCAL_NODES];
+            for n in win.iter_mut() {
+                *n = [0; 3].map(|_| rng.range_f32(-2.0, 2.0));
+            }
+            let inv_dx = 64.0f32;
+            for off in [[0usize, 0, 0], [3, 1, 2], [3, 3, 3]] {
+                let base = off.map(|o| (4 + o) as i32);
+                let x: [[f32; L]; 3] = core::array::from_fn(|a| {
+                    core::array::from_fn(|_| (base[a] as f32 + 0.5 + rng.uniform_f32() * 0.999) / inv_dx)
+                });
+                let st = LaneStencil::new(&x, base, inv_dx);
+                let want = gather_stencil_lanes(&st, &win, off, 4.0 * inv_dx);
+                // SAFETY: the CPU supports AVX2 (checked above).
+                let got = unsafe { gather_avx2(&st, &win, off, 4.0 * inv_dx) };
+                for l in 0..L {
+                    assert_eq!(got[l].v.0.map(f32::to_bits), want[l].v.0.map(f32::to_bits), "v, lane {l}");
+                    assert_eq!(
+                        got[l].c.to_array().map(f32::to_bits),
+                        want[l].c.to_array().map(f32::to_bits),
+                        "C, lane {l}"
                     );
                 }
             }
