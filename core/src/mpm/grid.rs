@@ -492,6 +492,12 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
     // (stable: rank order inside a cell).
     let mut cell = [0u8; MAX_CELL_CHUNK];
     let mut sorted = [0u16; MAX_CELL_CHUNK];
+    // The kernels' AVX2 builds (f32) take 8 lanes at the cost of 4, so no group is halved there.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    let halve = !(core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+        && std::is_x86_feature_detected!("avx2"));
+    #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+    let halve = true;
     let end = first + out.len();
     let mut j0 = first;
     let mut slot = 0;
@@ -520,7 +526,7 @@ fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
             // at most half a register's worth): same lanes, same bits, half the work.
             let pos = |l: usize| j0 + sorted[g0 + if l < n { l } else { 0 }] as usize;
             let store = |l: usize, r: O| out[j0 + sorted[g0 + l] as usize - first] = r;
-            if n <= CELL_LANES_HALF {
+            if halve && n <= CELL_LANES_HALF {
                 run_group::<T, V, O, CELL_LANES_HALF>(
                     blocks, xs, inv_dx, base, off, n, pos, &win, each, store,
                 );
