@@ -4,12 +4,12 @@
 //!
 //! `v = Σ wᵢ vᵢ`, `C = (4/dx) Σ wᵢ vᵢ (i − fx)ᵀ`, `x ← clamp(x + dt·v, [lo, hi])`, `F ← F_new`.
 
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+use super::grid::{cell_groups_chunk, for_ranges, Blocks, MAX_CELL_CHUNK};
 use super::grid::{
     for_cell_groups, for_chunks, for_chunks4, node_in_local, row_lanes, with_avx2, CellGroup, CellKernel,
     LOCAL_NODES,
 };
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-use super::grid::{for_ranges, Blocks};
 use super::kernel::{LaneStencil, Stencil};
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 use super::pairs::{
@@ -460,6 +460,71 @@ fn keep_lowest(first: &mut Option<Issue>, perm: &[u32], p: usize, flag: Option<O
     }
 }
 
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+/// Destinations written through raw pointers: chunks of block order write the particles
+/// `blocks.order[j]` of their own ranks `j`, which a permutation keeps disjoint.
+struct Out<T> {
+    x: *mut [T; 3],
+    v: *mut [T; 3],
+    c: *mut [T; 9],
+}
+// SAFETY: the pointers are only written at disjoint indices (see above).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+unsafe impl<T> Sync for Out<T> {}
+// SAFETY: as above.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+unsafe impl<T> Send for Out<T> {}
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl<T> Out<T> {
+    /// The destinations (a method, so a closure captures all of `Out`, which is `Sync`,
+    /// and not its raw-pointer fields).
+    fn ptrs(&self) -> (*mut [T; 3], *mut [T; 3], *mut [T; 9]) {
+        (self.x, self.v, self.c)
+    }
+}
+
+/// The one-pass G2P over cell groups (f32 where AVX2 runs and AVX-512 does not): the gather
+/// ([`GatherKernel`], 8 lanes in AVX2), then at once each particle's advection and checks with the
+/// two-pass G2P's own per-particle function ([`advect`]), written at the particle's index, instead
+/// of storing the gathered velocity and `C` in block order for a second pass to read back.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+struct GatherAdvect<'a, T> {
+    gather: GatherKernel<T>,
+    k: Consts<T>,
+    limit: T,
+    xs: &'a [[T; 3]],
+    fs: &'a [[T; 9]],
+    perm: &'a [u32],
+    out: &'a Out<T>,
+    /// The lowest particle with an issue in this chunk (locked only when a particle has one).
+    first: std::sync::Mutex<Option<Issue>>,
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl<T: Real> CellKernel<T, [T; 3], ()> for GatherAdvect<'_, T> {
+    #[inline(always)]
+    fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [(); L] {
+        let r = self.gather.run(g, win);
+        let (ox, ov, oc) = self.out.ptrs();
+        for (l, r) in r.iter().enumerate().take(g.n) {
+            let p = g.particle[l];
+            let (xn, flag) = advect(&self.k, self.limit, self.xs[p], r, &self.fs[p]);
+            if flag.is_some() {
+                let mut first = self.first.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                keep_lowest(&mut first, self.perm, p, flag);
+            }
+            // SAFETY: `p` indexes `xs` (read just above), whose length every destination has
+            // (asserted by the caller); no other group or chunk writes particle `p` (`Out`).
+            unsafe {
+                ox.add(p).write(xn);
+                ov.add(p).write(r.v.0);
+                oc.add(p).write(r.c.to_array());
+            }
+        }
+        [(); L]
+    }
+}
+
 /// Particles whose adjoint inputs [`Simulator::g2p_backward`] copies at once.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 const GATHER: usize = 32;
@@ -577,8 +642,10 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     /// window ([`gather_window`]), for the particles of one cell at a time in SIMD lanes; then
     /// advection, clamping and the checks (the material pass left the plastic F in place). With
     /// `x_in` the positions before the substep are read from it and `state.x` only receives the new
-    /// ones. With f32 on AVX-512 both halves run in one pass ([`Simulator::g2p_fused`]); otherwise
-    /// in two ([`Simulator::g2p_two_pass`]). Same bits either way.
+    /// ones. With f32 on AVX-512 both halves run in one pass over cell pairs
+    /// ([`Simulator::g2p_fused`]), with f32 on AVX2 in one pass over cell groups
+    /// ([`Simulator::g2p_fused_cells`]); otherwise in two ([`Simulator::g2p_two_pass`]). Same bits
+    /// either way.
     pub(crate) fn g2p(
         &mut self,
         state: &mut State<T>,
@@ -589,8 +656,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
             && std::is_x86_feature_detected!("avx512f")
             && !self.portable
+            && !self.avx2
         {
             return self.g2p_fused(state, x_in, substep);
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx2")
+            && !self.portable
+        {
+            return self.g2p_fused_cells(state, x_in, substep);
         }
         self.g2p_two_pass(state, x_in, substep)
     }
@@ -607,24 +682,6 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         x_in: Option<&[[T; 3]]>,
         substep: usize,
     ) -> Result<(), MpmError> {
-        /// Destinations written through raw pointers: chunks of block order write the particles
-        /// `blocks.order[j]` of their own ranks `j`, which a permutation keeps disjoint.
-        struct Out<T> {
-            x: *mut [T; 3],
-            v: *mut [T; 3],
-            c: *mut [T; 9],
-        }
-        // SAFETY: the pointers are only written at disjoint indices (see above).
-        unsafe impl<T> Sync for Out<T> {}
-        // SAFETY: as above.
-        unsafe impl<T> Send for Out<T> {}
-        impl<T> Out<T> {
-            /// The destinations (a method, so a closure captures all of `Out`, which is `Sync`,
-            /// and not its raw-pointer fields).
-            fn ptrs(&self) -> (*mut [T; 3], *mut [T; 3], *mut [T; 9]) {
-                (self.x, self.v, self.c)
-            }
-        }
         let n = state.len();
         if x_in.is_none() {
             core::mem::swap(&mut state.x, &mut self.x_old);
@@ -701,6 +758,70 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 );
             }
             first
+        });
+        match issue {
+            Some(is) => Err(is.into_error(substep, self.params.cfl)),
+            None => Ok(()),
+        }
+    }
+
+    /// G2P in one pass over cell groups ([`GatherAdvect`]; f32 with AVX2): as [`Simulator::g2p_fused`]
+    /// does over cell pairs, the old positions move to a scratch buffer (in place) and each
+    /// particle's new state is written as soon as it is gathered. Same bits and the same verdicts
+    /// as [`Simulator::g2p_two_pass`] (the lowest particle with an issue).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    fn g2p_fused_cells(
+        &mut self,
+        state: &mut State<T>,
+        x_in: Option<&[[T; 3]]>,
+        substep: usize,
+    ) -> Result<(), MpmError> {
+        let n = state.len();
+        if x_in.is_none() {
+            core::mem::swap(&mut state.x, &mut self.x_old);
+            state.x.resize(n, [T::ZERO; 3]);
+        }
+        let xs: &[[T; 3]] = match x_in {
+            Some(x) => x,
+            None => &self.x_old,
+        };
+        let (blocks, nodes, perm) = (&self.blocks, &self.nodes, &self.order.perm[..]);
+        let State { x, v, f, c } = state;
+        assert!(
+            xs.len() == n
+                && x.len() == n
+                && v.len() == n
+                && f.len() == n
+                && c.len() == n
+                && blocks.order.len() == n,
+            "G2P of {n} particles: state or binning of another size"
+        );
+        let out = Out { x: x.as_mut_ptr(), v: v.as_mut_ptr(), c: c.as_mut_ptr() };
+        let fs = &f[..];
+        let k = self.k;
+        let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
+        let limit = T::from_f64(f64::from(self.params.cfl));
+        let get = |i: usize| nodes[i].v.0;
+        const CHUNK: usize = 4 * PARTICLE_CHUNK;
+        const _: () = assert!(CHUNK <= MAX_CELL_CHUNK);
+        let issue = for_ranges(n, CHUNK, |ci| {
+            let each = GatherAdvect {
+                gather: GatherKernel { four_inv_dx },
+                k,
+                limit,
+                xs,
+                fs,
+                perm,
+                out: &out,
+                first: std::sync::Mutex::new(None),
+            };
+            let first = ci * CHUNK;
+            let mut unit = [(); CHUNK];
+            let len = CHUNK.min(n - first);
+            with_avx2(|| {
+                cell_groups_chunk(blocks, xs, k.inv_dx, first, &mut unit[..len], [T::ZERO; 3], &get, &each)
+            });
+            each.first.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner)
         });
         match issue {
             Some(is) => Err(is.into_error(substep, self.params.cfl)),

@@ -467,12 +467,12 @@ pub fn for_cell_groups<T: Real, V: Copy + Send + Sync, O: Copy + Send>(
 }
 
 /// Most entries of one [`for_cell_groups`] chunk.
-const MAX_CELL_CHUNK: usize = 1024;
+pub(crate) const MAX_CELL_CHUNK: usize = 1024;
 
 /// One chunk of [`for_cell_groups`]: entries `first..first + out.len()` in block order.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
+pub(crate) fn cell_groups_chunk<T: Real, V: Copy, O: Copy>(
     blocks: &Blocks,
     xs: &[[T; 3]],
     inv_dx: T,

@@ -106,6 +106,10 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// where the AVX-512 ones run (one-pass G2P, cell pairs): tests compare the two.
     #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
     pub(crate) portable: bool,
+    /// Run the AVX2 passes (one-pass G2P over cell groups) even where the AVX-512 ones run: tests
+    /// compare them.
+    #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
+    pub(crate) avx2: bool,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
@@ -404,6 +408,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             gathered: Vec::new(),
             x_old: Vec::new(),
             portable: false,
+            avx2: false,
             scatter_adj: Vec::new(),
             times: StageTimes::default(),
             tape_affine: Vec::new(),

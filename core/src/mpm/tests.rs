@@ -624,11 +624,19 @@ fn a_substep_into_another_buffer_matches_the_in_place_substep_bits() {
     assert!(matches!(e_in, MpmError::NonFinite { substep: 9, .. }), "{e_in:?}");
 }
 
-/// G2P runs in one pass where it can (f32, AVX-512: each cell group advected as soon as it is
-/// gathered) and in two elsewhere (wasm, other CPUs): states and errors must agree bit for bit.
+/// G2P runs in one pass where it can (f32 with AVX-512 over cell pairs, or with AVX2 over cell
+/// groups: each group advected as soon as it is gathered) and in two elsewhere (wasm, other CPUs):
+/// states and errors must agree bit for bit. Each one-pass kind runs where the CPU has it.
 #[test]
 fn the_one_pass_g2p_matches_the_two_pass_g2p_bits_and_errors() {
+    for avx2 in [false, true] {
+        one_pass_g2p_matches_two_pass(avx2);
+    }
+}
+
+fn one_pass_g2p_matches_two_pass(avx2: bool) {
     let (params, mut sim, start, end, mut a) = pressed_block(3, 22, 6);
+    sim.avx2 = avx2;
     let bits = |s: &State<f32>| -> Vec<u32> {
         [s.x.as_flattened(), s.v.as_flattened(), s.f.as_flattened(), s.c.as_flattened()]
             .concat()
