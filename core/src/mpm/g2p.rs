@@ -1152,6 +1152,10 @@ fn grad_x_lanes<T: Real, const L: usize>(
     out
 }
 
+/// The G2P adjoint's setup of 8 f32 lanes: `q0`, the columns, `g_x0` ([`adj_setup_lanes`]).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+type Setup8 = ([[f32; 8]; 3], [[[f32; 8]; 3]; 3], [[f32; 8]; 3]);
+
 /// [`grad_x_lanes`] for 8 unshifted lanes in AVX2 intrinsics (f32): the same operations in the
 /// same order per lane, so the same bits, with a row's three nodes one after the other (`q`
 /// advancing by the third column) and each node value a broadcast from the window, as
@@ -1163,7 +1167,7 @@ fn grad_x_avx2(
     st: &LaneStencil<f32, 8>,
     off: [usize; 3],
     win: &[[f32; 3]; LOCAL_NODES],
-    (q0, gcols, gx0): &([[f32; 8]; 3], [[[f32; 8]; 3]; 3], [[f32; 8]; 3]),
+    (q0, gcols, gx0): &Setup8,
     inv_dx: f32,
 ) -> [[f32; 8]; 3] {
     use core::arch::x86_64::*;
@@ -1224,7 +1228,6 @@ fn grad_x_group<T: Real, const L: usize>(
         && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
         && std::is_x86_feature_detected!("avx2")
     {
-        type Setup32 = ([[f32; 8]; 3], [[[f32; 8]; 3]; 3], [[f32; 8]; 3]);
         // SAFETY: T is f32 and L is 8 (checked just above), so each cast only renames the type;
         // the CPU supports AVX2 (checked just above).
         unsafe {
@@ -1232,7 +1235,7 @@ fn grad_x_group<T: Real, const L: usize>(
                 &*(st as *const LaneStencil<T, L>).cast::<LaneStencil<f32, 8>>(),
                 off,
                 &*(win as *const [[T; 3]; LOCAL_NODES]).cast::<[[f32; 3]; LOCAL_NODES]>(),
-                &*(&setup as *const ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3])).cast::<Setup32>(),
+                &*(&setup as *const ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3])).cast::<Setup8>(),
                 same_type::<T, f32>(&[inv_dx])[0],
             );
             return core::mem::transmute_copy(&o);
