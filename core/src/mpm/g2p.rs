@@ -1509,7 +1509,7 @@ unsafe fn g2p_scatter_avx2(
     ins: &AdjInputs<'_, f32>,
     k: &AdjConsts<f32>,
 ) {
-    use super::rows256::{quads8, scatter27};
+    use super::rows256::scatter_group;
     use core::arch::x86_64::*;
     super::grid::realign_frame!();
     *buf = [[0.0; 3]; LOCAL_NODES];
@@ -1532,40 +1532,19 @@ unsafe fn g2p_scatter_avx2(
         }
         let st = LaneStencil::new_with_base(&xl, &base, k.inv_dx);
         let (q0, gcols, _) = adj_setup_lanes(ins, &ps, &st.fx, k);
-        let mut qq = [[0.0f32; 4]; G];
-        let mut qc = [[[0.0f32; 4]; G]; 3];
-        let mut qw = [[0.0f32; 4]; G];
         let zero = _mm256_setzero_ps();
-        for h in (0..G).step_by(8) {
-            // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
-            let ld = |r: &[f32; G]| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
-            // SAFETY: 8 rows of four floats from row `h` of `[[f32; 4]; G]`.
-            unsafe {
-                quads8([ld(&q0[0]), ld(&q0[1]), ld(&q0[2]), zero], qq[h..].as_mut_ptr());
-                for c in 0..3 {
-                    let g = &gcols[c];
-                    quads8([ld(&g[0]), ld(&g[1]), ld(&g[2]), zero], qc[c][h..].as_mut_ptr());
-                }
-                quads8([ld(&st.w[2][0]), ld(&st.w[2][1]), ld(&st.w[2][2]), zero], qw[h..].as_mut_ptr());
-            }
-        }
-        for q in 0..group.len() {
-            let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
-            // SAFETY (the loads): four floats from a `[f32; 4]`. The stencil's nodes lie in the
-            // window (the particle is in block `bc`), which `buf` holds whole.
-            unsafe {
-                let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
-                scatter27::<3>(
-                    nodes,
-                    off,
-                    ld(&qq[q]),
-                    [ld(&qc[0][q]), ld(&qc[1][q]), ld(&qc[2][q])],
-                    [st.w[0][0][q], st.w[0][1][q], st.w[0][2][q]],
-                    [st.w[1][0][q], st.w[1][1][q], st.w[1][2][q]],
-                    ld(&qw[q]),
-                );
-            }
-        }
+        // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
+        let ld = |r: &[f32; G], h: usize| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
+        // Per particle [q0, 0] and [column c, 0].
+        let row = |t: usize, c: usize, h: usize| match (t, c) {
+            (_, 3) => zero,
+            (0, c) => ld(&q0[c], h),
+            (t, c) => ld(&gcols[t - 1][c], h),
+        };
+        let off = |q: usize| [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+        // SAFETY: the stencils' nodes lie in the window (the particles are in block `bc`), which
+        // `buf` holds whole; G is a multiple of 8.
+        unsafe { scatter_group::<3, G>(nodes, group.len(), off, row, &st.w) };
     }
 }
 

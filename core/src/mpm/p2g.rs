@@ -167,6 +167,65 @@ fn p2g_block<T: Real>(
     }
 }
 
+/// The lanes of one P2G group of `G` particles (`group`, in block order; particle `l` in lane `l`,
+/// the spare lanes repeating particle 0): base nodes, stencils, `A dx` and `b0 = mv − A dx fx`,
+/// each the scalar recipe's operations in its order. Shared by the AVX-512 and AVX2 kernels,
+/// which compile it for their own registers.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+struct P2gLanes<const G: usize> {
+    base: [[i32; G]; 3],
+    st: LaneStencil<f32, G>,
+    adx: [[[f32; G]; 3]; 3],
+    b0: [[f32; G]; 3],
+}
+
+/// See [`P2gLanes`].
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[inline(always)]
+fn p2g_group_lanes<const G: usize>(
+    group: &[u32],
+    x: &[[f32; 3]],
+    v: &[[f32; 3]],
+    affine: &[M3<f32>],
+    mass: f32,
+    dx: f32,
+    inv_dx: f32,
+) -> P2gLanes<G> {
+    let mut xl = [[0.0f32; G]; 3];
+    let mut vl = [[0.0f32; G]; 3];
+    let mut al = [[[0.0f32; G]; 3]; 3];
+    for l in 0..G {
+        let p = group[if l < group.len() { l } else { 0 }] as usize;
+        for a in 0..3 {
+            (xl[a][l], vl[a][l]) = (x[p][a], v[p][a]);
+            for b in 0..3 {
+                al[a][b][l] = affine[p].0[a][b];
+            }
+        }
+    }
+    let mut base = [[0i32; G]; 3];
+    for a in 0..3 {
+        for l in 0..G {
+            base[a][l] = (xl[a][l] * inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
+        }
+    }
+    let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+    let mut adx = [[[0.0f32; G]; 3]; 3];
+    let mut b0 = [[0.0f32; G]; 3];
+    for l in 0..G {
+        for a in 0..3 {
+            for b in 0..3 {
+                adx[a][b][l] = al[a][b][l] * dx;
+            }
+        }
+        for a in 0..3 {
+            b0[a][l] = vl[a][l] * mass
+                - (adx[a][0][l] * st.fx[0][l] + adx[a][1][l] * st.fx[1][l] + adx[a][2][l] * st.fx[2][l]);
+        }
+    }
+    P2gLanes { base, st, adx, b0 }
+}
+
 /// P2G of one particle block (the particles `order`, in block order) into its local buffer `buf`
 /// (block `bc`'s window, zeroed here), in AVX-512 registers: the operations of
 /// [`Simulator::p2g`]'s loop, so the same bits. The 27 nodes a particle touches are nine rows of
@@ -189,7 +248,6 @@ unsafe fn p2g_block_avx512(
     dx: f32,
     inv_dx: f32,
 ) {
-    use super::kernel::LaneStencil;
     use super::lanes512::quads16;
     use core::arch::x86_64::*;
     super::grid::realign_frame!();
@@ -212,42 +270,11 @@ unsafe fn p2g_block_avx512(
         // Per group, in lanes (particle l of the group in lane l; spare lanes repeat particle 0):
         // the stencil (`LaneStencil`'s and `base_node`'s operations) and b0 = mv − A dx fx, A dx,
         // each the scalar recipe's operations in its order.
-        let mut xl = [[0.0f32; G]; 3];
-        let mut vl = [[0.0f32; G]; 3];
-        let mut al = [[[0.0f32; G]; 3]; 3];
-        for l in 0..G {
-            let p = group[if l < group.len() { l } else { 0 }] as usize;
-            for a in 0..3 {
-                (xl[a][l], vl[a][l]) = (x[p][a], v[p][a]);
-                for b in 0..3 {
-                    al[a][b][l] = affine[p].0[a][b];
-                }
-            }
-        }
-        let mut base = [[0i32; G]; 3];
-        for a in 0..3 {
-            for l in 0..G {
-                base[a][l] = (xl[a][l] * inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
-            }
-        }
-        let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+        let P2gLanes { base, st, adx, b0 } = p2g_group_lanes(group, x, v, affine, mass, dx, inv_dx);
         // Row vectors per particle: [m, b0], [0, (A dx) column c] (broadcast to the row's three
         // nodes), and [w₂₀, w₂₁, w₂₂, 0]: computed in lanes, then turned into one 4-float row per
         // particle by shuffles ([`quads16`]; written per lane, the compiler made these stores
         // scatters, which Zen 4 runs microcoded: 23 % of this kernel's samples).
-        let mut adx = [[[0.0f32; G]; 3]; 3];
-        let mut b0 = [[0.0f32; G]; 3];
-        for l in 0..G {
-            for a in 0..3 {
-                for b in 0..3 {
-                    adx[a][b][l] = al[a][b][l] * dx;
-                }
-            }
-            for a in 0..3 {
-                b0[a][l] = vl[a][l] * mass
-                    - (adx[a][0][l] * st.fx[0][l] + adx[a][1][l] * st.fx[1][l] + adx[a][2][l] * st.fx[2][l]);
-            }
-        }
         let mut qb = [[0.0f32; 4]; G];
         let mut qc = [[[0.0f32; 4]; G]; 3];
         let mut qw = [[0.0f32; 4]; G];
@@ -324,8 +351,7 @@ unsafe fn p2g_block_avx2(
     dx: f32,
     inv_dx: f32,
 ) {
-    use super::kernel::LaneStencil;
-    use super::rows256::{quads8, scatter27};
+    use super::rows256::scatter_group;
     use core::arch::x86_64::*;
     super::grid::realign_frame!();
     *buf = [[0.0; 4]; LOCAL_NODES];
@@ -333,72 +359,21 @@ unsafe fn p2g_block_avx2(
     const G: usize = P2G_GATHER;
     const _: () = assert!(G.is_multiple_of(8), "quads8 takes lanes 8 at a time");
     for group in order.chunks(G) {
-        // The setup of `p2g_block_avx512`, line for line.
-        let mut xl = [[0.0f32; G]; 3];
-        let mut vl = [[0.0f32; G]; 3];
-        let mut al = [[[0.0f32; G]; 3]; 3];
-        for l in 0..G {
-            let p = group[if l < group.len() { l } else { 0 }] as usize;
-            for a in 0..3 {
-                (xl[a][l], vl[a][l]) = (x[p][a], v[p][a]);
-                for b in 0..3 {
-                    al[a][b][l] = affine[p].0[a][b];
-                }
-            }
-        }
-        let mut base = [[0i32; G]; 3];
-        for a in 0..3 {
-            for l in 0..G {
-                base[a][l] = (xl[a][l] * inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
-            }
-        }
-        let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
-        let mut adx = [[[0.0f32; G]; 3]; 3];
-        let mut b0 = [[0.0f32; G]; 3];
-        for l in 0..G {
-            for a in 0..3 {
-                for b in 0..3 {
-                    adx[a][b][l] = al[a][b][l] * dx;
-                }
-            }
-            for a in 0..3 {
-                b0[a][l] = vl[a][l] * mass
-                    - (adx[a][0][l] * st.fx[0][l] + adx[a][1][l] * st.fx[1][l] + adx[a][2][l] * st.fx[2][l]);
-            }
-        }
-        let mut qb = [[0.0f32; 4]; G];
-        let mut qc = [[[0.0f32; 4]; G]; 3];
-        let mut qw = [[0.0f32; 4]; G];
+        let P2gLanes { base, st, adx, b0 } = p2g_group_lanes(group, x, v, affine, mass, dx, inv_dx);
         let (vm, zero) = (_mm256_set1_ps(mass), _mm256_setzero_ps());
-        for h in (0..G).step_by(8) {
-            // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
-            let ld = |r: &[f32; G]| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
-            // SAFETY: 8 rows of four floats from row `h` of `[[f32; 4]; G]`.
-            unsafe {
-                quads8([vm, ld(&b0[0]), ld(&b0[1]), ld(&b0[2])], qb[h..].as_mut_ptr());
-                for c in 0..3 {
-                    quads8([zero, ld(&adx[0][c]), ld(&adx[1][c]), ld(&adx[2][c])], qc[c][h..].as_mut_ptr());
-                }
-                quads8([ld(&st.w[2][0]), ld(&st.w[2][1]), ld(&st.w[2][2]), zero], qw[h..].as_mut_ptr());
-            }
-        }
-        for q in 0..group.len() {
-            let off = [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
-            // SAFETY (the loads): four floats from a `[f32; 4]`. The stencil's nodes lie in the
-            // window (the particle is in block `bc`), which `buf` holds whole.
-            unsafe {
-                let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
-                scatter27::<4>(
-                    nodes,
-                    off,
-                    ld(&qb[q]),
-                    [ld(&qc[0][q]), ld(&qc[1][q]), ld(&qc[2][q])],
-                    [st.w[0][0][q], st.w[0][1][q], st.w[0][2][q]],
-                    [st.w[1][0][q], st.w[1][1][q], st.w[1][2][q]],
-                    ld(&qw[q]),
-                );
-            }
-        }
+        // SAFETY: 8 floats from lane `h` of `[f32; G]` rows (G is a multiple of 8).
+        let ld = |r: &[f32; G], h: usize| unsafe { _mm256_loadu_ps(r.as_ptr().add(h)) };
+        // Per particle [m, b0] and [0, (A dx) column c].
+        let row = |t: usize, c: usize, h: usize| match (t, c) {
+            (0, 0) => vm,
+            (0, c) => ld(&b0[c - 1], h),
+            (_, 0) => zero,
+            (t, c) => ld(&adx[c - 1][t - 1], h),
+        };
+        let off = |q: usize| [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+        // SAFETY: the stencils' nodes lie in the window (the particles are in block `bc`), which
+        // `buf` holds whole; G is a multiple of 8.
+        unsafe { scatter_group::<4, G>(nodes, group.len(), off, row, &st.w) };
     }
 }
 

@@ -123,6 +123,53 @@ pub(crate) unsafe fn scatter27<const NW: usize>(
     }
 }
 
+/// The scatter of a group of `G` particles with stencil weights `w` (`[axis][node][lane]`): its
+/// per-particle terms, given in lanes by `row(t, c, h)` (term `t`: 0 for `b`, 1 + col for `c[col]`;
+/// component `c` of 4; lanes `h..h + 8`), turned into 4-float rows ([`quads8`]), then the first `n`
+/// particles through [`scatter27`] at the base nodes `off(q)`.
+///
+/// # Safety
+/// As [`scatter27`] for every particle's stencil; `G` a multiple of 8.
+#[inline]
+#[target_feature(enable = "avx2")]
+pub(crate) unsafe fn scatter_group<const NW: usize, const G: usize>(
+    nodes: *mut f32,
+    n: usize,
+    off: impl Fn(usize) -> [usize; 3],
+    row: impl Fn(usize, usize, usize) -> __m256,
+    w: &[[[f32; G]; 3]; 3],
+) {
+    const { assert!(G.is_multiple_of(8), "quads8 takes lanes 8 at a time") };
+    let mut q = [[[0.0f32; 4]; G]; 4];
+    let mut qw = [[0.0f32; 4]; G];
+    for h in (0..G).step_by(8) {
+        // SAFETY: 8 floats from lane `h` of `[f32; G]` rows; 8 rows of four floats from row `h` of
+        // `[[f32; 4]; G]` (G is a multiple of 8).
+        unsafe {
+            let ld = |r: &[f32; G]| _mm256_loadu_ps(r.as_ptr().add(h));
+            for (t, q) in q.iter_mut().enumerate() {
+                quads8([row(t, 0, h), row(t, 1, h), row(t, 2, h), row(t, 3, h)], q[h..].as_mut_ptr());
+            }
+            quads8([ld(&w[2][0]), ld(&w[2][1]), ld(&w[2][2]), _mm256_setzero_ps()], qw[h..].as_mut_ptr());
+        }
+    }
+    for p in 0..n {
+        // SAFETY (the loads): four floats from a `[f32; 4]`; the stencil: the caller's promise.
+        unsafe {
+            let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
+            scatter27::<NW>(
+                nodes,
+                off(p),
+                ld(&q[0][p]),
+                [ld(&q[1][p]), ld(&q[2][p]), ld(&q[3][p])],
+                [w[0][0][p], w[0][1][p], w[0][2][p]],
+                [w[1][0][p], w[1][1][p], w[1][2][p]],
+                ld(&qw[p]),
+            );
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
