@@ -483,34 +483,6 @@ impl<T> Out<T> {
     }
 }
 
-/// The inputs and destinations of a one-pass G2P: the positions before the substep (`x_in`, or, in
-/// place, `state.x` moved to `x_old` by a swap, no copy, and `state.x` to be written anew), the
-/// destinations of `x`, `v` and `C`, and `F` (checked, not written). Every length must be `n_bin`,
-/// the binning's.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-fn one_pass_io<'a, T: Real>(
-    state: &'a mut State<T>,
-    x_old: &'a mut Vec<[T; 3]>,
-    x_in: Option<&'a [[T; 3]]>,
-    n_bin: usize,
-) -> (&'a [[T; 3]], Out<T>, &'a [[T; 9]]) {
-    let n = state.len();
-    if x_in.is_none() {
-        core::mem::swap(&mut state.x, x_old);
-        state.x.resize(n, [T::ZERO; 3]);
-    }
-    let xs: &[[T; 3]] = match x_in {
-        Some(x) => x,
-        None => x_old,
-    };
-    let State { x, v, f, c } = state;
-    assert!(
-        xs.len() == n && x.len() == n && v.len() == n && f.len() == n && c.len() == n && n_bin == n,
-        "G2P of {n} particles: state or binning of another size"
-    );
-    (xs, Out { x: x.as_mut_ptr(), v: v.as_mut_ptr(), c: c.as_mut_ptr() }, &f[..])
-}
-
 /// The one-pass G2P over cell groups (f32 where AVX2 runs and AVX-512 does not): the gather
 /// ([`GatherKernel`], 8 lanes in AVX2), then at once each particle's advection and checks with the
 /// two-pass G2P's own per-particle function ([`advect`]), written at the particle's index, instead
@@ -711,8 +683,27 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         substep: usize,
     ) -> Result<(), MpmError> {
         let n = state.len();
-        let (xs, out, fs) = one_pass_io(state, &mut self.x_old, x_in, self.blocks.order.len());
+        if x_in.is_none() {
+            core::mem::swap(&mut state.x, &mut self.x_old);
+            state.x.resize(n, [T::ZERO; 3]);
+        }
+        let xs: &[[T; 3]] = match x_in {
+            Some(x) => x,
+            None => &self.x_old,
+        };
         let (blocks, nodes, perm) = (&self.blocks, &self.nodes, &self.order.perm[..]);
+        let State { x, v, f, c } = state;
+        assert!(
+            xs.len() == n
+                && x.len() == n
+                && v.len() == n
+                && f.len() == n
+                && c.len() == n
+                && blocks.order.len() == n,
+            "G2P of {n} particles: state or binning of another size"
+        );
+        let out = Out { x: x.as_mut_ptr(), v: v.as_mut_ptr(), c: c.as_mut_ptr() };
+        let fs = &f[..];
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
@@ -786,8 +777,27 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         substep: usize,
     ) -> Result<(), MpmError> {
         let n = state.len();
-        let (xs, out, fs) = one_pass_io(state, &mut self.x_old, x_in, self.blocks.order.len());
+        if x_in.is_none() {
+            core::mem::swap(&mut state.x, &mut self.x_old);
+            state.x.resize(n, [T::ZERO; 3]);
+        }
+        let xs: &[[T; 3]] = match x_in {
+            Some(x) => x,
+            None => &self.x_old,
+        };
         let (blocks, nodes, perm) = (&self.blocks, &self.nodes, &self.order.perm[..]);
+        let State { x, v, f, c } = state;
+        assert!(
+            xs.len() == n
+                && x.len() == n
+                && v.len() == n
+                && f.len() == n
+                && c.len() == n
+                && blocks.order.len() == n,
+            "G2P of {n} particles: state or binning of another size"
+        );
+        let out = Out { x: x.as_mut_ptr(), v: v.as_mut_ptr(), c: c.as_mut_ptr() };
+        let fs = &f[..];
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
