@@ -680,7 +680,7 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
     }
     let gsu = gs_m.mul(u);
     let g_k = u.tmul_diagonal(&gsu);
-    let mut g_u = gsu.add(gs_m.t().mul(u)).mul_diag(&k);
+    let g_u = gsu.add(gs_m.t().mul(u)).mul_diag(&k);
     let mut g_sn = LV([z; 3]);
     for l in 0..L {
         let dj = [sn.0[1][l] * sn.0[2][l], sn.0[0][l] * sn.0[2][l], sn.0[0][l] * sn.0[1][l]];
@@ -691,9 +691,12 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
     }
     // Yielded lanes: F_new = U diag(σn) Vᵀ and the return mapping; a group where no lane yielded
     // skips them (the selects below would discard all of it: same bits).
-    let mut g_sigma = g_sn;
-    let mut g_v = LM::zero();
-    if yielded.iter().any(|&y| y) {
+    // The yielded lanes' values are selected into fresh arrays, against an opaque zero: selecting in
+    // place (`g_u = if y { g_u_y } else { g_u }`), or against a zero the compiler knows is already
+    // there, compiled to masked stores (`vmaskmovps`, slow on AMD), 76 per group.
+    let (g_sigma, g_u, g_v) = if yielded.iter().any(|&y| y) {
+        let zero = core::hint::black_box(T::ZERO);
+        let mut g_sigma = LV([z; 3]);
         let gfv = gfn.mul(v);
         let g_u_y = g_u.add(gfv.mul_diag(&sn));
         let g_v_y = gfn.t().mul(u).mul_diag(&sn);
@@ -715,21 +718,24 @@ fn material_point_backward_lanes_impl<T: Real, const L: usize>(
             let mean = (g_hat[0] + g_hat[1] + g_hat[2]) / three;
             for i in 0..3 {
                 let g_eps = g_en[i] + (g_hat[i] - mean);
-                let gs = if sigma.0[i][l] >= clip { g_eps / sigma.0[i][l] } else { T::ZERO };
+                let gs = if sigma.0[i][l] >= clip { g_eps / sigma.0[i][l] } else { zero };
                 g_sigma.0[i][l] = if yielded[l] { gs } else { g_sn.0[i][l] };
             }
         }
+        let (mut g_u_sel, mut g_v) = (LM::zero(), LM::zero());
         for r in 0..3 {
             for cc in 0..3 {
                 for l in 0..L {
-                    if yielded[l] {
-                        g_u.0[r][cc][l] = g_u_y.0[r][cc][l];
-                        g_v.0[r][cc][l] = g_v_y.0[r][cc][l];
-                    }
+                    let y = yielded[l];
+                    g_u_sel.0[r][cc][l] = if y { g_u_y.0[r][cc][l] } else { g_u.0[r][cc][l] };
+                    g_v.0[r][cc][l] = if y { g_v_y.0[r][cc][l] } else { zero };
                 }
             }
         }
-    }
+        (g_sigma, g_u_sel, g_v)
+    } else {
+        (g_sn, g_u, LM::zero())
+    };
     // svd3_backward, per lane.
     let mut ff = [[z; 3]; 3];
     for (i, jx) in [(0usize, 1usize), (0, 2), (1, 2)] {

@@ -170,58 +170,53 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         let (two, half) = (T::from_f64(2.0), T::from_f64(0.5));
         let (p, q) = (P, Q);
         let r = 3 - p - q;
-        let apq = s[p][q];
         // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
         // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
         // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
         // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
         // roots and one division per rotation. A negligible a_pq gives the identity (selected).
-        let mut c = [one; W];
-        let mut sn = [zero; W];
-        let mut shift = [zero; W];
+        // One loop over the lanes for the whole rotation, its factors in registers: computed into
+        // arrays (as before), `c = [1; W]` then `c[l] = if small { 1 } else { … }` and the flush's
+        // `s = if |s| < thr { 0 } else { s }` compiled to masked stores (`vmaskmovps`, slow on
+        // AMD), 36 per sweep and group. Same operations in the same order per lane.
         for l in 0..W {
+            let apq = s[p][q][l];
             let d = s[q][q][l] - s[p][p][l];
-            let a2 = two * apq[l];
+            let a2 = two * apq;
             let rr = (d * d + a2 * a2).sqrt();
             let den = d.abs() + rr;
             let g = one / (two * rr * den).sqrt();
-            let sgn = if (d >= zero) == (apq[l] >= zero) { one } else { -one };
-            let small = apq[l].abs() < thr[l];
-            c[l] = if small { one } else { den * g };
-            sn[l] = if small { zero } else { sgn * a2.abs() * g };
+            let sgn = if (d >= zero) == (apq >= zero) { one } else { -one };
+            let small = apq.abs() < thr[l];
+            let c = if small { one } else { den * g };
+            let sn = if small { zero } else { sgn * a2.abs() * g };
             let h = half * (rr - d.abs());
-            shift[l] = if small {
+            let shift = if small {
                 zero
             } else if d >= zero {
                 h
             } else {
                 -h
             };
-        }
-        let (arp, arq) = (s[r][p], s[r][q]);
-        for l in 0..W {
-            s[p][p][l] -= shift[l];
-            s[q][q][l] += shift[l];
+            let (arp, arq) = (s[r][p][l], s[r][q][l]);
+            s[p][p][l] -= shift;
+            s[q][q][l] += shift;
             s[p][q][l] = zero;
             s[q][p][l] = zero;
-            s[r][p][l] = c[l] * arp[l] - sn[l] * arq[l];
-            s[r][q][l] = sn[l] * arp[l] + c[l] * arq[l];
-        }
-        if flush {
-            for l in 0..W {
-                for (i, j) in [(r, p), (r, q)] {
-                    let x = s[i][j][l];
-                    s[i][j][l] = if x.abs() < thr[l] { zero } else { x };
-                }
+            let mut nrp = c * arp - sn * arq;
+            let mut nrq = sn * arp + c * arq;
+            if flush {
+                nrp = if nrp.abs() < thr[l] { zero } else { nrp };
+                nrq = if nrq.abs() < thr[l] { zero } else { nrq };
             }
-        }
-        s[p][r] = s[r][p];
-        s[q][r] = s[r][q];
-        for row in v.iter_mut() {
-            let (vp, vq) = (row[p], row[q]);
-            for l in 0..W {
-                row[p][l] = c[l] * vp[l] - sn[l] * vq[l];
-                row[q][l] = sn[l] * vp[l] + c[l] * vq[l];
+            s[r][p][l] = nrp;
+            s[r][q][l] = nrq;
+            s[p][r][l] = nrp;
+            s[q][r][l] = nrq;
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p][l], row[q][l]);
+                row[p][l] = c * vp - sn * vq;
+                row[q][l] = sn * vp + c * vq;
             }
         }
     }
@@ -254,44 +249,47 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
     fn norm2<T: Real, const W: usize>(b: &[[L<T, W>; 3]; 3], j: usize) -> L<T, W> {
         map(|l| b[0][j][l] * b[0][j][l] + b[1][j][l] * b[1][j][l] + b[2][j][l] * b[2][j][l])
     }
-    let mut rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
+    let rho = [norm2(&b, 0), norm2(&b, 1), norm2(&b, 2)];
     // Each compare-and-swap with constant columns (as `rotate`) and `select_unpredictable`, which
     // keeps both loads: a plain `if` on two loaded values became a load from the selected address,
     // scalar per lane with the columns as loop variables and vector gathers with constant ones
     // (31 % of the material kernel's samples on Zen 4, which runs gathers microcoded). Same selects.
+    // Out of place, into fresh arrays: in place, `row[I] = if c { y } else { row[I] }` compiled to
+    // masked stores (`vmaskmovps`, slow on AMD), 24 per group.
     #[inline(always)]
     fn swap_cols<T: Real, const W: usize, const I: usize, const J: usize>(
-        m: &mut [[L<T, W>; 3]; 3],
+        m: &[[L<T, W>; 3]; 3],
         ri: &L<T, W>,
         rj: &L<T, W>,
-    ) {
-        for row in m.iter_mut() {
-            let (x, y) = (row[I], row[J]);
+    ) -> [[L<T, W>; 3]; 3] {
+        let mut o = *m;
+        for (orow, row) in o.iter_mut().zip(m) {
             for l in 0..W {
                 let c = ri[l] < rj[l];
-                row[I][l] = core::hint::select_unpredictable(c, y[l], x[l]);
-                row[J][l] = core::hint::select_unpredictable(c, -x[l], y[l]);
+                let (x, y) = (row[I][l], row[J][l]);
+                orow[I][l] = core::hint::select_unpredictable(c, y, x);
+                orow[J][l] = core::hint::select_unpredictable(c, -x, y);
             }
         }
+        o
     }
+    type Sorted<T, const W: usize> = ([[L<T, W>; 3]; 3], [[L<T, W>; 3]; 3], [L<T, W>; 3]);
     #[inline(always)]
     fn sort_pair<T: Real, const W: usize, const I: usize, const J: usize>(
-        b: &mut [[L<T, W>; 3]; 3],
-        v: &mut [[L<T, W>; 3]; 3],
-        rho: &mut [L<T, W>; 3],
-    ) {
+        (b, v, rho): &Sorted<T, W>,
+    ) -> Sorted<T, W> {
         let (ri, rj) = (rho[I], rho[J]);
-        swap_cols::<T, W, I, J>(b, &ri, &rj);
-        swap_cols::<T, W, I, J>(v, &ri, &rj);
+        let mut r = *rho;
         for l in 0..W {
             let c = ri[l] < rj[l];
-            rho[I][l] = if c { rj[l] } else { ri[l] };
-            rho[J][l] = if c { ri[l] } else { rj[l] };
+            r[I][l] = if c { rj[l] } else { ri[l] };
+            r[J][l] = if c { ri[l] } else { rj[l] };
         }
+        (swap_cols::<T, W, I, J>(b, &ri, &rj), swap_cols::<T, W, I, J>(v, &ri, &rj), r)
     }
-    sort_pair::<T, W, 0, 1>(&mut b, &mut v, &mut rho);
-    sort_pair::<T, W, 0, 2>(&mut b, &mut v, &mut rho);
-    sort_pair::<T, W, 1, 2>(&mut b, &mut v, &mut rho);
+    let sorted = sort_pair::<T, W, 0, 1>(&(b, v, rho));
+    let sorted = sort_pair::<T, W, 0, 2>(&sorted);
+    let (b, v, _) = sort_pair::<T, W, 1, 2>(&sorted);
     // QR of B by three Givens rotations (McAdams' listing).
     // A nested function, not a closure: a closure the compiler declines to inline runs without
     // the caller's AVX-512 (it did: 10 % of the decomposition in SSE).
