@@ -604,7 +604,7 @@ fn scatter_adj_avx2(
             let (mut p, mut pj, mut pk) = (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
             for jj in 0..3 {
                 let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                let [g0, g1, g2] = [0, 1, 2].map(|k| set(win[row + k][1 + e]));
+                let (g0, g1, g2) = (set(win[row][1 + e]), set(win[row + 1][1 + e]), set(win[row + 2][1 + e]));
                 let r = add(add(mul(g0, ld(&w[2][0])), mul(g1, ld(&w[2][1]))), mul(g2, ld(&w[2][2])));
                 let rk = add(mul(g1, ld(&w[2][1])), mul(g2, w22x2));
                 let w1 = ld(&w[1][jj]);
@@ -707,7 +707,14 @@ impl<T: Real> CellKernel<T, [T; 4], ScatterAdj<T>> for ScatterAdjKernel<'_, T> {
         let mut out = [ScatterAdj::default(); L];
         for (l, s) in out.iter_mut().enumerate() {
             let v3 = |a: &[[T; L]; 3]| V3([a[0][l], a[1][l], a[2][l]]);
-            let g_a = M3([0, 1, 2].map(|r| [0, 1, 2].map(|c| o.g_a[r][c][l])));
+            // Plain loops, not nested `array::map`: whether its `try_from_fn` got inlined depended on
+            // unrelated code (when not, the P2G adjoint's grid side took 0.84 ms, not 0.60).
+            let mut g_a = M3::zero();
+            for r in 0..3 {
+                for c in 0..3 {
+                    g_a.0[r][c] = o.g_a[r][c][l];
+                }
+            }
             *s = ScatterAdj { g_x: v3(&o.g_x), g_v: v3(&o.g_v), g_a };
         }
         out
