@@ -34,9 +34,10 @@ impl Lame {
     }
 }
 
-/// [`Lame`] in the kernels' scalar type, with the derived constants they use.
+/// [`Lame`] in the kernels' scalar type, with the derived constants they use (the simulator keeps
+/// one per object rather than converting, with an f64 division, per particle; measured neutral).
 #[derive(Clone, Copy, Debug)]
-struct LameT<T> {
+pub(crate) struct LameT<T> {
     two_mu: T,
     lambda: T,
     /// The yield strain `τ_Y / 2μ`.
@@ -45,7 +46,7 @@ struct LameT<T> {
 
 impl<T: Real> LameT<T> {
     #[inline(always)]
-    fn new(m: &Lame) -> Self {
+    pub(crate) fn new(m: &Lame) -> Self {
         Self {
             two_mu: T::from_f64(2.0 * m.mu),
             lambda: T::from_f64(m.lambda),
@@ -242,12 +243,15 @@ pub(crate) struct LameLanes<T, const W: usize> {
 }
 
 impl<T: Real, const W: usize> LameLanes<T, W> {
-    /// The constants of `lame(l)` in lane `l`.
+    /// The constants `lame(l)` in lane `l`.
     #[inline(always)]
-    pub(crate) fn new<'a>(lame: impl Fn(usize) -> &'a Lame) -> Self {
+    pub(crate) fn new<'a>(lame: impl Fn(usize) -> &'a LameT<T>) -> Self
+    where
+        T: 'a,
+    {
         let mut r = Self { two_mu: [T::ZERO; W], lambda: [T::ZERO; W], cy: [T::ZERO; W] };
         for l in 0..W {
-            let m = LameT::<T>::new(lame(l));
+            let m = lame(l);
             (r.two_mu[l], r.lambda[l], r.cy[l]) = (m.two_mu, m.lambda, m.cy);
         }
         r
@@ -875,7 +879,8 @@ pub(crate) fn material_point_backward_lanes<T: Real, const L: usize>(
     let soa = |m: &[M3<T>; L]| LM::load(m).0;
     let tape = MaterialTape::from_records(mp);
     let (mut gf, mut gc) = ([[[T::ZERO; L]; 3]; 3], [[[T::ZERO; L]; 3]; 3]);
-    let m = LameLanes::new(|l| lame[l]);
+    let lt: [LameT<T>; L] = core::array::from_fn(|l| LameT::new(lame[l]));
+    let m = LameLanes::new(|l| &lt[l]);
     material_backward_lanes(&soa(f), &soa(c), dt, &m, &tape, &soa(g_f_new), &soa(g_stress), &mut gf, &mut gc);
     LM(gf).store(g_f);
     LM(gc).store(g_c);
@@ -1030,7 +1035,8 @@ mod tests {
             let lame: [&Lame; W] = core::array::from_fn(|l| if l % 4 == 1 { &soft } else { &hard });
             let (dt, mass, ss) = (T::from_f64(5e-5), T::from_f64(1.3e-5), T::from_f64(-0.7));
             let soa = |a: &[M3<T>; W]| LM::load(a).0;
-            let ml = LameLanes::<T, W>::new(|l| lame[l]);
+            let lt: [LameT<T>; W] = core::array::from_fn(|l| LameT::new(lame[l]));
+            let ml = LameLanes::<T, W>::new(|l| &lt[l]);
             let mut out = MaterialLanes::<T, W>::zeroed();
             let mut tape = MaterialTape::<T, W>::zeroed();
             material_lanes_simd(&soa(&f), &soa(&c), dt, mass, ss, &ml, &mut out, Some(&mut tape));

@@ -818,9 +818,21 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             let first = ci * CHUNK;
             let mut unit = [(); CHUNK];
             let len = CHUNK.min(n - first);
-            with_avx2(|| {
-                cell_groups_chunk(blocks, xs, k.inv_dx, first, &mut unit[..len], [T::ZERO; 3], &get, &each)
-            });
+            with_avx2(
+                #[inline(always)]
+                || {
+                    cell_groups_chunk(
+                        blocks,
+                        xs,
+                        k.inv_dx,
+                        first,
+                        &mut unit[..len],
+                        [T::ZERO; 3],
+                        &get,
+                        &each,
+                    )
+                },
+            );
             each.first.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner)
         });
         match issue {
@@ -861,23 +873,26 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let perm = &self.order.perm[..];
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
-            with_avx2(|| {
-                let mut first: Option<Issue> = None;
-                for i in 0..xs.len() {
-                    let p = ci * PARTICLE_CHUNK + i;
-                    let x = match x_in {
-                        Some(x_in) => x_in[p],
-                        None => xs[i],
-                    };
-                    let g = &gathered[rank[p] as usize];
-                    let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
-                    keep_lowest(&mut first, perm, p, flag);
-                    xs[i] = xn;
-                    vs[i] = g.v.0;
-                    cs[i] = g.c.to_array();
-                }
-                first
-            })
+            with_avx2(
+                #[inline(always)]
+                || {
+                    let mut first: Option<Issue> = None;
+                    for i in 0..xs.len() {
+                        let p = ci * PARTICLE_CHUNK + i;
+                        let x = match x_in {
+                            Some(x_in) => x_in[p],
+                            None => xs[i],
+                        };
+                        let g = &gathered[rank[p] as usize];
+                        let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
+                        keep_lowest(&mut first, perm, p, flag);
+                        xs[i] = xn;
+                        vs[i] = g.v.0;
+                        cs[i] = g.c.to_array();
+                    }
+                    first
+                },
+            )
         });
         match issue {
             Some(is) => Err(is.into_error(substep, self.params.cfl)),
@@ -1369,33 +1384,36 @@ fn g2p_scatter_slot<T: Real>(
             return;
         }
     }
-    with_avx2(|| {
-        buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
-        for &p in order {
-            let p = p as usize;
-            let st = Stencil::new(V3(ins.x[p]), k.inv_dx);
-            let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
-            let (q0, gcols, _) = adj_setup(ins, p, st.fx, k);
-            let w = &st.w;
-            for ii in 0..3 {
-                let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
-                for jj in 0..3 {
-                    let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
-                    let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
-                    let wij = w[0][ii] * w[1][jj];
-                    for kk in 0..3 {
-                        // (Rounds like the separate scatter pass this replaced: golden bits.)
-                        let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
-                        let val = q.scale(wij * w[2][kk]);
-                        let d = &mut buf[row + kk];
-                        d[0] += val.0[0];
-                        d[1] += val.0[1];
-                        d[2] += val.0[2];
+    with_avx2(
+        #[inline(always)]
+        || {
+            buf.iter_mut().for_each(|b| *b = [T::ZERO; 3]);
+            for &p in order {
+                let p = p as usize;
+                let st = Stencil::new(V3(ins.x[p]), k.inv_dx);
+                let off = [0, 1, 2].map(|a| st.base[a] as usize - 4 * bc[a]);
+                let (q0, gcols, _) = adj_setup(ins, p, st.fx, k);
+                let w = &st.w;
+                for ii in 0..3 {
+                    let qi = q0 + gcols[0].scale(T::from_i32(ii as i32));
+                    for jj in 0..3 {
+                        let q0j = qi + gcols[1].scale(T::from_i32(jj as i32));
+                        let row = node_in_local([off[0] + ii, off[1] + jj, off[2]]);
+                        let wij = w[0][ii] * w[1][jj];
+                        for kk in 0..3 {
+                            // (Rounds like the separate scatter pass this replaced: golden bits.)
+                            let q = q0j + gcols[2].scale(T::from_i32(kk as i32));
+                            let val = q.scale(wij * w[2][kk]);
+                            let d = &mut buf[row + kk];
+                            d[0] += val.0[0];
+                            d[1] += val.0[1];
+                            d[2] += val.0[2];
+                        }
                     }
                 }
             }
-        }
-    });
+        },
+    );
 }
 
 /// [`g2p_scatter_slot`] in AVX-512 registers (f32), the same operations, so the same bits: per

@@ -101,7 +101,10 @@ fn p2g_slot<T: Real>(
             return;
         }
     }
-    with_avx2(|| p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx));
+    with_avx2(
+        #[inline(always)]
+        || p2g_block(buf, order, bc, x, v, affine, mass, dx, inv_dx),
+    );
 }
 
 /// [`p2g_slot`] in plain code: per particle, per stencil node.
@@ -809,34 +812,37 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let n = f.len();
         let dt = self.k.dt;
         let (mass, ss) = (self.k.mass, self.k.stress_scale);
-        let (lame, objects) = (&self.lame, &self.run_objects);
+        let (lame, objects) = (&self.lame_t, &self.run_objects);
         // Material points of particles `first..first + fo.len()`, in groups of LANES.
         let run = |first: usize,
                    fo: &mut [[T; 9]],
                    ao: &mut [M3<T>],
                    mut keep: Option<&mut [MaterialTape<T, LANES>]>| {
-            with_avx2(|| {
-                let identity = M3::<T>::identity().to_array();
-                let mut fs = [[[T::ZERO; LANES]; 3]; 3];
-                let mut cs = [[[T::ZERO; LANES]; 3]; 3];
-                let mut out = MaterialLanes::<T, LANES>::zeroed();
-                let mut g = 0;
-                while g < fo.len() {
-                    let w = (fo.len() - g).min(LANES);
-                    let p0 = first + g;
-                    match f_in {
-                        Some(fi) => rows_to_soa(&fi[p0..p0 + w], identity, &mut fs),
-                        None => rows_to_soa(&fo[g..g + w], identity, &mut fs),
+            with_avx2(
+                #[inline(always)]
+                || {
+                    let identity = M3::<T>::identity().to_array();
+                    let mut fs = [[[T::ZERO; LANES]; 3]; 3];
+                    let mut cs = [[[T::ZERO; LANES]; 3]; 3];
+                    let mut out = MaterialLanes::<T, LANES>::zeroed();
+                    let mut g = 0;
+                    while g < fo.len() {
+                        let w = (fo.len() - g).min(LANES);
+                        let p0 = first + g;
+                        match f_in {
+                            Some(fi) => rows_to_soa(&fi[p0..p0 + w], identity, &mut fs),
+                            None => rows_to_soa(&fo[g..g + w], identity, &mut fs),
+                        }
+                        rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
+                        let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                        let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
+                        material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out, tape);
+                        soa_to_rows(&out.f_new, &mut fo[g..g + w]);
+                        soa_to_m3(&out.affine, &mut ao[g..g + w]);
+                        g += w;
                     }
-                    rows_to_soa(&c[p0..p0 + w], [T::ZERO; 9], &mut cs);
-                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                    let tape = keep.as_deref_mut().map(|k| &mut k[g / LANES]);
-                    material_lanes_simd(&fs, &cs, dt, mass, ss, &m, &mut out, tape);
-                    soa_to_rows(&out.f_new, &mut fo[g..g + w]);
-                    soa_to_m3(&out.affine, &mut ao[g..g + w]);
-                    g += w;
-                }
-            })
+                },
+            )
         };
         self.affine.resize(n, M3::zero());
         if cache {
@@ -880,7 +886,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
     pub(crate) fn p2g_backward(&mut self, state: &State<T>, g: &mut State<T>) {
         let blocks = &self.blocks;
         let (affine, mps, gn, gp) = (&self.affine, &self.mp, &self.g_nodes, &self.g_particles);
-        let (lame, objects) = (&self.lame, &self.run_objects);
+        let (lame, objects) = (&self.lame_t, &self.run_objects);
         let (mass, dx, inv_dx, ss) = (self.k.mass, self.k.dx, self.k.inv_dx, self.k.stress_scale);
         let dt = self.k.dt;
         let mut watch = Watch::start();
@@ -949,72 +955,76 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // In the material pass's groups of LANES particles, one per SIMD lane, with its tape (the
         // spare lanes of a short group hold F = I, C = 0 and are ignored).
         for_chunks4(gx, gv, gf, gc, PARTICLE_CHUNK, |ci, gx, gv, gf, gc| {
-            with_avx2(|| {
-                let identity = M3::<T>::identity().to_array();
-                let z9 = [T::ZERO; 9];
-                let soa = || [[[T::ZERO; LANES]; 3]; 3];
-                let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
-                let (mut g_f, mut g_c, mut g_a, mut g_cn) = (soa(), soa(), soa(), soa());
-                let mut i = 0;
-                while i < gx.len() {
-                    let w = (gx.len() - i).min(LANES);
-                    let p0 = ci * PARTICLE_CHUNK + i;
-                    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-                    let done = if paired {
-                        // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
-                        // casts only rename the element type.
-                        unsafe {
-                            let sa32 = core::slice::from_raw_parts(sa[p0..p0 + w].as_ptr().cast(), w);
-                            let lanes =
-                                |a: &mut [[[T; LANES]; 3]; 3]| &mut *(a as *mut [[[T; LANES]; 3]; 3]).cast();
-                            scatter_adj_into_lanes(
-                                sa32,
-                                *(&ss as *const T).cast(),
-                                same_type_mut(&mut gx[i..i + w]),
-                                same_type_mut(&mut gv[i..i + w]),
-                                lanes(&mut g_a),
-                                lanes(&mut g_stress),
-                            );
-                        }
-                        true
-                    } else {
-                        false
-                    };
-                    #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
-                    let done = false;
-                    if !done {
-                        for l in 0..LANES {
-                            let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
-                            if l < w {
-                                gx[i + l] = g_x.0;
-                                gv[i + l] = g_v.0;
+            with_avx2(
+                #[inline(always)]
+                || {
+                    let identity = M3::<T>::identity().to_array();
+                    let z9 = [T::ZERO; 9];
+                    let soa = || [[[T::ZERO; LANES]; 3]; 3];
+                    let (mut f, mut c, mut g_fnew, mut g_stress) = (soa(), soa(), soa(), soa());
+                    let (mut g_f, mut g_c, mut g_a, mut g_cn) = (soa(), soa(), soa(), soa());
+                    let mut i = 0;
+                    while i < gx.len() {
+                        let w = (gx.len() - i).min(LANES);
+                        let p0 = ci * PARTICLE_CHUNK + i;
+                        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+                        let done = if paired {
+                            // SAFETY: `paired` implies T is f32 and the CPU supports AVX-512F, so the
+                            // casts only rename the element type.
+                            unsafe {
+                                let sa32 = core::slice::from_raw_parts(sa[p0..p0 + w].as_ptr().cast(), w);
+                                let lanes = |a: &mut [[[T; LANES]; 3]; 3]| {
+                                    &mut *(a as *mut [[[T; LANES]; 3]; 3]).cast()
+                                };
+                                scatter_adj_into_lanes(
+                                    sa32,
+                                    *(&ss as *const T).cast(),
+                                    same_type_mut(&mut gx[i..i + w]),
+                                    same_type_mut(&mut gv[i..i + w]),
+                                    lanes(&mut g_a),
+                                    lanes(&mut g_stress),
+                                );
                             }
-                            for r in 0..3 {
-                                for col in 0..3 {
-                                    g_a[r][col][l] = ga.0[r][col];
-                                    g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                            true
+                        } else {
+                            false
+                        };
+                        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+                        let done = false;
+                        if !done {
+                            for l in 0..LANES {
+                                let ScatterAdj { g_x, g_v, g_a: ga } = sa[at(p0 + l.min(w - 1))];
+                                if l < w {
+                                    gx[i + l] = g_x.0;
+                                    gv[i + l] = g_v.0;
+                                }
+                                for r in 0..3 {
+                                    for col in 0..3 {
+                                        g_a[r][col][l] = ga.0[r][col];
+                                        g_stress[r][col][l] = if l < w { ga.0[r][col] * ss } else { T::ZERO };
+                                    }
                                 }
                             }
                         }
-                    }
-                    rows_to_soa(&state.f[p0..p0 + w], identity, &mut f);
-                    rows_to_soa(&state.c[p0..p0 + w], z9, &mut c);
-                    rows_to_soa(&gf[i..i + w], z9, &mut g_fnew);
-                    let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
-                    let tape = &mps[p0 / LANES];
-                    material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
-                    soa_to_rows(&g_f, &mut gf[i..i + w]);
-                    for r in 0..3 {
-                        for col in 0..3 {
-                            for l in 0..LANES {
-                                g_cn[r][col][l] = g_a[r][col][l] * mass + g_c[r][col][l];
+                        rows_to_soa(&state.f[p0..p0 + w], identity, &mut f);
+                        rows_to_soa(&state.c[p0..p0 + w], z9, &mut c);
+                        rows_to_soa(&gf[i..i + w], z9, &mut g_fnew);
+                        let m = LameLanes::new(|l| &lame[objects[p0 + l.min(w - 1)] as usize]);
+                        let tape = &mps[p0 / LANES];
+                        material_backward_lanes(&f, &c, dt, &m, tape, &g_fnew, &g_stress, &mut g_f, &mut g_c);
+                        soa_to_rows(&g_f, &mut gf[i..i + w]);
+                        for r in 0..3 {
+                            for col in 0..3 {
+                                for l in 0..LANES {
+                                    g_cn[r][col][l] = g_a[r][col][l] * mass + g_c[r][col][l];
+                                }
                             }
                         }
+                        soa_to_rows(&g_cn, &mut gc[i..i + w]);
+                        i += w;
                     }
-                    soa_to_rows(&g_cn, &mut gc[i..i + w]);
-                    i += w;
-                }
-            });
+                },
+            );
             None::<Issue>
         });
         self.times.material_backward += watch.lap();

@@ -4,7 +4,7 @@
 
 use alloc::vec::Vec;
 
-use super::constitutive::{Lame, MaterialTape};
+use super::constitutive::{Lame, LameT, MaterialTape};
 use super::contact::{interpolate, interpolate_backward, ContactConsts, PoseGrads, RigidPose, ShapeT};
 use super::g2p::Gathered;
 use super::grid::{join, node_in_block, on_team, Blocks, BLOCK, BLOCK_NODES};
@@ -69,7 +69,11 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) friction: Vec<T>,
     /// Bounding radius plus the contact cut-off distance, per collider.
     pub(crate) reach: Vec<T>,
+    /// The material constants in f64 (the tests' yield checks read them).
+    #[cfg_attr(not(test), allow(dead_code))]
     pub(crate) lame: Vec<Lame>,
+    /// `lame` in `T`, as the material kernels take it.
+    pub(crate) lame_t: Vec<LameT<T>>,
     /// Object id per particle, in the caller's order.
     pub(crate) objects: Vec<u32>,
     /// Object id per particle in the order the stages run in ([`Simulator::step`] sorts the
@@ -372,7 +376,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             .iter()
             .map(|col| T::from_f64(f64::from(col.shape.bounding_radius()) + cutoff + 1e-3 * dx))
             .collect();
-        let lame = materials
+        let lame: Vec<Lame> = materials
             .iter()
             .map(|m| {
                 Lame::from_young(
@@ -388,6 +392,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             shapes,
             friction,
             reach,
+            lame_t: lame.iter().map(LameT::new).collect(),
             lame,
             run_objects: objects.clone(),
             objects,
