@@ -175,10 +175,14 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
         // g = 1/sqrt(2r(|d| + r)), and the eigenvalue shift t·a_pq = sgn(d)(r − |d|)/2: two square
         // roots and one division per rotation. A negligible a_pq gives the identity (selected).
-        // One loop over the lanes for the whole rotation, its factors in registers: computed into
-        // arrays (as before), `c = [1; W]` then `c[l] = if small { 1 } else { … }` and the flush's
-        // `s = if |s| < thr { 0 } else { s }` compiled to masked stores (`vmaskmovps`, slow on
-        // AMD), 36 per sweep and group. Same operations in the same order per lane.
+        // Two lane loops: the factors first (per lane a long chain through two square roots and a
+        // division; with nothing else in the loop the CPU overlaps several lanes' chains), then
+        // their application. One loop for both ran the chains one after the other; the split took
+        // the material pass 0.467 → 0.419 ms per substep (Zen 3, 1 thread). The factors are written whole
+        // with `select_unpredictable`: `c = [1; W]` then `c[l] = if small { 1 } else { … }`, or a
+        // plain `if` into an array, compiled to masked stores (`vmaskmovps`, slow on AMD), 45 per
+        // group. Same operations in the same order per lane.
+        let (mut cs, mut sns, mut shifts) = ([zero; W], [zero; W], [zero; W]);
         for l in 0..W {
             let apq = s[p][q][l];
             let d = s[q][q][l] - s[p][p][l];
@@ -188,16 +192,14 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
             let g = one / (two * rr * den).sqrt();
             let sgn = if (d >= zero) == (apq >= zero) { one } else { -one };
             let small = apq.abs() < thr[l];
-            let c = if small { one } else { den * g };
-            let sn = if small { zero } else { sgn * a2.abs() * g };
             let h = half * (rr - d.abs());
-            let shift = if small {
-                zero
-            } else if d >= zero {
-                h
-            } else {
-                -h
-            };
+            let sh = if d >= zero { h } else { -h };
+            cs[l] = core::hint::select_unpredictable(small, one, den * g);
+            sns[l] = core::hint::select_unpredictable(small, zero, sgn * a2.abs() * g);
+            shifts[l] = core::hint::select_unpredictable(small, zero, sh);
+        }
+        for l in 0..W {
+            let (c, sn, shift) = (cs[l], sns[l], shifts[l]);
             let (arp, arq) = (s[r][p][l], s[r][q][l]);
             s[p][p][l] -= shift;
             s[q][q][l] += shift;
