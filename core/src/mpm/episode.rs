@@ -164,9 +164,15 @@ impl<T: Real> Episode<T> {
             scratch.resize(ns + 1, State::default());
             sim.order.gather(x0, &mut scratch[0]);
             sim.times.order += w.lap();
+            // The recompute replays substeps the forward checked, so G2P's checks are off (at 1
+            // thread on Zen 3 they were about 0.05 ms of a 3.45 ms backward substep); instead the
+            // replayed end of the step must equal the forward's checkpoint bit for bit, which
+            // also catches an episode reversed with a simulator other than the one that ran it.
+            sim.checks = false;
+            let mut r = Ok(());
             for s in 0..ns {
                 let (done, rest) = scratch.split_at_mut(s + 1);
-                sim.substep_taped(
+                r = sim.substep_taped(
                     &mut rest[0],
                     Some(&done[s]),
                     start,
@@ -174,7 +180,15 @@ impl<T: Real> Episode<T> {
                     s,
                     (k - 1) * ns + s,
                     Tape::Record(s),
-                )?;
+                );
+                if r.is_err() {
+                    break;
+                }
+            }
+            sim.checks = true;
+            r?;
+            if let Some(particle) = first_difference(&sim.order.perm, &scratch[ns], &self.checkpoints[k]) {
+                return Err(MpmError::Replay { step: k - 1, particle });
             }
             let (lo, hi) = g_poses.split_at_mut(k);
             let (g_start, g_end) = (&mut lo[k - 1], &mut hi[0]);
@@ -190,4 +204,25 @@ impl<T: Real> Episode<T> {
         }
         Ok(())
     }
+}
+
+/// The lowest particle (caller's index) whose state differs in any bit between `run` (in the run
+/// order `perm`, the caller's when empty) and `stored` (in the caller's order), if one does.
+fn first_difference<T: Real>(perm: &[u32], run: &State<T>, stored: &State<T>) -> Option<usize> {
+    if run.len() != stored.len() {
+        return Some(run.len().min(stored.len()));
+    }
+    fn same<T: Real, const K: usize>(a: &[T; K], b: &[T; K]) -> bool {
+        a.iter().zip(b).all(|(a, b)| a.to_f64().to_bits() == b.to_f64().to_bits())
+    }
+    (0..run.len())
+        .filter_map(|j| {
+            let p = perm.get(j).map_or(j, |&p| p as usize);
+            let equal = same(&run.x[j], &stored.x[p])
+                && same(&run.v[j], &stored.v[p])
+                && same(&run.f[j], &stored.f[p])
+                && same(&run.c[j], &stored.c[p]);
+            (!equal).then_some(p)
+        })
+        .min()
 }

@@ -404,6 +404,14 @@ fn advect<T: Real>(
     (xn.0, flag)
 }
 
+/// [`advect`]'s new position alone (its operations, so its bits), without the checks: for the
+/// adjoint's recompute, which replays substeps the forward checked ([`Simulator::checks`]).
+#[inline(always)]
+fn advance_position<T: Real>(k: &Consts<T>, x: [T; 3], v: V3<T>) -> [T; 3] {
+    let moved = V3(x) + v.scale(k.dt);
+    moved.0.map(|e| e.min(k.hi).max(k.lo))
+}
+
 /// [`advect`] for the lanes of a cell group: the new positions, and whether a lane may break a
 /// check (the caller then runs [`advect`] on each lane for the verdict; `F` is the caller's to
 /// check). Per lane the same operations in the same order, so the same bits: the one-pass G2P's
@@ -496,6 +504,8 @@ struct GatherAdvect<'a, T> {
     fs: &'a [[T; 9]],
     perm: &'a [u32],
     out: &'a Out<T>,
+    /// Whether to run the checks ([`Simulator::checks`]).
+    check: bool,
     /// The lowest particle with an issue in this chunk (locked only when a particle has one).
     first: std::sync::Mutex<Option<Issue>>,
 }
@@ -508,7 +518,11 @@ impl<T: Real> CellKernel<T, [T; 3], ()> for GatherAdvect<'_, T> {
         let (ox, ov, oc) = self.out.ptrs();
         for (l, r) in r.iter().enumerate().take(g.n) {
             let p = g.particle[l];
-            let (xn, flag) = advect(&self.k, self.limit, self.xs[p], r, &self.fs[p]);
+            let (xn, flag) = if self.check {
+                advect(&self.k, self.limit, self.xs[p], r, &self.fs[p])
+            } else {
+                (advance_position(&self.k, self.xs[p], r.v), None)
+            };
             if flag.is_some() {
                 let mut first = self.first.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
                 keep_lowest(&mut first, self.perm, p, flag);
@@ -707,6 +721,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         let k = self.k;
         let four_inv_dx = T::from_f64(4.0) * k.inv_dx;
         let limit = T::from_f64(f64::from(self.params.cfl));
+        let check = self.checks;
         let chunk = 4 * PARTICLE_CHUNK;
         let issue = for_ranges(n, chunk, |ci| {
             let mut first: Option<Issue> = None;
@@ -722,14 +737,14 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 let ps = grp.particle;
                 for &p in ps.iter().take(grp.n) {
                     assert!(p < n, "binning names particle {p} of {n}");
-                    f_bad |= !all_finite(&fs[p]);
+                    f_bad |= check && !all_finite(&fs[p]);
                 }
                 // SAFETY: the CPU supports AVX-512F (checked by the caller); T is f32 (checked by the
                 // caller), so the casts only rename the type; every `ps[..n]` < n, the length of each
                 // destination (asserted above), and no other chunk writes those particles (`Out`).
                 let (ox, ov, oc) = out.ptrs();
                 unsafe { store_pair_group(grp.g, &xn, ps, grp.n, ox.cast(), ov.cast(), oc.cast()) };
-                if bad || f_bad {
+                if check && (bad || f_bad) {
                     // The verdict, per particle, from the scalar recipe (its position the same).
                     for (l, g) in grp.g.lanes().iter().enumerate().take(grp.n) {
                         let p = ps[l];
@@ -813,6 +828,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 fs,
                 perm,
                 out: &out,
+                check: self.checks,
                 first: std::sync::Mutex::new(None),
             };
             let first = ci * CHUNK;
@@ -871,6 +887,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         // Issues name the caller's particle index (the run order is the caller's when `perm` is
         // empty), the lowest one of the substep.
         let perm = &self.order.perm[..];
+        let check = self.checks;
         let State { x: xs, v: vs, f: fs, c: cs } = state;
         let issue = for_chunks4(xs, vs, fs, cs, PARTICLE_CHUNK, |ci, xs, vs, fs, cs| {
             with_avx2(
@@ -884,8 +901,13 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                             None => xs[i],
                         };
                         let g = &gathered[rank[p] as usize];
-                        let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
-                        keep_lowest(&mut first, perm, p, flag);
+                        let xn = if check {
+                            let (xn, flag) = advect(&k, limit, x, g, &fs[i]);
+                            keep_lowest(&mut first, perm, p, flag);
+                            xn
+                        } else {
+                            advance_position(&k, x, g.v)
+                        };
                         xs[i] = xn;
                         vs[i] = g.v.0;
                         cs[i] = g.c.to_array();

@@ -295,4 +295,17 @@ pub enum MpmError {
     /// A parameter is out of range.
     #[error("invalid parameter: {0}")]
     InvalidParams(&'static str),
+    /// The backward pass's recompute of an environment step did not reproduce the state the
+    /// forward pass stored after it (bit for bit): the episode was run with another simulator
+    /// (parameters, materials, colliders or particles).
+    #[error(
+        "backward: recomputing environment step {step} does not reproduce the forward's state \
+         (particle {particle} differs); was the episode run with another simulator?"
+    )]
+    Replay {
+        /// Environment step (0-based) whose recompute differs.
+        step: usize,
+        /// Lowest particle index that differs.
+        particle: usize,
+    },
 }

@@ -114,6 +114,9 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     /// compare them.
     #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
     pub(crate) avx2: bool,
+    /// G2P's finiteness and CFL checks (off while [`super::Episode::backward`] replays substeps
+    /// the forward checked; the replay is then compared with the forward's checkpoint bit for bit).
+    pub(crate) checks: bool,
     pub(crate) times: StageTimes,
     /// Material-pass results of every substep of the environment step being reversed (recorded
     /// while recomputing it, replayed by the adjoint so the SVDs run once per substep, not twice):
@@ -414,6 +417,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             x_old: Vec::new(),
             portable: false,
             avx2: false,
+            checks: true,
             scatter_adj: Vec::new(),
             times: StageTimes::default(),
             tape_affine: Vec::new(),

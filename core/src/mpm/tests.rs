@@ -732,3 +732,35 @@ fn the_pair_adjoints_match_the_cell_group_adjoints_bits() {
         }
     }
 }
+
+/// The backward pass replays each environment step without G2P's checks and then compares the
+/// replayed end of the step with the forward's checkpoint bit for bit: reversing an episode with a
+/// simulator other than the one that ran it (here a softer yield stress) is an error naming the
+/// step, not a silently wrong gradient; with the simulator that ran it the same call succeeds, and
+/// the checks are back on afterwards either way.
+#[test]
+fn backward_with_another_simulator_is_a_replay_error() {
+    let (params, mut sim, start, end, s) = pressed_block(3, 5, 2);
+    let n = s.len();
+    let mut ep = Episode::new_with_poses(s.clone(), start.to_vec());
+    ep.advance(&mut sim, &end).unwrap();
+    ep.advance(&mut sim, &start).unwrap();
+    let mut seed = State::zeros(n);
+    seed.x.iter_mut().for_each(|g| g[1] = 1.0);
+    let tool = Collider { shape: Shape::Box { half_extents: Vec3::new(0.08, 0.03, 0.08) }, friction: 0.9 };
+    let softer = Material { yield_stress: 19.0, ..Material::default() };
+    let mut other =
+        Simulator::<32>::new(params, alloc::vec![softer], alloc::vec![tool], alloc::vec![0; n]).unwrap();
+    match ep.backward(&mut other, &[(2, seed.clone())]) {
+        Err(MpmError::Replay { step: 1, particle }) => assert!(particle < n),
+        r => panic!("expected a replay error for step 1, got {:?}", r.map(|_| ())),
+    }
+    assert!(other.checks, "checks stay on after a failed backward");
+    let g = ep.backward(&mut sim, &[(2, seed)]).unwrap();
+    assert!(sim.checks);
+    assert!(g.initial.x.iter().flatten().any(|&e| e != 0.0));
+    // A forward step on the simulator still catches a non-finite state.
+    let mut bad = s.clone();
+    bad.f[3][0] = f32::NAN;
+    assert!(matches!(sim.step(&mut bad, &start, &end, 0), Err(MpmError::NonFinite { .. })));
+}
