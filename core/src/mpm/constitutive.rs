@@ -855,11 +855,100 @@ pub(crate) fn material_backward_lanes<T: Real, const L: usize>(
             return unsafe { avx512(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c) };
         }
         if std::is_x86_feature_detected!("avx2") {
+            if L == PARTS * PART {
+                // SAFETY: the CPU supports AVX2 (checked just above); L = PARTS·PART (checked just
+                // above), so the casts only rename the array lengths.
+                return unsafe {
+                    let r = |a: &[[[T; L]; 3]; 3]| &*(a as *const [[[T; L]; 3]; 3]).cast();
+                    let w = |a: &mut [[[T; L]; 3]; 3]| &mut *(a as *mut [[[T; L]; 3]; 3]).cast();
+                    avx2_halves(
+                        r(f),
+                        r(c),
+                        dt,
+                        &*(m as *const LameLanes<T, L>).cast(),
+                        &*(tape as *const MaterialTape<T, L>).cast(),
+                        r(g_f_new),
+                        r(g_stress),
+                        w(g_f),
+                        w(g_c),
+                    )
+                };
+            }
             // SAFETY: the CPU supports AVX2 (checked just above).
             return unsafe { avx2(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c) };
         }
     }
     material_point_backward_lanes_impl(f, c, dt, m, tape, g_f_new, g_stress, g_f, g_c)
+}
+
+/// Parts of a [`LANES`]-lane material group for the AVX2 adjoint, and lanes per part (one AVX2
+/// register of f32).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+const PARTS: usize = 4;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+const PART: usize = super::svd::LANES / PARTS;
+
+/// [`material_point_backward_lanes_impl`] in AVX2 on the parts of a group of `PARTS·PART` lanes,
+/// one after the other (lanes are independent: same bits). At 32 lanes the kernel's lane arrays
+/// (1.2 KB per matrix, some twenty live) outgrew the 32 KB L1 cache: the material adjoint's stage
+/// went 0.62 → 0.56 ms per substep in two parts of 16, → 0.53 in four of 8 (Zen 3, 1 thread,
+/// three alternating runs each). AVX-512 keeps 32 lanes.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx2_halves<T: Real>(
+    f: &[[[T; PARTS * PART]; 3]; 3],
+    c: &[[[T; PARTS * PART]; 3]; 3],
+    dt: T,
+    m: &LameLanes<T, { PARTS * PART }>,
+    tape: &MaterialTape<T, { PARTS * PART }>,
+    g_f_new: &[[[T; PARTS * PART]; 3]; 3],
+    g_stress: &[[[T; PARTS * PART]; 3]; 3],
+    g_f: &mut [[[T; PARTS * PART]; 3]; 3],
+    g_c: &mut [[[T; PARTS * PART]; 3]; 3],
+) {
+    super::grid::realign_frame!();
+    #[inline(always)]
+    fn lanes<T: Copy>(a: &[T; PARTS * PART], h: usize) -> [T; PART] {
+        core::array::from_fn(|l| a[h * PART + l])
+    }
+    #[inline(always)]
+    fn vec3<T: Copy>(a: &[[T; PARTS * PART]; 3], h: usize) -> [[T; PART]; 3] {
+        [lanes(&a[0], h), lanes(&a[1], h), lanes(&a[2], h)]
+    }
+    #[inline(always)]
+    fn mat<T: Copy>(a: &[[[T; PARTS * PART]; 3]; 3], h: usize) -> [[[T; PART]; 3]; 3] {
+        [vec3(&a[0], h), vec3(&a[1], h), vec3(&a[2], h)]
+    }
+    #[inline(always)]
+    fn put<T: Copy>(a: &[[[T; PART]; 3]; 3], out: &mut [[[T; PARTS * PART]; 3]; 3], h: usize) {
+        for i in 0..3 {
+            for j in 0..3 {
+                out[i][j][h * PART..(h + 1) * PART].copy_from_slice(&a[i][j]);
+            }
+        }
+    }
+    for h in 0..PARTS {
+        let mh = LameLanes { two_mu: lanes(&m.two_mu, h), lambda: lanes(&m.lambda, h), cy: lanes(&m.cy, h) };
+        let th = MaterialTape {
+            svd: SvdSoa { u: mat(&tape.svd.u, h), sigma: vec3(&tape.svd.sigma, h), v: mat(&tape.svd.v, h) },
+        };
+        let z = [[[T::ZERO; PART]; 3]; 3];
+        let (mut gf, mut gc) = (z, z);
+        material_point_backward_lanes_impl(
+            &mat(f, h),
+            &mat(c, h),
+            dt,
+            &mh,
+            &th,
+            &mat(g_f_new, h),
+            &mat(g_stress, h),
+            &mut gf,
+            &mut gc,
+        );
+        put(&gf, g_f, h);
+        put(&gc, g_c, h);
+    }
 }
 
 /// [`material_backward_lanes`] on per-particle matrices and records (for tests).
