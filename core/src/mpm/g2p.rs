@@ -988,7 +988,25 @@ impl<const N: usize, T: Real> Simulator<N, T> {
         };
         #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
         let paired = false;
+        // The cell groups hand their setups to the scatter pass as rows where it runs in AVX2.
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let use_rows = !paired
+            && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+            && std::is_x86_feature_detected!("avx2");
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let use_rows = false;
+        if use_rows {
+            self.setup_rows.resize(n, [[0.0; 4]; 4]);
+        }
         if !paired {
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            let rows = SetupRows(self.setup_rows.as_mut_ptr());
+            let kernel = GradXKernel {
+                ins,
+                c: ac,
+                #[cfg(all(feature = "std", target_arch = "x86_64"))]
+                rows: use_rows.then_some(&rows),
+            };
             for_cell_groups(
                 blocks,
                 &state.x,
@@ -997,14 +1015,16 @@ impl<const N: usize, T: Real> Simulator<N, T> {
                 &mut self.g_particles,
                 [T::ZERO; 3],
                 get,
-                &GradXKernel { ins, c: ac },
+                &kernel,
             );
         }
+        let setup_rows = &self.setup_rows;
         self.g_local.resize(blocks.pblocks.len() * LOCAL_NODES, [T::ZERO; 3]);
         for_chunks(&mut self.g_local, LOCAL_NODES, |slot, buf| {
             let bc = blocks.coords(blocks.pblocks[slot]);
-            let order = &blocks.order[blocks.start[slot] as usize..blocks.start[slot + 1] as usize];
-            g2p_scatter_slot(buf, order, bc, &ins, &ac);
+            let (s0, s1) = (blocks.start[slot] as usize, blocks.start[slot + 1] as usize);
+            let rows = use_rows.then(|| &setup_rows[s0..s1]);
+            g2p_scatter_slot(buf, &blocks.order[s0..s1], bc, &ins, &ac, rows);
             None::<()>
         });
     }
@@ -1285,12 +1305,61 @@ fn grad_x_group<T: Real, const L: usize>(
 struct GradXKernel<'a, T> {
     ins: AdjInputs<'a, T>,
     c: AdjConsts<T>,
+    /// Where the lanes' setups go as rows for the scatter pass (f32, 8 lanes, AVX2), if anywhere.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    rows: Option<&'a SetupRows>,
+}
+
+/// The G2P adjoint's setup of every particle as the scatter's 4-float rows `[q0, gcol₀, gcol₁,
+/// gcol₂]` (fourth floats zero), at its block-order rank: the `dL/dx` pass computes the setup in
+/// any case, and the scatter pass, which had redone it from five per-particle inputs (0.1 ms of
+/// the 0.85 ms G2P adjoint per substep, Zen 3, 1 thread), reads it back in block order.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+struct SetupRows(*mut [[f32; 4]; 4]);
+// SAFETY: written only at the ranks of the lanes of a cell group, which no other group holds.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+unsafe impl Sync for SetupRows {}
+
+/// Lanes `..n` of an 8-lane setup as rows into `rows` at `rank[l]` (AVX2 transposes).
+///
+/// # Safety
+/// Every `rank[..n]` indexes the buffer behind `rows`, and no other thread writes those entries.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+unsafe fn store_setup_rows(rows: &SetupRows, rank: &[usize; 8], n: usize, setup: &Setup8) {
+    use core::arch::x86_64::*;
+    let (q0, gcols, _) = setup;
+    let mut t = [[[0f32; 4]; 8]; 4];
+    // SAFETY: eight floats from each `[f32; 8]`; eight rows into each `[[f32; 4]; 8]`; the
+    // destinations: the caller's promise.
+    unsafe {
+        let ld = |r: &[f32; 8]| _mm256_loadu_ps(r.as_ptr());
+        let z = _mm256_setzero_ps();
+        super::rows256::quads8([ld(&q0[0]), ld(&q0[1]), ld(&q0[2]), z], t[0].as_mut_ptr());
+        for (c, g) in gcols.iter().enumerate() {
+            super::rows256::quads8([ld(&g[0]), ld(&g[1]), ld(&g[2]), z], t[c + 1].as_mut_ptr());
+        }
+        for l in 0..n {
+            rows.0.add(rank[l]).write([t[0][l], t[1][l], t[2][l], t[3][l]]);
+        }
+    }
 }
 
 impl<T: Real> CellKernel<T, [T; 3], V3<T>> for GradXKernel<'_, T> {
     #[inline(always)]
     fn run<const L: usize>(&self, g: &CellGroup<T, L>, win: &[[T; 3]; LOCAL_NODES]) -> [V3<T>; L] {
         let setup = adj_setup_lanes(&self.ins, &g.particle, &g.st.fx, &self.c);
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if let Some(rows) = self.rows {
+            assert!(L == 8 && core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>());
+            // SAFETY: T is f32 and L is 8 (asserted), so the cast only renames the type; the
+            // caller made `rows` only where AVX2 runs, over a buffer of every rank; a cell group's
+            // ranks are its own.
+            unsafe {
+                let s = &*(&setup as *const ([[T; L]; 3], [[[T; L]; 3]; 3], [[T; L]; 3])).cast::<Setup8>();
+                store_setup_rows(rows, &*(&g.rank as *const [usize; L]).cast(), g.n, s);
+            }
+        }
         let o = grad_x_group(&g.st, g.off, win, setup, self.c.inv_dx);
         core::array::from_fn(|l| V3([o[0][l], o[1][l], o[2][l]]))
     }
@@ -1362,14 +1431,41 @@ impl PairKernel<[f32; 3]> for GradXPairs<'_> {
 
 /// The scatter side of the G2P adjoint for one particle block slot: `dL/dvᵢ += wᵢ qᵢ` for the
 /// particles `order` (block order) of block `bc` into the slot's local buffer `buf` (zeroed first).
+/// With `rows` (f32 with AVX2: [`SetupRows`] of the slot's particles), the setup is read there.
 fn g2p_scatter_slot<T: Real>(
     buf: &mut [[T; 3]],
     order: &[u32],
     bc: [usize; 3],
     ins: &AdjInputs<'_, T>,
     k: &AdjConsts<T>,
+    rows: Option<&[[[f32; 4]; 4]]>,
 ) {
     assert_eq!(buf.len(), LOCAL_NODES, "G2P adjoint buffer of {} nodes", buf.len());
+    #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+    let _ = rows;
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if let Some(rows) = rows {
+        assert!(
+            core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>()
+                && std::is_x86_feature_detected!("avx2")
+                && rows.len() == order.len(),
+            "G2P adjoint: setup rows without f32 and AVX2, or of another length"
+        );
+        let buf: &mut [[f32; 3]] = same_type_mut(buf);
+        // SAFETY: T is f32 and the CPU supports AVX2 (asserted just above); `buf` holds
+        // LOCAL_NODES nodes (asserted above).
+        unsafe {
+            g2p_scatter_avx2_rows(
+                &mut *buf.as_mut_ptr().cast::<[[f32; 3]; LOCAL_NODES]>(),
+                order,
+                bc,
+                same_type(ins.x),
+                same_type::<T, f32>(&[k.inv_dx])[0],
+                rows,
+            )
+        };
+        return;
+    }
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if core::any::TypeId::of::<T>() == core::any::TypeId::of::<f32>() {
         type Kernel =
@@ -1588,6 +1684,45 @@ unsafe fn g2p_scatter_avx2(
     }
 }
 
+/// [`g2p_scatter_avx2`] with the particles' setups read from `rows` (their [`SetupRows`], in the
+/// order of `order`) instead of computed: the same values, so the same bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+unsafe fn g2p_scatter_avx2_rows(
+    buf: &mut [[f32; 3]; LOCAL_NODES],
+    order: &[u32],
+    bc: [usize; 3],
+    x: &[[f32; 3]],
+    inv_dx: f32,
+    rows: &[[[f32; 4]; 4]],
+) {
+    use super::rows256::scatter_group_rows;
+    super::grid::realign_frame!();
+    *buf = [[0.0; 3]; LOCAL_NODES];
+    let nodes = buf.as_mut_ptr().cast::<f32>();
+    const G: usize = GATHER;
+    for (gi, group) in order.chunks(G).enumerate() {
+        let mut xl = [[0.0f32; G]; 3];
+        for l in 0..G {
+            let p = group[if l < group.len() { l } else { 0 }] as usize;
+            for a in 0..3 {
+                xl[a][l] = x[p][a];
+            }
+        }
+        let mut base = [[0i32; G]; 3];
+        for a in 0..3 {
+            for l in 0..G {
+                base[a][l] = (xl[a][l] * inv_dx - 0.5).floor_i32(); // `base_node`'s recipe
+            }
+        }
+        let st = LaneStencil::new_with_base(&xl, &base, inv_dx);
+        let off = |q: usize| [0, 1, 2].map(|a| base[a][q] as usize - 4 * bc[a]);
+        // SAFETY: the stencils' nodes lie in the window (the particles are in block `bc`), which
+        // `buf` holds whole; `rows` has a row per particle of `order`; G is a multiple of 8.
+        unsafe { scatter_group_rows::<3, G>(nodes, group.len(), off, &rows[gi * G..], &st.w) };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1803,8 +1938,19 @@ mod tests {
             .filter(|&p| (0..3).any(|a| x[p][a] + v[p][a] * k.dt >= k.hi || x[p][a] + v[p][a] * k.dt <= k.lo))
             .count();
         assert!(cut > 0 && cut < np, "{cut} of {np} particles leave the domain");
-        // dL/dx side: each particle's lane in a group of its cell (the other lanes repeat it).
-        let kernel = GradXKernel { ins, c: k };
+        // dL/dx side: each particle's lane in a group of its cell (the other lanes repeat it); with
+        // AVX2 the kernel also leaves each particle's setup row for the scatter (checked below).
+        let mut rows_buf = alloc::vec![[[f32::NAN; 4]; 4]; np];
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let rows_out = SetupRows(rows_buf.as_mut_ptr());
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let avx2 = std::is_x86_feature_detected!("avx2");
+        let kernel = GradXKernel {
+            ins,
+            c: k,
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            rows: avx2.then_some(&rows_out),
+        };
         for p in 0..np {
             let base = crate::mpm::kernel::base_node(V3(x[p]), inv_dx);
             let off = [0, 1, 2].map(|a| base[a] as usize - 4 * bc[a]);
@@ -1884,9 +2030,18 @@ mod tests {
         assert!(pairs >= 3, "{pairs} cell pairs");
         // Scatter side, through the dispatch (AVX-512 where the CPU has it) and the plain loop.
         let mut got = alloc::vec![[f32::NAN; 3]; LOCAL_NODES];
-        g2p_scatter_slot(&mut got, &order, bc, &ins, &k);
+        g2p_scatter_slot(&mut got, &order, bc, &ins, &k, None);
         for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
             assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "node {i}");
+        }
+        // And from the setup rows the dL/dx pass left.
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if avx2 {
+            let mut got = alloc::vec![[f32::NAN; 3]; LOCAL_NODES];
+            g2p_scatter_slot(&mut got, &order, bc, &ins, &k, Some(&rows_buf));
+            for (i, (g, w)) in got.iter().zip(&want_buf).enumerate() {
+                assert_eq!(g.map(f32::to_bits), w.map(f32::to_bits), "node {i} from setup rows");
+            }
         }
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if std::is_x86_feature_detected!("avx512f") {

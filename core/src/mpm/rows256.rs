@@ -170,6 +170,50 @@ pub(crate) unsafe fn scatter_group<const NW: usize, const G: usize>(
     }
 }
 
+/// [`scatter_group`] with the per-particle terms already in 4-float rows: `rows[p]` is particle
+/// `p`'s `[b, c₀, c₁, c₂]` (as [`quads8`] would have made them; the G2P adjoint's `dL/dx` pass
+/// writes them). Same operations per node, so the same bits.
+///
+/// # Safety
+/// As [`scatter27`] for every particle's stencil; `rows` holds at least `n` rows; `G` a multiple
+/// of 8.
+#[inline]
+#[target_feature(enable = "avx2")]
+pub(crate) unsafe fn scatter_group_rows<const NW: usize, const G: usize>(
+    nodes: *mut f32,
+    n: usize,
+    off: impl Fn(usize) -> [usize; 3],
+    rows: &[[[f32; 4]; 4]],
+    w: &[[[f32; G]; 3]; 3],
+) {
+    const { assert!(G.is_multiple_of(8), "quads8 takes lanes 8 at a time") };
+    assert!(rows.len() >= n, "{} setup rows for {n} particles", rows.len());
+    let mut qw = [[0.0f32; 4]; G];
+    for h in (0..G).step_by(8) {
+        // SAFETY: 8 floats from lane `h` of `[f32; G]` rows; 8 rows of four floats from row `h` of
+        // `[[f32; 4]; G]` (G is a multiple of 8).
+        unsafe {
+            let ld = |r: &[f32; G]| _mm256_loadu_ps(r.as_ptr().add(h));
+            quads8([ld(&w[2][0]), ld(&w[2][1]), ld(&w[2][2]), _mm256_setzero_ps()], qw[h..].as_mut_ptr());
+        }
+    }
+    for (p, q) in rows.iter().enumerate().take(n) {
+        // SAFETY (the loads): four floats from a `[f32; 4]`; the stencil: the caller's promise.
+        unsafe {
+            let ld = |v: &[f32; 4]| _mm_loadu_ps(v.as_ptr());
+            scatter27::<NW>(
+                nodes,
+                off(p),
+                ld(&q[0]),
+                [ld(&q[1]), ld(&q[2]), ld(&q[3])],
+                [w[0][0][p], w[0][1][p], w[0][2][p]],
+                [w[1][0][p], w[1][1][p], w[1][2][p]],
+                ld(&qw[p]),
+            );
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -99,6 +99,10 @@ pub struct Simulator<const N: usize, T: Real = f32> {
     pub(crate) g_pose_blocks: Vec<PoseGrads<T>>,
     /// G2P's share of dL/dx per particle, in block order (`[j]` is particle `blocks.order[j]`).
     pub(crate) g_particles: Vec<V3<T>>,
+    /// G2P adjoint: the setup rows its `dL/dx` pass leaves for its scatter, in block order (f32,
+    /// AVX2).
+    #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
+    pub(crate) setup_rows: Vec<[[f32; 4]; 4]>,
     /// P2G adjoint's grid side per particle, in block order.
     pub(crate) scatter_adj: Vec<ScatterAdj<T>>,
     /// G2P's gathered velocity and `C`, in block order (the two-pass G2P).
@@ -413,6 +417,7 @@ impl<const N: usize, T: Real> Simulator<N, T> {
             g_nodes: Vec::new(),
             g_pose_blocks: Vec::new(),
             g_particles: Vec::new(),
+            setup_rows: Vec::new(),
             gathered: Vec::new(),
             x_old: Vec::new(),
             portable: false,
