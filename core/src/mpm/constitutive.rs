@@ -159,12 +159,12 @@ pub fn material_point_from_svd<T: Real>(f_trial: M3<T>, svd: Svd<T>, m: &Lame) -
     let (yielded, sigma_new, f_new) = if delta_gamma > T::ZERO {
         let en = eps - hat.scale(delta_gamma / n);
         let sn = V3([en.0[0].exp(), en.0[1].exp(), en.0[2].exp()]);
-        (true, sn, svd.u.mul(M3::diag(sn)).mul(svd.v.t()))
+        (true, sn, svd.u.mul_diag(sn).mul(svd.v.t()))
     } else {
         (false, svd.sigma, f_trial)
     };
     let (k, _) = stress_diag(&mt, sigma_new);
-    let stress = svd.u.mul(M3::diag(k)).mul(svd.u.t());
+    let stress = svd.u.mul_diag(k).mul(svd.u.t());
     MaterialPoint { svd, yielded, sigma_new, k, f_new, stress, eps_hat: hat, eps_hat_norm: n }
 }
 
@@ -428,7 +428,7 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
     let ReturnMap { yielded, sn, .. } = rm;
     let mut f_new = ft;
     if yielded.iter().any(|&y| y) {
-        let projected = LM(svd.u).mul(diag(&sn)).mul(LM(svd.v).t());
+        let projected = LM(svd.u).mul_diag(&LV(sn)).mul(LM(svd.v).t());
         for i in 0..3 {
             for j in 0..3 {
                 for l in 0..W {
@@ -440,17 +440,9 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
         }
     }
     let u = LM(svd.u);
-    // (Nested functions rather than closures here: a closure left out of line would run without
-    // the caller's SIMD features.)
-    #[inline(always)]
-    fn diag<T: Real, const W: usize>(d: &[[T; W]; 3]) -> LM<T, W> {
-        let mut r = LM::zero();
-        for i in 0..3 {
-            r.0[i][i] = d[i];
-        }
-        r
-    }
-    // τ = U diag(k) Uᵀ, k from σn ([`stress_diag`]).
+    // τ = U diag(k) Uᵀ, k from σn ([`stress_diag`]); `U·diag(k)` as 9 products, not a full
+    // product with the diagonal matrix's zeros (27 products and 18 sums; it differed only in the
+    // sign of zero entries, which the sums with nonzero terms after it drop).
     let mut k = [[zero; W]; 3];
     for l in 0..W {
         let j = sn[0][l] * sn[1][l] * sn[2][l];
@@ -459,7 +451,7 @@ pub(crate) fn material_lanes<T: Real, const W: usize>(
             k[i][l] = m.two_mu[l] * (sn[i][l] - one) * sn[i][l] + vol;
         }
     }
-    let stress = u.mul(diag(&k)).mul(u.t());
+    let stress = u.mul_diag(&LV(k)).mul(u.t());
     let affine = stress.scale(stress_scale).add(LM(*c).scale(mass));
     (out.f_new, out.affine) = (f_new.0, affine.0);
     if let Some(t) = tape {
