@@ -136,8 +136,9 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
     let tiny = jacobi_tiny::<T>();
     // s[i][j] = (AᵀA)ᵢⱼ, v = I.
     let mut s: [[L<T, W>; 3]; 3] = [[[zero; W]; 3]; 3];
+    // The upper triangle and diagonal (the rotations read no more).
     for i in 0..3 {
-        for j in 0..3 {
+        for j in i..3 {
             s[i][j] =
                 map(|l| aa[0][i][l] * aa[0][j][l] + aa[1][i][l] * aa[1][j][l] + aa[2][i][l] * aa[2][j][l]);
         }
@@ -170,6 +171,10 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         let (two, half) = (T::from_f64(2.0), T::from_f64(0.5));
         let (p, q) = (P, Q);
         let r = 3 - p - q;
+        // `s` is symmetric bit for bit (each pair of entries is computed and written together),
+        // so only its upper triangle and diagonal are read and written: (r, p) and (r, q) in it.
+        let (rp, pr) = if r < p { (r, p) } else { (p, r) };
+        let (rq, qr) = if r < q { (r, q) } else { (q, r) };
         // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
         // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
         // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
@@ -200,21 +205,18 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         }
         for l in 0..W {
             let (c, sn, shift) = (cs[l], sns[l], shifts[l]);
-            let (arp, arq) = (s[r][p][l], s[r][q][l]);
+            let (arp, arq) = (s[rp][pr][l], s[rq][qr][l]);
             s[p][p][l] -= shift;
             s[q][q][l] += shift;
             s[p][q][l] = zero;
-            s[q][p][l] = zero;
             let mut nrp = c * arp - sn * arq;
             let mut nrq = sn * arp + c * arq;
             if flush {
                 nrp = if nrp.abs() < thr[l] { zero } else { nrp };
                 nrq = if nrq.abs() < thr[l] { zero } else { nrq };
             }
-            s[r][p][l] = nrp;
-            s[r][q][l] = nrq;
-            s[p][r][l] = nrp;
-            s[q][r][l] = nrq;
+            s[rp][pr][l] = nrp;
+            s[rq][qr][l] = nrq;
             for row in v.iter_mut() {
                 let (vp, vq) = (row[p][l], row[q][l]);
                 row[p][l] = c * vp - sn * vq;
@@ -222,21 +224,33 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
             }
         }
     }
-    for _ in 0..SWEEPS {
-        // Once every lane's off-diagonal is below its threshold, the remaining rotations are all
-        // the identity (selected above: c = 1, sn = 0, no shift), which leave `v` bit for bit as
-        // it is (`v` holds no −0: rotations with c > 0 do not make one from +0), so stopping
-        // changes no bits. Near rest, most groups stop after one or two sweeps.
+    // Once every lane's off-diagonal is below its threshold, the remaining rotations are all the
+    // identity (selected above: c = 1, sn = 0, no shift), which leave `v` bit for bit as it is
+    // (`v` holds no −0: rotations with c > 0 do not make one from +0) and the diagonal of `s`
+    // too (never −0), and nothing reads the off-diagonal after the sweeps: so stopping changes no
+    // bits. Checked before every rotation, not only every sweep: most groups end in the middle of
+    // their third sweep (Folding: 81 % of groups reach it).
+    #[inline(always)]
+    fn converged<T: Real, const W: usize>(s: &[[[T; W]; 3]; 3], thr: &[T; W]) -> bool {
         let mut done = true;
         for l in 0..W {
             let t = thr[l];
             done &= (s[0][1][l].abs() < t) & (s[1][2][l].abs() < t) & (s[0][2][l].abs() < t);
         }
-        if done {
+        done
+    }
+    for _ in 0..SWEEPS {
+        if converged(&s, &thr) {
             break;
         }
         rotate::<T, W, 0, 1>(&mut s, &mut v, &thr, flush);
+        if converged(&s, &thr) {
+            break;
+        }
         rotate::<T, W, 1, 2>(&mut s, &mut v, &thr, flush);
+        if converged(&s, &thr) {
+            break;
+        }
         rotate::<T, W, 0, 2>(&mut s, &mut v, &thr, flush);
     }
     // B = A V.
