@@ -228,8 +228,8 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
     // identity (selected above: c = 1, sn = 0, no shift), which leave `v` bit for bit as it is
     // (`v` holds no −0: rotations with c > 0 do not make one from +0) and the diagonal of `s`
     // too (never −0), and nothing reads the off-diagonal after the sweeps: so stopping changes no
-    // bits. Checked before every rotation, not only every sweep: most groups end in the middle of
-    // their third sweep (Folding: 81 % of groups reach it).
+    // bits. Checked before every rotation, not only every sweep: in the Folding bench 81 % of the
+    // groups enter a third sweep, which this can cut short.
     #[inline(always)]
     fn converged<T: Real, const W: usize>(s: &[[[T; W]; 3]; 3], thr: &[T; W]) -> bool {
         let mut done = true;
