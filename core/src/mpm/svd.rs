@@ -172,9 +172,10 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         let (p, q) = (P, Q);
         let r = 3 - p - q;
         // `s` is symmetric bit for bit (each pair of entries is computed and written together),
-        // so only its upper triangle and diagonal are read and written: (r, p) and (r, q) in it.
-        let (rp, pr) = if r < p { (r, p) } else { (p, r) };
-        let (rq, qr) = if r < q { (r, q) } else { (q, r) };
+        // so only its upper triangle and diagonal are read and written: entries (r, p) and (r, q)
+        // as (row, column) with row < column.
+        let rp = if r < p { (r, p) } else { (p, r) };
+        let rq = if r < q { (r, q) } else { (q, r) };
         // The rotation zeroing a_pq, with r = sqrt(d² + (2a_pq)²), d = a_qq − a_pp: the tangent
         // t = sgn·|2a_pq|/(|d| + r) is the smaller root of t² + 2θt − 1 = 0 (θ = d/(2a_pq)); since
         // (|d| + r)² + (2a_pq)² = 2r(|d| + r), cos = (|d| + r)·g and sin = sgn·|2a_pq|·g with
@@ -205,7 +206,7 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
         }
         for l in 0..W {
             let (c, sn, shift) = (cs[l], sns[l], shifts[l]);
-            let (arp, arq) = (s[rp][pr][l], s[rq][qr][l]);
+            let (arp, arq) = (s[rp.0][rp.1][l], s[rq.0][rq.1][l]);
             s[p][p][l] -= shift;
             s[q][q][l] += shift;
             s[p][q][l] = zero;
@@ -215,8 +216,8 @@ pub(crate) fn svd3_soa<T: Real, const W: usize>(aa: &[[[T; W]; 3]; 3]) -> SvdSoa
                 nrp = if nrp.abs() < thr[l] { zero } else { nrp };
                 nrq = if nrq.abs() < thr[l] { zero } else { nrq };
             }
-            s[rp][pr][l] = nrp;
-            s[rq][qr][l] = nrq;
+            s[rp.0][rp.1][l] = nrp;
+            s[rq.0][rq.1][l] = nrq;
             for row in v.iter_mut() {
                 let (vp, vq) = (row[p][l], row[q][l]);
                 row[p][l] = c * vp - sn * vq;
