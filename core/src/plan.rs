@@ -11,7 +11,7 @@
 
 use alloc::vec::Vec;
 
-use candle_core::{Result, Tensor, Var, D};
+use candle_core::{Device, Result, Tensor, Var, D};
 
 use crate::perception::checkpoint::Adam;
 use crate::perception::data::{occupancy_sample, OccupancyConfig};
@@ -23,21 +23,37 @@ use crate::skill::SkillModel;
 /// Parameters of the planner.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PlanConfig {
-    /// Candidate skill sequences J. Released: 10.
+    /// Candidate skill sequences J. Released: 10; default 10.
     pub candidates: usize,
-    /// Skills per sequence M. Released: 5.
+    /// Skills per sequence M. Released: 5; default 5.
     pub skills: usize,
-    /// Adam iterations. Released: 1000.
+    /// Most Adam iterations of a plan (fewer when `tolerance` stops it early). Released: 1000;
+    /// default 300: cold plans of the measured runs stopped on `tolerance` long before
+    /// (docs/performance-planning.md).
     pub iterations: usize,
-    /// Adam learning rate. Released: 0.1.
+    /// Adam learning rate. Released: 0.1; default 0.1.
     pub lr: f64,
     /// Seed of the initial skills.
     pub seed: u64,
+    /// Early stop: the optimisation ends once the mean objective over candidates has fallen by less
+    /// than `tolerance` (relative to its value `window` iterations before) over the last `window`
+    /// iterations. 0 never stops early (the released planner). Default 1e-3.
+    pub tolerance: f64,
+    /// Iterations over which `tolerance` is judged (see there). Default 20.
+    pub window: usize,
+}
+
+impl PlanConfig {
+    /// The released planner (`policy/skill/skill_planning.py`): J = 10, 5 skills, 1000 Adam
+    /// iterations at lr 0.1, no early stop.
+    pub fn released() -> Self {
+        Self { candidates: 10, skills: 5, iterations: 1000, lr: 0.1, seed: 0, tolerance: 0.0, window: 20 }
+    }
 }
 
 impl Default for PlanConfig {
     fn default() -> Self {
-        Self { candidates: 10, skills: 5, iterations: 1000, lr: 0.1, seed: 0 }
+        Self { iterations: 300, tolerance: 1e-3, ..Self::released() }
     }
 }
 
@@ -54,7 +70,7 @@ pub struct Plan {
     pub initial: Vec<f32>,
     /// Objective of each candidate after optimisation.
     pub last: Vec<f32>,
-    /// Mean objective over candidates after every iteration.
+    /// Mean objective over candidates after every iteration (its length is the iterations run).
     pub history: Vec<f32>,
 }
 
@@ -69,7 +85,56 @@ pub struct Planner<'a> {
     pub skill: &'a SkillModel,
 }
 
+/// Copies of a planner's models with their weights detached from the autodiff graph (the storage is
+/// shared): the planner's backward pass then computes the gradient of the skills only, not of every
+/// weight (same bits for the skills). [`Planner::frozen`] makes one, [`FrozenModels::planner`] plans
+/// with it.
+#[derive(Clone, Debug)]
+pub struct FrozenModels {
+    vae: SceneVae,
+    occupancy: OccupancyDecoder,
+    skill: SkillModel,
+}
+
+impl FrozenModels {
+    /// A planner over the frozen models.
+    pub fn planner(&self) -> Planner<'_> {
+        Planner { vae: &self.vae, occupancy: &self.occupancy, skill: &self.skill }
+    }
+}
+
+/// A goal prepared for the planner: the query tables of its points, one copy per candidate, built
+/// once and reused by every plan toward the same goal with the same number of candidates.
+#[derive(Clone, Debug)]
+pub struct PlanGoal {
+    queries: Queries,
+    candidates: usize,
+}
+
+impl PlanGoal {
+    /// Prepare `goal` (object points in the unit cube) for `candidates` candidates of `planner`.
+    pub fn new(planner: &Planner<'_>, goal: &[[f32; 3]], candidates: usize, dev: &Device) -> Result<Self> {
+        let dcfg = planner.occupancy.config();
+        let goals: Vec<Vec<[f32; 3]>> = (0..candidates).map(|_| goal.to_vec()).collect();
+        Ok(Self { queries: Queries::new(&goals, dcfg.plane_reso, dcfg.padding, dev)?, candidates })
+    }
+
+    /// The prepared queries.
+    pub fn queries(&self) -> &Queries {
+        &self.queries
+    }
+}
+
 impl Planner<'_> {
+    /// Copies of the models with detached weights (see [`FrozenModels`]).
+    pub fn frozen(&self) -> FrozenModels {
+        FrozenModels {
+            vae: self.vae.detached(),
+            occupancy: self.occupancy.detached(),
+            skill: self.skill.detached(),
+        }
+    }
+
     /// Per-candidate objective `[J]`: −mean log p(object) at the goal points under the latent reached
     /// by chaining T from `s0` `[1, S]` through skills `z` `[J, M, Z]`.
     pub fn objective(&self, s0: &Tensor, z: &Tensor, goal: &Queries) -> Result<Tensor> {
@@ -86,30 +151,61 @@ impl Planner<'_> {
 
     /// Plan from scene latent `s0` `[1, S]` towards `goal` (object points in the unit cube).
     pub fn plan(&self, s0: &Tensor, goal: &[[f32; 3]], cfg: &PlanConfig) -> Result<Plan> {
-        let dcfg = self.occupancy.config();
+        let prepared = PlanGoal::new(self, goal, cfg.candidates, s0.device())?;
+        self.frozen().planner().plan_prepared(s0, &prepared, &[], cfg)
+    }
+
+    /// Plan from `s0` toward a prepared goal. The initial skills are drawn from N(0, I) with
+    /// `cfg.seed` (as [`Planner::plan`]); when `warm` holds skills `[≤M][Z]`, they replace the first
+    /// skills of candidate 0 (a warm start from an earlier plan). Call it on
+    /// [`FrozenModels::planner`] to skip the weight gradients.
+    pub fn plan_prepared(
+        &self,
+        s0: &Tensor,
+        goal: &PlanGoal,
+        warm: &[Vec<f32>],
+        cfg: &PlanConfig,
+    ) -> Result<Plan> {
+        if goal.candidates != cfg.candidates {
+            candle_core::bail!(
+                "plan: goal prepared for {} candidates, config has {}",
+                goal.candidates,
+                cfg.candidates
+            );
+        }
+        let q = &goal.queries;
         let dev = s0.device();
-        let goals: Vec<Vec<[f32; 3]>> = (0..cfg.candidates).map(|_| goal.to_vec()).collect();
-        let q = Queries::new(&goals, dcfg.plane_reso, dcfg.padding, dev)?;
         let zdim = self.skill.config().latent_dim;
         let mut rng = Pcg32::new(cfg.seed, 0x504c414e);
-        let init: Vec<f32> = (0..cfg.candidates * cfg.skills * zdim).map(|_| rng.normal_f32()).collect();
+        let mut init: Vec<f32> = (0..cfg.candidates * cfg.skills * zdim).map(|_| rng.normal_f32()).collect();
+        if cfg.candidates > 0 {
+            for (i, s) in warm.iter().take(cfg.skills).enumerate() {
+                if s.len() != zdim {
+                    candle_core::bail!("plan: warm-start skill {i} has {} values, latent is {zdim}", s.len());
+                }
+                init[i * zdim..(i + 1) * zdim].copy_from_slice(s);
+            }
+        }
         let z = Var::from_tensor(
             &Tensor::from_vec(init, (cfg.candidates, cfg.skills, zdim), dev)?.to_dtype(s0.dtype())?,
         )?;
         let mut opt = Adam::from_vars(alloc::vec![("z".into(), z.clone())], cfg.lr)?;
         let initial: Vec<f32> =
-            self.objective(s0, z.as_tensor(), &q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+            self.objective(s0, z.as_tensor(), q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let mut history = Vec::with_capacity(cfg.iterations);
         for _ in 0..cfg.iterations {
-            let per = self.objective(s0, z.as_tensor(), &q)?;
+            let per = self.objective(s0, z.as_tensor(), q)?;
             let total = per.sum_all()?;
             let grads = total.backward()?;
             opt.step(&grads)?;
             history
                 .push(total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / cfg.candidates as f32);
+            if converged(&history, cfg) {
+                break;
+            }
         }
         let last: Vec<f32> =
-            self.objective(s0, z.as_tensor(), &q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+            self.objective(s0, z.as_tensor(), q)?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let best = last.iter().enumerate().fold(0, |b, (i, &v)| if v < last[b] { i } else { b });
         let zb = z.as_tensor().narrow(0, best, 1)?.squeeze(0)?;
         let actions = self.decode(s0, &zb)?;
@@ -131,6 +227,17 @@ impl Planner<'_> {
         }
         Ok(out)
     }
+}
+
+/// Whether the mean objectives `history` (one per iteration so far) have stopped improving: the last
+/// value is no lower than the value `cfg.window` iterations before by `cfg.tolerance` of its size.
+pub fn converged(history: &[f32], cfg: &PlanConfig) -> bool {
+    if cfg.tolerance <= 0.0 || cfg.window == 0 || history.len() <= cfg.window {
+        return false;
+    }
+    let now = f64::from(history[history.len() - 1]);
+    let before = f64::from(history[history.len() - 1 - cfg.window]);
+    before - now < cfg.tolerance * before.abs()
 }
 
 /// What can go wrong in closed-loop planning.
@@ -166,11 +273,39 @@ pub struct ClosedLoopConfig {
     pub hand_points: usize,
     /// Environment steps to run (`None`: to the task's horizon).
     pub steps: Option<usize>,
+    /// Warm start: every re-plan after the first starts candidate 0 from the previous plan's best
+    /// skills not yet executed (shifted by the executed skills, fresh N(0, I) skills appended); the
+    /// other candidates are drawn fresh. Released: false; default true.
+    pub warm_start: bool,
+    /// Most Adam iterations of a warm-started re-plan (`None`: `plan.iterations`). The warm
+    /// candidate starts near its optimum, so tens of iterations replace the cold plan's hundreds.
+    /// Default 40 (docs/performance-planning.md).
+    pub replan_iterations: Option<usize>,
+}
+
+impl ClosedLoopConfig {
+    /// The released closed loop: [`PlanConfig::released`] for every re-plan, one skill executed
+    /// per round, no warm start.
+    pub fn released() -> Self {
+        Self {
+            plan: PlanConfig::released(),
+            execute: 1,
+            hand_points: 512,
+            steps: None,
+            warm_start: false,
+            replan_iterations: None,
+        }
+    }
 }
 
 impl Default for ClosedLoopConfig {
     fn default() -> Self {
-        Self { plan: PlanConfig::default(), execute: 1, hand_points: 512, steps: None }
+        Self {
+            plan: PlanConfig::default(),
+            warm_start: true,
+            replan_iterations: Some(40),
+            ..Self::released()
+        }
     }
 }
 
@@ -183,6 +318,8 @@ pub struct Round {
     pub objective: (f32, f32),
     /// Actions executed.
     pub executed: usize,
+    /// Adam iterations the plan ran.
+    pub iterations: usize,
 }
 
 /// The scene latent `[1, S]` (VAE posterior mean) of the environment's current scene, encoded as
@@ -228,13 +365,22 @@ pub fn closed_loop<const N: usize>(
     let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let k = planner.skill.config().horizon;
     let execute = cfg.execute.clamp(1, cfg.plan.skills.max(1));
+    let frozen = planner.frozen();
+    let fast = frozen.planner();
+    let prepared = PlanGoal::new(planner, goal, cfg.plan.candidates, &Device::Cpu)
+        .map_err(|source| PlanError::Model { step: env.step_index(), source })?;
     let mut rounds = Vec::new();
+    let mut warm: Vec<Vec<f32>> = Vec::new();
     while env.step_index() < end {
         let step = env.step_index();
         let model = |source| PlanError::Model { step, source };
         let seed = cfg.plan.seed.wrapping_add(rounds.len() as u64);
         let s0 = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, seed).map_err(model)?;
-        let plan = planner.plan(&s0, goal, &PlanConfig { seed, ..cfg.plan }).map_err(model)?;
+        let mut pc = PlanConfig { seed, ..cfg.plan };
+        if !warm.is_empty() {
+            pc.iterations = cfg.replan_iterations.unwrap_or(cfg.plan.iterations);
+        }
+        let plan = fast.plan_prepared(&s0, &prepared, &warm, &pc).map_err(model)?;
         let n = (execute * k).min(end - step).min(plan.actions.len());
         for a in &plan.actions[..n] {
             if a.iter().any(|x| !x.is_finite()) {
@@ -243,9 +389,18 @@ pub fn closed_loop<const N: usize>(
             env.step(a)?;
             on_step(env, a);
         }
-        rounds.push(Round { step, objective: (plan.initial[plan.best], plan.last[plan.best]), executed: n });
+        rounds.push(Round {
+            step,
+            objective: (plan.initial[plan.best], plan.last[plan.best]),
+            executed: n,
+            iterations: plan.history.len(),
+        });
         if n == 0 {
             break;
+        }
+        if cfg.warm_start {
+            // Skills fully executed are dropped; a partly executed one (a cut budget) ends the loop.
+            warm = plan.skills.get(execute..).map(<[_]>::to_vec).unwrap_or_default();
         }
     }
     Ok(rounds)
@@ -302,7 +457,14 @@ mod tests {
         let goal: Vec<[f32; 3]> = (0..64)
             .map(|_| [rng.range_f32(0.4, 0.6), rng.range_f32(0.0, 0.1), rng.range_f32(0.4, 0.6)])
             .collect();
-        let cfg = PlanConfig { candidates: 4, skills: 2, iterations: 60, lr: 0.1, seed: 7 };
+        let cfg = PlanConfig {
+            candidates: 4,
+            skills: 2,
+            iterations: 60,
+            lr: 0.1,
+            seed: 7,
+            ..PlanConfig::released()
+        };
         let plan = planner.plan(&s0, &goal, &cfg).unwrap();
         let m0 = plan.initial.iter().sum::<f32>() / 4.0;
         let m1 = plan.last.iter().sum::<f32>() / 4.0;
@@ -315,6 +477,131 @@ mod tests {
         assert_eq!(plan.skills.len(), 2);
         let again = planner.plan(&s0, &goal, &cfg).unwrap();
         assert_eq!(again.actions, plan.actions);
+    }
+
+    fn tiny_problem() -> (Tensor, Vec<[f32; 3]>) {
+        let mut rng = Pcg32::new(3, 0);
+        let s0 =
+            Tensor::from_vec((0..16).map(|_| rng.normal_f32()).collect::<Vec<f32>>(), (1, 16), &Device::Cpu)
+                .unwrap();
+        let goal: Vec<[f32; 3]> = (0..64)
+            .map(|_| [rng.range_f32(0.4, 0.6), rng.range_f32(0.0, 0.1), rng.range_f32(0.4, 0.6)])
+            .collect();
+        (s0, goal)
+    }
+
+    #[test]
+    fn frozen_weights_give_the_skills_the_same_gradient_bits() {
+        // Detaching the weights must only skip the weight gradients: the skills' gradient is the
+        // same bits as with the weights tracked (the planner's results do not change).
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let frozen = planner.frozen();
+        let (s0, goal) = tiny_problem();
+        let g = PlanGoal::new(&planner, &goal, 3, &Device::Cpu).unwrap();
+        let mut rng = Pcg32::new(5, 0);
+        let z = Var::from_tensor(
+            &Tensor::from_vec(
+                (0..3 * 2 * 8).map(|_| rng.normal_f32()).collect::<Vec<f32>>(),
+                (3, 2, 8),
+                &Device::Cpu,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let grad = |p: &Planner<'_>| -> (Vec<f32>, usize) {
+            let gs =
+                p.objective(&s0, z.as_tensor(), g.queries()).unwrap().sum_all().unwrap().backward().unwrap();
+            let dz = gs.get(z.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let weights = vm.all_vars().iter().filter(|v| gs.get(v.as_tensor()).is_some()).count();
+            (dz, weights)
+        };
+        let (tracked, tracked_weights) = grad(&planner);
+        let (fast, fast_weights) = grad(&frozen.planner());
+        assert!(tracked.iter().any(|&x| x != 0.0));
+        assert_eq!(fast, tracked);
+        assert!(tracked_weights > 0, "the tracked models give their weights gradients");
+        assert_eq!(fast_weights, 0, "the frozen models give no weight a gradient");
+    }
+
+    #[test]
+    fn early_stop_ends_a_plan_once_the_objective_flattens() {
+        let cfg = PlanConfig { tolerance: 0.01, window: 3, ..PlanConfig::default() };
+        assert!(!converged(&[5.0, 4.0, 3.0], &cfg), "not before a full window");
+        assert!(!converged(&[5.0, 4.0, 3.0, 2.0], &cfg), "fell by 60 % over the window");
+        assert!(converged(&[5.0, 4.0, 3.0, 2.99, 2.98, 2.975], &cfg), "fell by 0.8 % over the window");
+        assert!(!converged(&[5.0, 4.0, 3.0, 2.99, 2.98, 2.975], &PlanConfig { tolerance: 0.0, ..cfg }));
+        // On the tiny models: the early-stopped plan runs fewer iterations than the cap and ends
+        // within 2 % of the objective the full run reaches.
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let (s0, goal) = tiny_problem();
+        let full =
+            PlanConfig { candidates: 4, skills: 2, iterations: 400, seed: 7, ..PlanConfig::released() };
+        let stopped = PlanConfig { tolerance: 1e-3, window: 20, ..full };
+        let a = planner.plan(&s0, &goal, &full).unwrap();
+        let b = planner.plan(&s0, &goal, &stopped).unwrap();
+        std::println!(
+            "full {} its → {}; early stop {} its → {}",
+            a.history.len(),
+            a.last[a.best],
+            b.history.len(),
+            b.last[b.best]
+        );
+        assert_eq!(a.history.len(), 400);
+        assert!(b.history.len() < 400, "stopped after {}", b.history.len());
+        assert_eq!(b.history[..], a.history[..b.history.len()], "the same path until it stops");
+        assert!(b.last[b.best] <= 1.02 * a.last[a.best], "{} vs {}", b.last[b.best], a.last[a.best]);
+    }
+
+    #[test]
+    fn warm_started_replans_reach_the_cold_objective_in_fewer_iterations() {
+        // After executing the first skill of a plan (here: its latent, T(s0, z1)), a re-plan warm
+        // started from the plan's remaining skills reaches in 10 iterations an objective no worse
+        // than a cold re-plan reaches in 60.
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let (s0, goal) = tiny_problem();
+        let cold = PlanConfig { candidates: 4, skills: 3, iterations: 60, seed: 7, ..PlanConfig::released() };
+        let first = planner.plan(&s0, &goal, &cold).unwrap();
+        let z1 = Tensor::from_vec(first.skills[0].clone(), (1, 8), &Device::Cpu).unwrap();
+        let s1 = skill.dynamics.forward(&s0, &z1).unwrap();
+        let g = PlanGoal::new(&planner, &goal, 4, &Device::Cpu).unwrap();
+        let fast = planner.frozen();
+        let replan = PlanConfig { seed: 8, ..cold };
+        let cold_plan = fast.planner().plan_prepared(&s1, &g, &[], &replan).unwrap();
+        let warm_plan = fast
+            .planner()
+            .plan_prepared(&s1, &g, &first.skills[1..], &PlanConfig { iterations: 10, ..replan })
+            .unwrap();
+        let (c, w) = (cold_plan.last[cold_plan.best], warm_plan.last[warm_plan.best]);
+        std::println!("cold 60 its {c}, warm 10 its {w} (candidate {})", warm_plan.best);
+        assert_eq!(warm_plan.history.len(), 10);
+        assert!(w <= c, "warm {w} vs cold {c}");
+    }
+
+    #[cfg(feature = "rayon")]
+    #[test]
+    fn plans_are_the_same_bits_on_one_and_two_threads() {
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let (s0, goal) = tiny_problem();
+        let cfg = PlanConfig { candidates: 4, skills: 2, iterations: 30, seed: 7, ..PlanConfig::default() };
+        let on = |t: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+                .install(|| planner.plan(&s0, &goal, &cfg).unwrap())
+        };
+        let (one, two) = (on(1), on(2));
+        assert_eq!(one.history, two.history);
+        assert_eq!(one.actions, two.actions);
+        assert_eq!(one.skills, two.skills);
     }
 
     #[test]
@@ -348,10 +635,18 @@ mod tests {
         let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
         let oc = OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() };
         let cfg = ClosedLoopConfig {
-            plan: PlanConfig { candidates: 2, skills: 2, iterations: 3, lr: 0.1, seed: 4 },
+            plan: PlanConfig {
+                candidates: 2,
+                skills: 2,
+                iterations: 3,
+                lr: 0.1,
+                seed: 4,
+                ..PlanConfig::released()
+            },
             execute: 1,
             hand_points: 64,
             steps: Some(12),
+            ..ClosedLoopConfig::released()
         };
         let run = || {
             let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
@@ -363,7 +658,10 @@ mod tests {
         };
         let (rounds, acts, state) = run();
         // K = 10, one skill per round: plans at steps 0 and 10, the second one cut at the budget.
-        assert_eq!(rounds.iter().map(|r| (r.step, r.executed)).collect::<Vec<_>>(), [(0, 10), (10, 2)]);
+        assert_eq!(
+            rounds.iter().map(|r| (r.step, r.executed, r.iterations)).collect::<Vec<_>>(),
+            [(0, 10, 3), (10, 2, 3)]
+        );
         assert_eq!(acts.len(), 12);
         assert!(acts.iter().all(|a| a.len() == 26));
         // The second round planned from the re-observed scene: its actions are not the first plan's.

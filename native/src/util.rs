@@ -1,7 +1,9 @@
 //! Small helpers shared by the subcommands: atomic writes and progress bars.
 
-use std::io::Write;
+use std::io::{IsTerminal, Write};
 use std::path::Path;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
@@ -25,17 +27,136 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// A progress bar with the project's style, hidden when stderr is not a terminal.
-#[allow(dead_code)]
+/// Seconds between two plain progress lines when stderr is not a terminal.
+const PLAIN_EVERY: Duration = Duration::from_secs(5);
+
+/// A progress bar with the project's style on a terminal; when stderr is not one (logs, pipes), a
+/// plain line such as `plan 40/250 12s eta 65s` to stderr at most every [`PLAIN_EVERY`].
 pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
-    let pb = indicatif::ProgressBar::new(len);
+    if std::io::stderr().is_terminal() {
+        let pb = indicatif::ProgressBar::new(len);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        pb.set_message(what.to_string());
+        return pb;
+    }
+    let target = indicatif::ProgressDrawTarget::term_like_with_hz(
+        Box::new(PlainLines::new(std::io::stderr(), PLAIN_EVERY)),
+        1,
+    );
+    let pb = indicatif::ProgressBar::with_draw_target(Some(len), target);
     pb.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template("{msg} {pos}/{len} {elapsed} eta {eta}")
+            .expect("valid template"),
     );
     pb.set_message(what.to_string());
     pb
+}
+
+/// When the next line is due: at once the first time, then `every` after the last one written.
+#[derive(Debug)]
+struct Throttle {
+    every: Duration,
+    last: Option<Instant>,
+}
+
+impl Throttle {
+    fn due(&mut self, now: Instant) -> bool {
+        let due = self.last.is_none_or(|t| now.saturating_duration_since(t) >= self.every);
+        if due {
+            self.last = Some(now);
+        }
+        due
+    }
+}
+
+/// indicatif's drawing surface for non-terminals: keeps the text of the frame being drawn and writes
+/// it as one plain line when a frame is flushed and the [`Throttle`] says a line is due; cursor
+/// moves and clears are ignored.
+#[derive(Debug)]
+struct PlainLines<W: Write + Send + std::fmt::Debug> {
+    state: Mutex<(W, String, Throttle)>,
+}
+
+impl<W: Write + Send + std::fmt::Debug> PlainLines<W> {
+    fn new(out: W, every: Duration) -> Self {
+        Self { state: Mutex::new((out, String::new(), Throttle { every, last: None })) }
+    }
+
+    fn flush_at(&self, now: Instant) -> std::io::Result<()> {
+        let mut g = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let (out, line, throttle) = &mut *g;
+        let text = line.trim().to_string();
+        line.clear();
+        if !text.is_empty() && throttle.due(now) {
+            writeln!(out, "{text}")?;
+            out.flush()?;
+        }
+        Ok(())
+    }
+}
+
+impl<W: Write + Send + std::fmt::Debug> indicatif::TermLike for PlainLines<W> {
+    fn width(&self) -> u16 {
+        200
+    }
+    fn move_cursor_up(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_down(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_right(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_left(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn write_line(&self, s: &str) -> std::io::Result<()> {
+        self.write_str(s)
+    }
+    fn write_str(&self, s: &str) -> std::io::Result<()> {
+        let mut g = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if !g.1.is_empty() && !s.is_empty() {
+            g.1.push(' ');
+        }
+        g.1.push_str(s);
+        Ok(())
+    }
+    fn clear_line(&self) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn flush(&self) -> std::io::Result<()> {
+        self.flush_at(Instant::now())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plain_progress_lines_are_throttled() {
+        let t0 = Instant::now();
+        let mut th = Throttle { every: Duration::from_secs(5), last: None };
+        assert!(th.due(t0), "the first line is written at once");
+        assert!(!th.due(t0 + Duration::from_secs(1)));
+        assert!(!th.due(t0 + Duration::from_millis(4999)));
+        assert!(th.due(t0 + Duration::from_secs(5)));
+        assert!(!th.due(t0 + Duration::from_secs(9)), "counted from the last line written");
+        assert!(th.due(t0 + Duration::from_secs(10)));
+
+        let p = PlainLines::new(Vec::<u8>::new(), Duration::from_secs(5));
+        for (i, dt) in [0u64, 1, 2, 6, 7].into_iter().enumerate() {
+            indicatif::TermLike::write_str(&p, &format!("plan {i}/5")).unwrap();
+            p.flush_at(t0 + Duration::from_secs(dt)).unwrap();
+        }
+        let out = String::from_utf8(p.state.into_inner().unwrap().0).unwrap();
+        assert_eq!(out, "plan 0/5\nplan 3/5\n");
+    }
 }

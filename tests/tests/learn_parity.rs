@@ -126,7 +126,8 @@ fn run() -> Outputs {
         .map(|_| [rng.range_f32(0.35, 0.65), rng.range_f32(0.0, 0.15), rng.range_f32(0.35, 0.65)])
         .collect();
     let planner = Planner { vae: &m.vae, occupancy: &m.occupancy, skill: &m.skill };
-    let cfg = PlanConfig { candidates: 3, skills: 2, iterations: 5, lr: 0.1, seed: 7 };
+    let cfg =
+        PlanConfig { candidates: 3, skills: 2, iterations: 5, lr: 0.1, seed: 7, ..PlanConfig::released() };
     let plan = planner.plan(&s0, &goal, &cfg).expect("planning");
     // The action decoder alone on fixed skills [2, Z] and scene latents [2, K, S].
     let z: Vec<f32> = (0..2 * 8).map(|_| rng.normal_f32()).collect();

@@ -96,6 +96,18 @@ impl OccupancyDecoder {
         Ok(Self { cfg, fc_p, fc_c, blocks, fc_out })
     }
 
+    /// The same decoder with detached weights (shared storage): a backward pass through it computes
+    /// gradients for its inputs only (the planner optimises skills, not weights).
+    pub fn detached(&self) -> Self {
+        Self {
+            cfg: self.cfg,
+            fc_p: self.fc_p.detached(),
+            fc_c: self.fc_c.iter().map(Affine::detached).collect(),
+            blocks: self.blocks.iter().map(ResnetBlockFc::detached).collect(),
+            fc_out: self.fc_out.detached(),
+        }
+    }
+
     /// The configuration.
     pub fn config(&self) -> &OccupancyDecoderConfig {
         &self.cfg

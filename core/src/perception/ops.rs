@@ -260,6 +260,12 @@ impl ConvGemm {
 }
 
 impl ConvGemm {
+    /// The same layer with its weights detached from the autodiff graph (shared storage): a
+    /// backward pass through it computes no weight gradients (the planner optimises only skills).
+    pub fn detached(&self) -> Self {
+        Self { weight: self.weight.detach(), bias: self.bias.detach(), stride: self.stride }
+    }
+
     /// The convolution of `x` read through `dilate` (1: plain; 2: zeros inserted after every row and
     /// column, making this the stride-2 transposed convolution of [`UpConv3x3`]).
     fn conv(&self, x: &Tensor, dilate: usize) -> Result<Tensor> {
@@ -295,6 +301,11 @@ impl UpConv3x3 {
 }
 
 impl UpConv3x3 {
+    /// The same layer with detached weights (see [`ConvGemm::detached`]).
+    pub fn detached(&self) -> Self {
+        Self { conv: self.conv.detached() }
+    }
+
     /// The up-convolution followed by the rectifier with negative `slope` (0: ReLU), as one operation.
     pub fn forward_rectified(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
         self.up(x, Some(slope))
@@ -329,6 +340,11 @@ impl Affine {
     /// From a weight `[O, I]` and an optional bias `[O]`.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self { weight, bias }
+    }
+
+    /// The same layer with detached weights (see [`ConvGemm::detached`]).
+    pub fn detached(&self) -> Self {
+        Self { weight: self.weight.detach(), bias: self.bias.as_ref().map(Tensor::detach) }
     }
 }
 
@@ -382,6 +398,15 @@ impl ResnetBlockFc {
             Some(affine_no_bias(size_in, size_out, vb.pp("shortcut"))?)
         };
         Ok(Self { fc_0, fc_1, shortcut })
+    }
+
+    /// The same block with detached weights (see [`ConvGemm::detached`]).
+    pub fn detached(&self) -> Self {
+        Self {
+            fc_0: self.fc_0.detached(),
+            fc_1: self.fc_1.detached(),
+            shortcut: self.shortcut.as_ref().map(Affine::detached),
+        }
     }
 }
 

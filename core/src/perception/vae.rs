@@ -128,6 +128,21 @@ impl SceneVae {
         Ok(Self { cfg, enc, fc_mu, fc_logvar, fc_dec, dec, final_up, final_conv })
     }
 
+    /// The same VAE with detached weights (shared storage): a backward pass through it computes
+    /// gradients for its inputs only (the planner optimises skills, not weights).
+    pub fn detached(&self) -> Self {
+        Self {
+            cfg: self.cfg.clone(),
+            enc: self.enc.iter().map(ConvGemm::detached).collect(),
+            fc_mu: self.fc_mu.detached(),
+            fc_logvar: self.fc_logvar.detached(),
+            fc_dec: self.fc_dec.detached(),
+            dec: self.dec.iter().map(UpConv3x3::detached).collect(),
+            final_up: self.final_up.detached(),
+            final_conv: self.final_conv.detached(),
+        }
+    }
+
     /// The configuration.
     pub fn config(&self) -> &SceneVaeConfig {
         &self.cfg

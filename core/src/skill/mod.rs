@@ -116,6 +116,11 @@ impl Mlp {
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
+
+    /// The same MLP with detached weights (shared storage; no weight gradients in backward).
+    pub fn detached(&self) -> Self {
+        Self { layers: self.layers.iter().map(crate::perception::ops::Affine::detached).collect() }
+    }
 }
 
 impl Module for Mlp {
@@ -211,6 +216,11 @@ impl SkillDynamics {
         Ok(Self { mlp: Mlp::new(&sizes, vb)? })
     }
 
+    /// The same dynamics with detached weights (no weight gradients in backward).
+    pub fn detached(&self) -> Self {
+        Self { mlp: self.mlp.detached() }
+    }
+
     /// `[B, S]`, `[B, Z]` → `[B, S]`.
     pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
         self.mlp.forward(&Tensor::cat(&[state, z], 1)?)
@@ -230,6 +240,11 @@ impl ActionDecoder {
         sizes.extend(&cfg.decoder_hidden);
         sizes.push(cfg.act_dim);
         Ok(Self { mlp: Mlp::new(&sizes, vb)? })
+    }
+
+    /// The same decoder with detached weights (no weight gradients in backward).
+    pub fn detached(&self) -> Self {
+        Self { mlp: self.mlp.detached() }
     }
 
     /// `[M, S]`, `[M, Z]` → `[M, A]`.
@@ -303,6 +318,17 @@ impl SkillModel {
             decoder: ActionDecoder::new(&cfg, vb.pp("decoder"))?,
             cfg,
         })
+    }
+
+    /// The same model with the dynamics and the action decoder detached from the autodiff graph
+    /// (shared storage; what the planner differentiates through); the skill encoder is shared as is.
+    pub fn detached(&self) -> Self {
+        Self {
+            cfg: self.cfg.clone(),
+            encoder: self.encoder.clone(),
+            dynamics: self.dynamics.detached(),
+            decoder: self.decoder.detached(),
+        }
     }
 
     /// The configuration.

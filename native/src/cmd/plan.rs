@@ -41,24 +41,9 @@ pub struct Args {
     /// Environment steps to run (default: the task's horizon).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Candidate skill sequences J.
-    #[arg(long, default_value_t = 10)]
-    pub candidates: usize,
-    /// Skills per planned sequence.
-    #[arg(long, default_value_t = 5)]
-    pub skills: usize,
-    /// Skills executed before re-planning (M).
-    #[arg(long, default_value_t = 1)]
-    pub execute: usize,
-    /// Adam iterations per plan.
-    #[arg(long, default_value_t = 1000)]
-    pub iterations: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 0.1)]
-    pub lr: f64,
-    /// Goal points used by the planner (a seeded subsample).
-    #[arg(long, default_value_t = 1024)]
-    pub goal_points: usize,
+    /// The planner's settings.
+    #[command(flatten)]
+    pub planner: PlannerArgs,
     /// Points per cloud for the score (seeded subsample; 0 = all particles).
     #[arg(long, default_value_t = 3000)]
     pub score_points: usize,
@@ -68,6 +53,68 @@ pub struct Args {
     /// Output trajectory `.npz`.
     #[arg(short, long)]
     pub output: PathBuf,
+}
+
+/// The planner's settings, shared by `dexdeform plan` and `dexdeform bench plan`. The defaults are
+/// `ClosedLoopConfig::default()` (fast: warm-started re-plans, early stop). The released planner is
+/// `--iterations 1000 --replan-iterations 1000 --tolerance 0 --no-warm-start` (J = 10, 5 skills,
+/// one skill executed per plan, lr 0.1 are the defaults of both).
+#[derive(clap::Args, Clone, Debug)]
+pub struct PlannerArgs {
+    /// Candidate skill sequences J (released: 10).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.candidates)]
+    pub candidates: usize,
+    /// Skills per planned sequence (released: 5).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.skills)]
+    pub skills: usize,
+    /// Skills executed before re-planning (M; released: 1).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().execute)]
+    pub execute: usize,
+    /// Most Adam iterations of the first (cold) plan (released: 1000 for every plan).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.iterations)]
+    pub iterations: usize,
+    /// Most Adam iterations of a warm-started re-plan (released: no warm start, 1000).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().replan_iterations.unwrap_or(ClosedLoopConfig::default().plan.iterations))]
+    pub replan_iterations: usize,
+    /// Early stop: end a plan once the mean objective fell by less than this fraction over the last
+    /// `--window` iterations (0: never; released: 0).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.tolerance)]
+    pub tolerance: f64,
+    /// Iterations over which `--tolerance` is judged.
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.window)]
+    pub window: usize,
+    /// Start every re-plan from fresh N(0, I) skills only (the released planner) instead of
+    /// warm-starting one candidate from the previous plan's remaining skills.
+    #[arg(long)]
+    pub no_warm_start: bool,
+    /// Adam learning rate (released: 0.1).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.lr)]
+    pub lr: f64,
+    /// Goal points used by the planner (a seeded subsample).
+    #[arg(long, default_value_t = 1024)]
+    pub goal_points: usize,
+}
+
+impl PlannerArgs {
+    /// The closed-loop configuration these flags ask for.
+    pub fn config(&self, seed: u64, hand_points: usize, steps: Option<usize>) -> ClosedLoopConfig {
+        ClosedLoopConfig {
+            plan: PlanConfig {
+                candidates: self.candidates,
+                skills: self.skills,
+                iterations: self.iterations,
+                lr: self.lr,
+                seed,
+                tolerance: self.tolerance,
+                window: self.window,
+            },
+            execute: self.execute,
+            hand_points,
+            steps,
+            warm_start: !self.no_warm_start,
+            replan_iterations: Some(self.replan_iterations),
+        }
+    }
 }
 
 /// The goal points of a `.ply` file or a trajectory (recorded: its final state, and its variant;
@@ -120,21 +167,10 @@ pub fn run(a: Args) -> Result<()> {
     let (goal_all, goal_variant) = goal_points(&a.goal)?;
     let mut rng = Pcg32::new(a.seed, 1);
     let goal: Vec<[f32; 3]> =
-        (0..a.goal_points).map(|_| goal_all[rng.below(goal_all.len() as u32) as usize]).collect();
+        (0..a.planner.goal_points).map(|_| goal_all[rng.below(goal_all.len() as u32) as usize]).collect();
     env.set_goal(Some(goal_all))?;
     let d0 = env.score()?;
-    let cfg = ClosedLoopConfig {
-        plan: PlanConfig {
-            candidates: a.candidates,
-            skills: a.skills,
-            iterations: a.iterations,
-            lr: a.lr,
-            seed: a.seed,
-        },
-        execute: a.execute,
-        hand_points: learn::HAND_POINTS_PER_HAND,
-        steps: a.steps,
-    };
+    let cfg = a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps);
     let planner = Planner { vae: &vae, occupancy: &perc.decoder, skill: &skill };
     let oc = crate::cmd::train::occupancy_config();
     // The variant label: the goal demonstration's, else the task's first.

@@ -4,6 +4,7 @@ pub mod emd;
 pub mod env;
 pub mod learn;
 pub mod mpm;
+pub mod plan;
 
 /// Which benchmark to run.
 #[derive(clap::Subcommand)]
@@ -16,6 +17,8 @@ pub enum Bench {
     Env(env::Args),
     /// One training step of each learning model at its default size, single-threaded.
     Learn(learn::Args),
+    /// One closed-loop plan of a task's horizon, and one planner iteration split into its parts.
+    Plan(plan::Args),
 }
 
 /// Run the chosen benchmark.
@@ -25,5 +28,6 @@ pub fn run(b: Bench) -> anyhow::Result<()> {
         Bench::Emd(a) => emd::run(a),
         Bench::Learn(a) => learn::run(a),
         Bench::Env(a) => env::run(a),
+        Bench::Plan(a) => plan::run(a),
     }
 }
