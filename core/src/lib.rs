@@ -17,6 +17,8 @@ compile_error!("feature `rayon` needs feature `std`");
 #[cfg(all(feature = "learn", not(feature = "std")))]
 compile_error!("feature `learn` needs feature `std`");
 
+#[cfg(feature = "learn")]
+pub mod bc;
 pub mod digest;
 pub mod geom;
 pub mod hand;

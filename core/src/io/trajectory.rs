@@ -47,6 +47,11 @@ pub enum Source {
     Planned,
     /// Optimised from scratch (TrajOpt baseline).
     Trajopt,
+    /// Found by DexDeform's exploration (Algorithm 2): planned toward an augmented goal, refined
+    /// through the simulator and accepted; its goal, round and score are in `parameters`.
+    Explored,
+    /// Rolled out by a behaviour-cloning policy.
+    Cloned,
 }
 
 /// Metadata of a trajectory.

@@ -1,137 +1,559 @@
-//! `dexdeform eval`: a method on a task's evaluation goals, scored as the paper does — normalized
-//! improvement of the Sinkhorn distance, mean ± std over the goals — written as JSON and as a
-//! markdown table.
+//! `dexdeform eval`: one method on a task's evaluation goals under one protocol, the paper's
+//! (Table 1): the task's full horizon in the task's full scene (every particle), goals = final
+//! shapes of held-out demonstrations, score = normalized improvement of the Sinkhorn distance on all
+//! particles, mean ± std over the goals. Methods:
+//! - `dexdeform`: closed-loop planning in skill space (Algorithm 1) with the model after exploration
+//!   (`dexdeform explore`), then the executed actions refined through the differentiable simulator;
+//! - `skill-only`: the same planning with the model trained on the demonstrations alone, no refinement;
+//! - `nn-trajopt`: the demonstration whose final shape is nearest the goal, refined;
+//! - `trajopt`: refinement from zero actions with the Sinkhorn loss alone (the paper's TrajOpt);
+//!   `trajopt-contact` adds the fingertip contact term (our variant, not the paper's);
+//! - `bc`: a goal-conditioned point-cloud policy trained on the demonstrations, rolled out closed loop.
+//!
+//! Gradients of the refinement are taken in a scene of `--refine-particles` per object (the budget's
+//! reduction, written into the JSON); the refined actions are replayed and scored in the full scene.
+//! One outcome file per goal, keyed by the goal file's content and the settings: a rerun resumes
+//! what is the same, and redoes a goal whose file changed.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use dexdeform_core::io::trajectory::Source;
+use dexdeform_core::perception::ScenePerception;
+use dexdeform_core::perception::SceneVae;
+use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, Planner};
+use dexdeform_core::rng::Pcg32;
+use dexdeform_core::skill::SkillModel;
+use dexdeform_core::task::{Env, TaskKind};
 
-use super::{goals, trajopt};
+use super::protocol::{self, RefineParams, Score};
+use super::{goals, traj};
+use crate::learn;
+
+/// The methods of the paper's Table 1 that `eval` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Plan with the explored skill model, then refine through the simulator.
+    Dexdeform,
+    /// Plan with the skill model trained on the demonstrations; no refinement.
+    SkillOnly,
+    /// Refine the demonstration whose final shape is nearest the goal.
+    NnTrajopt,
+    /// Refine zero actions with the Sinkhorn loss alone (the paper's TrajOpt).
+    Trajopt,
+    /// TrajOpt with the fingertip contact term (a variant of ours).
+    TrajoptContact,
+    /// Behaviour cloning: a goal-conditioned point-cloud policy, closed loop.
+    Bc,
+}
+
+impl Method {
+    /// The name used on the command line and in file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Dexdeform => "dexdeform",
+            Method::SkillOnly => "skill-only",
+            Method::NnTrajopt => "nn-trajopt",
+            Method::Trajopt => "trajopt",
+            Method::TrajoptContact => "trajopt-contact",
+            Method::Bc => "bc",
+        }
+    }
+
+    fn refines(self) -> bool {
+        matches!(self, Method::Dexdeform | Method::NnTrajopt | Method::Trajopt | Method::TrajoptContact)
+    }
+
+    fn learned(self) -> bool {
+        matches!(self, Method::Dexdeform | Method::SkillOnly | Method::Bc)
+    }
+}
+
+pub use super::plan::PlannerArgs;
+
+/// The refinement's settings on the command line.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RefineArgs {
+    /// Adam iterations of the refinement through the simulator.
+    #[arg(long, default_value_t = 10)]
+    pub refine_iterations: usize,
+    /// Adam learning rate of the refinement (default: 0.1 from zero actions, as PlasticineLab's
+    /// TrajOpt; 0.01 from planned or demonstrated actions, which a large step would undo).
+    #[arg(long)]
+    pub refine_lr: Option<f32>,
+    /// Particles per object of the scene the refinement's gradients are taken in (0: the task's).
+    #[arg(long, default_value_t = 1000)]
+    pub refine_particles: usize,
+    /// Points per cloud of the refinement's Sinkhorn loss.
+    #[arg(long, default_value_t = 3000)]
+    pub loss_points: usize,
+}
+
+impl RefineArgs {
+    /// The refinement parameters; `from_zero` picks the learning-rate default.
+    pub fn params(&self, from_zero: bool, contact: f64) -> RefineParams {
+        RefineParams {
+            iterations: self.refine_iterations,
+            lr: self.refine_lr.unwrap_or(if from_zero { 0.1 } else { 0.01 }),
+            particles: (self.refine_particles > 0).then_some(self.refine_particles),
+            loss_points: self.loss_points,
+            contact,
+        }
+    }
+}
 
 /// Arguments of `dexdeform eval`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Method: `trajopt` (the baseline from zero actions).
-    #[arg(long, default_value = "trajopt")]
-    pub method: String,
+    /// Method.
+    #[arg(long, value_enum, default_value_t = Method::Trajopt)]
+    pub method: Method,
     /// Task.
     #[arg(long)]
     pub task: String,
-    /// Folder of goals made by `dexdeform goals` (made there with defaults when it has none).
+    /// Folder of goals made by `dexdeform goals` (`goals.json`; made there with the defaults — 5
+    /// held-out demonstrations from index 1000 — when it has none).
     #[arg(long)]
     pub goals: PathBuf,
-    /// Adam iterations per goal.
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 0.1)]
-    pub lr: f32,
-    /// Particles per object (default: the task's).
+    /// Run folder of the learned methods: trained perception, vae and skill stages (dexdeform: the
+    /// `model/` of an exploration; skill-only: the run trained on the demonstrations), or a `bc` stage.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Demonstrations for `nn-trajopt` (default: the data folder the `--model` run was trained on).
+    #[arg(long)]
+    pub demos: Option<PathBuf>,
+    /// Particles per object of the evaluation scene (default: the task's full counts).
     #[arg(long)]
     pub particles: Option<usize>,
-    /// Environment steps optimised from zero actions (default: the task's horizon).
+    /// Environment steps (default: the task's horizon).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// TrajOpt's loss on the final particles: `sinkhorn` or `shape` (see `dexdeform trajopt`).
-    #[arg(long, default_value = "sinkhorn")]
-    pub loss: String,
-    /// Weight of TrajOpt's fingertip contact term (0 = the shape loss alone).
-    #[arg(long, default_value_t = 1.0)]
-    pub contact: f64,
+    /// Seed of the planner's and the policy's subsamples and initial skills.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub planner: PlannerArgs,
+    #[command(flatten)]
+    pub refine: RefineArgs,
     /// Output folder.
     #[arg(short, long)]
     pub output: PathBuf,
 }
 
+/// One goal's result.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct GoalOutcome {
+    /// The method's final score (all particles of the evaluation scene).
+    pub score: Score,
+    /// Before refinement (the planned, nearest or zero actions replayed), for refining methods.
+    pub before_refinement: Option<Score>,
+    /// Refinement loss before and after (the Sinkhorn loss in the refinement scene).
+    pub refinement_loss: Option<[f64; 2]>,
+    /// The demonstration the nearest-neighbour method started from.
+    pub nearest: Option<PathBuf>,
+    /// Seconds this goal took.
+    pub wall_s: f64,
+    /// The executed trajectory.
+    pub trajectory: PathBuf,
+}
+
+/// The trained models a learned method plans with.
+pub struct SkillModels {
+    /// Scene encoder + occupancy decoder.
+    pub perception: ScenePerception,
+    /// Scene VAE.
+    pub vae: SceneVae,
+    /// Skill model.
+    pub skill: SkillModel,
+}
+
+impl SkillModels {
+    /// Load a run folder's stages, checking that its action decoder fits `kind`.
+    pub fn load(run: &Path, kind: TaskKind) -> Result<Self> {
+        for stage in ["perception", "vae", "skill"] {
+            let f = run.join(format!("{stage}.safetensors"));
+            anyhow::ensure!(
+                f.is_file(),
+                "{}: no trained `{stage}` stage ({} is missing; run `dexdeform train {stage}`)",
+                run.display(),
+                f.display()
+            );
+        }
+        let (perception, vae, skill) = super::plan::load_models(run, &Device::Cpu)?;
+        let dim = kind.spec().action_dim();
+        anyhow::ensure!(
+            skill.config().act_dim == dim,
+            "{}: the skill model decodes {} action values, task {} needs {dim}",
+            run.join("skill.safetensors").display(),
+            skill.config().act_dim,
+            kind.name()
+        );
+        Ok(Self { perception, vae, skill })
+    }
+}
+
+/// Plan toward `goal` in closed loop (Algorithm 1) from `env`'s current state; returns the executed
+/// actions, flattened. The planner scores a seeded subsample of `goal_points` goal points.
+pub fn plan_episode(
+    env: &mut Env<64>,
+    models: &SkillModels,
+    goal: &[[f32; 3]],
+    goal_points: usize,
+    cfg: &ClosedLoopConfig,
+    seed: u64,
+) -> Result<Vec<f32>> {
+    let mut rng = Pcg32::new(seed, 1);
+    let sub: Vec<[f32; 3]> = (0..goal_points).map(|_| goal[rng.below(goal.len() as u32) as usize]).collect();
+    let planner = Planner { vae: &models.vae, occupancy: &models.perception.decoder, skill: &models.skill };
+    let oc = super::train::occupancy_config();
+    let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
+    let pb = crate::util::progress(total as u64, "plan");
+    let mut actions = Vec::with_capacity(total * env.action_dim());
+    closed_loop(env, &models.perception.encoder, &planner, &sub, &oc, cfg, &mut |_, a| {
+        actions.extend_from_slice(a);
+        pb.inc(1);
+    })?;
+    pb.finish_and_clear();
+    Ok(actions)
+}
+
+/// The recorded demonstrations of `kind` in `dir` (its `*.npz` trajectory files), with their final
+/// particles.
+pub fn demonstrations(
+    dir: &Path,
+    kind: TaskKind,
+) -> Result<Vec<(PathBuf, dexdeform_core::io::trajectory::Trajectory)>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("listing demonstrations in {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "npz") && p.is_file())
+        .collect();
+    files.sort();
+    let mut out = Vec::new();
+    for f in files {
+        let t = traj::read(&f)?;
+        protocol::actions_of(&t, kind, &f)?;
+        out.push((f, t));
+    }
+    anyhow::ensure!(!out.is_empty(), "{}: no demonstrations (*.npz) of task {}", dir.display(), kind.name());
+    Ok(out)
+}
+
+/// Points per cloud when choosing the nearest demonstration (a selection, not a score).
+const NEAREST_POINTS: usize = 2000;
+
+/// The demonstration whose final shape is nearest `goal` (Sinkhorn on seeded subsamples).
+pub fn nearest<'a>(
+    demos: &'a [(PathBuf, dexdeform_core::io::trajectory::Trajectory)],
+    goal: &[[f32; 3]],
+) -> Result<&'a (PathBuf, dexdeform_core::io::trajectory::Trajectory)> {
+    let sp = dexdeform_core::metric::sinkhorn::SinkhornParams::default();
+    let mut best: Option<(f64, usize)> = None;
+    for (i, (_, t)) in demos.iter().enumerate() {
+        let d = dexdeform_core::metric::sinkhorn::score_against(&t.final_state.x, goal, NEAREST_POINTS, &sp)?;
+        if best.is_none_or(|b| d < b.0) {
+            best = Some((d, i));
+        }
+    }
+    Ok(&demos[best.context("no demonstrations")?.1])
+}
+
+/// The goals of a `goals.json`, checked against `kind`.
+pub fn read_goals(dir: &Path, kind: TaskKind) -> Result<Vec<goals::Goal>> {
+    let index = dir.join("goals.json");
+    let bytes = std::fs::read(&index).with_context(|| format!("reading {}", index.display()))?;
+    let list: Vec<goals::Goal> =
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", index.display()))?;
+    anyhow::ensure!(!list.is_empty(), "{}: no goals", index.display());
+    for g in &list {
+        anyhow::ensure!(
+            g.task == kind.name(),
+            "{}: goal {} is of task {}, not {}",
+            index.display(),
+            g.file.display(),
+            g.task,
+            kind.name()
+        );
+        anyhow::ensure!(
+            g.demonstration >= goals::FIRST_HELD_OUT,
+            "{}: goal {} comes from demonstration {}, a training index (held-out goals start at {})",
+            index.display(),
+            g.file.display(),
+            g.demonstration,
+            goals::FIRST_HELD_OUT
+        );
+    }
+    Ok(list)
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    (mean, (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n).sqrt())
+}
+
 /// Run `dexdeform eval`.
 pub fn run(a: Args) -> Result<()> {
-    if a.method != "trajopt" {
-        bail!("method {:?} is not available (available: trajopt)", a.method);
-    }
-    let index = a.goals.join("goals.json");
-    let list: Vec<goals::Goal> = if index.exists() {
-        let bytes = std::fs::read(&index).with_context(|| format!("reading {}", index.display()))?;
-        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", index.display()))?
-    } else {
+    evaluate(&a).map(|_| ())
+}
+
+/// Evaluate and write the per-goal files, `eval_<method>_<task>.json` and `.md`; returns the JSON.
+pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
+    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let m = a.method;
+    if !a.goals.join("goals.json").exists() {
         goals::make(&goals::Args {
             task: a.task.clone(),
             variant: None,
             count: 5,
-            first: 1000,
+            first: goals::FIRST_HELD_OUT,
             translate: 0.0,
             rotate: 0.0,
             particles: a.particles,
             output: a.goals.clone(),
-        })?
+        })?;
+    }
+    let list = read_goals(&a.goals, kind)?;
+    // Everything a method needs is loaded and checked before the first goal runs.
+    let models = match m {
+        Method::Dexdeform | Method::SkillOnly => {
+            let run = a.model.as_ref().with_context(|| format!("--method {} needs --model RUN", m.name()))?;
+            Some(SkillModels::load(run, kind)?)
+        }
+        _ => None,
+    };
+    let bc = match m {
+        Method::Bc => {
+            let run = a.model.as_ref().context("--method bc needs --model RUN (with a trained bc stage)")?;
+            Some(super::bc::load(run)?)
+        }
+        _ => None,
+    };
+    let demos = match m {
+        Method::NnTrajopt => {
+            let dir = match (&a.demos, &a.model) {
+                (Some(d), _) => d.clone(),
+                (None, Some(run)) => PathBuf::from(
+                    learn::read_config(run)?
+                        .get("skill")
+                        .and_then(|s| s.get("data"))
+                        .and_then(|d| d.as_str())
+                        .with_context(|| {
+                            format!(
+                                "{}: no skill.data to find the demonstrations; pass --demos",
+                                run.display()
+                            )
+                        })?,
+                ),
+                (None, None) => {
+                    bail!("--method nn-trajopt needs --demos DIR (or --model RUN trained on them)")
+                }
+            };
+            Some(demonstrations(&dir, kind)?)
+        }
+        _ => None,
     };
     std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
-    let mut rows = Vec::new();
-    // Each goal's outcome is kept beside its trajectory with the settings that made it: a rerun with
-    // the same settings resumes after the last finished goal.
+    let probe = a.output.join(".writable");
+    crate::util::write_atomic(&probe, b"")?;
+    std::fs::remove_file(&probe).ok();
+    let contact = if m == Method::TrajoptContact { 1.0 } else { 0.0 };
+    let rp = a.refine.params(matches!(m, Method::Trajopt | Method::TrajoptContact), contact);
+    let mut env = protocol::scene(kind, a.particles, protocol::SCENE_SEED)?;
+    let steps = a.steps.unwrap_or(env.horizon()).min(env.horizon());
+    let dim = env.action_dim();
+    let model_digest = match &a.model {
+        Some(run) if m.learned() => {
+            let f = if m == Method::Bc { "bc.safetensors" } else { "skill.safetensors" };
+            Some(protocol::file_digest(&run.join(f))?)
+        }
+        _ => None,
+    };
     let settings = serde_json::json!({
-        "method": a.method, "task": a.task, "iterations": a.iterations, "lr": a.lr, "steps": a.steps,
-        "contact": a.contact, "loss": a.loss, "particles": a.particles,
+        "method": m.name(),
+        "task": kind.name(),
+        "particles_per_object": a.particles,
+        "particles": env.particles().len(),
+        "steps": steps,
+        "seed": a.seed,
+        "scene_seed": protocol::SCENE_SEED,
+        "score": "Sinkhorn divergence (p = 1, blur 1e-4) on all particles of the final shape and all goal points",
+        "planner": if matches!(m, Method::Dexdeform | Method::SkillOnly) {
+            serde_json::to_value(a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, Some(steps)))?
+        } else { serde_json::Value::Null },
+        "planner_goal_points": a.planner.goal_points,
+        "refinement": if m.refines() { serde_json::to_value(rp)? } else { serde_json::Value::Null },
+        "model": a.model.as_ref().filter(|_| m.learned()).map(|p| p.display().to_string()),
+        "model_digest": model_digest,
     });
+    let start = Instant::now();
+    let mut rows = Vec::new();
     for (k, g) in list.iter().enumerate() {
-        let done = a.output.join(format!("{}_{}_{k:02}_outcome.json", a.method, a.task));
-        let previous: Option<trajopt::Outcome> = std::fs::read(&done)
+        let goal = super::trajopt::read_goal(&g.file)?;
+        let key = serde_json::json!({ "goal_digest": protocol::file_digest(&g.file)?, "settings": settings });
+        // Compared with the stored key after the same trip through JSON text (floats parse back
+        // exactly only then).
+        let key: serde_json::Value = serde_json::from_str(&key.to_string())?;
+        let stem = format!("{}_{}_{k:02}", m.name(), kind.name());
+        let done = a.output.join(format!("{stem}.json"));
+        let previous: Option<GoalOutcome> = std::fs::read(&done)
             .ok()
             .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-            .filter(|v| v["settings"] == settings && v["goal"] == serde_json::json!(g.file))
+            .filter(|v| v["key"] == key)
             .and_then(|v| serde_json::from_value(v["outcome"].clone()).ok());
         let o = match previous {
             Some(o) => {
-                println!("goal {k}: already done ({})", done.display());
+                eprintln!("goal {k}: already done with the same goal and settings ({})", done.display());
                 o
             }
             None => {
-                let o = trajopt::optimise(&trajopt::Args {
-                    task: a.task.clone(),
-                    goal: g.file.clone(),
-                    init: None,
-                    steps: a.steps,
-                    iterations: a.iterations,
-                    lr: a.lr,
-                    contact: a.contact,
-                    loss: a.loss.clone(),
-                    particles: a.particles,
-                    seed: Some(0),
-                    output: a.output.join(format!("{}_{}_{k:02}.npz", a.method, a.task)),
-                })?;
-                let rec = serde_json::json!({ "settings": settings, "goal": g.file, "outcome": o });
+                eprintln!("goal {k}/{}: {} on {}", list.len(), m.name(), g.file.display());
+                let t0 = Instant::now();
+                let traj_path = a.output.join(format!("{stem}.npz"));
+                let params = serde_json::json!({ "method": m.name(), "goal": g.file, "settings": settings });
+                let source = match m {
+                    Method::Dexdeform | Method::SkillOnly => Source::Planned,
+                    Method::Bc => Source::Cloned,
+                    Method::NnTrajopt => Source::Refined,
+                    Method::Trajopt | Method::TrajoptContact => Source::Trajopt,
+                };
+                // The actions before refinement.
+                let (init, nearest_file) = match m {
+                    Method::Dexdeform | Method::SkillOnly => {
+                        env.reset(protocol::SCENE_SEED)?;
+                        let cfg = a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, Some(steps));
+                        let models = models.as_ref().expect("loaded");
+                        (plan_episode(&mut env, models, &goal, a.planner.goal_points, &cfg, a.seed)?, None)
+                    }
+                    Method::Bc => {
+                        env.reset(protocol::SCENE_SEED)?;
+                        let policy = bc.as_ref().expect("loaded");
+                        let acts = super::bc::rollout_steps(
+                            &mut env,
+                            policy,
+                            &goal,
+                            a.seed,
+                            Some(steps),
+                            &mut |_, _| {},
+                        )?;
+                        (acts.concat(), None)
+                    }
+                    Method::NnTrajopt => {
+                        let (f, t) = nearest(demos.as_ref().expect("loaded"), &goal)?;
+                        eprintln!("goal {k}: nearest demonstration {}", f.display());
+                        let mut acts = t.actions.clone();
+                        acts.resize(steps * dim, 0.0);
+                        (acts, Some(f.clone()))
+                    }
+                    Method::Trajopt | Method::TrajoptContact => (vec![0.0; steps * dim], None),
+                };
+                let (before, _) = protocol::replay(
+                    &mut env,
+                    protocol::SCENE_SEED,
+                    &init,
+                    &goal,
+                    &g.variant,
+                    source,
+                    params.clone(),
+                )?;
+                let (score, loss, t) = if m.refines() {
+                    let pb = crate::util::progress(rp.iterations as u64, "refine");
+                    let (acts, hist) =
+                        protocol::refine(kind, protocol::SCENE_SEED, &goal, &init, &rp, |it| {
+                            pb.set_message(format!("loss {:.4}", it.loss));
+                            pb.inc(1);
+                        })?;
+                    pb.finish_and_clear();
+                    let (s, t) = protocol::replay(
+                        &mut env,
+                        protocol::SCENE_SEED,
+                        &acts,
+                        &goal,
+                        &g.variant,
+                        source,
+                        params,
+                    )?;
+                    let best = hist.iter().map(|h| h.shape_loss).fold(f64::INFINITY, f64::min);
+                    (s, hist.first().map(|h| [h.shape_loss, best]), t)
+                } else {
+                    let (s, t) = protocol::replay(
+                        &mut env,
+                        protocol::SCENE_SEED,
+                        &init,
+                        &goal,
+                        &g.variant,
+                        source,
+                        params,
+                    )?;
+                    (s, None, t)
+                };
+                traj::write(&traj_path, &t)?;
+                let o = GoalOutcome {
+                    score,
+                    before_refinement: m.refines().then_some(before),
+                    refinement_loss: loss,
+                    nearest: nearest_file,
+                    wall_s: t0.elapsed().as_secs_f64(),
+                    trajectory: traj_path,
+                };
+                let rec = serde_json::json!({ "key": key, "goal": g, "outcome": o });
                 crate::util::write_atomic(&done, &serde_json::to_vec_pretty(&rec)?)?;
                 o
             }
         };
-        println!("goal {k}: normalized improvement {:.3}", o.normalized_improvement);
-        rows.push((g.file.clone(), o));
+        println!(
+            "goal {k}: normalized improvement {:.3} (d0 {:.4} → {:.4}){}",
+            o.score.normalized_improvement,
+            o.score.d0,
+            o.score.d_final,
+            o.before_refinement
+                .as_ref()
+                .map_or(String::new(), |b| format!("; before refinement {:.3}", b.normalized_improvement))
+        );
+        rows.push((g.clone(), o));
     }
-    let v: Vec<f64> = rows.iter().map(|r| r.1.normalized_improvement).collect();
-    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let std = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let v: Vec<f64> = rows.iter().map(|r| r.1.score.normalized_improvement).collect();
+    let (mean, std) = mean_std(&v);
     let json = serde_json::json!({
-        "settings": settings,
+        "method": m.name(),
+        "task": kind.name(),
         "normalized_improvement": { "mean": mean, "std": std, "per_goal": v },
+        "settings": settings,
         "goals": rows.iter().map(|r| &r.0).collect::<Vec<_>>(),
-        "runs": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),
+        "outcomes": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),
+        "wall_s": rows.iter().map(|r| r.1.wall_s).sum::<f64>(),
+        "wall_s_this_run": start.elapsed().as_secs_f64(),
+        "git_commit": protocol::git_commit(),
     });
-    let jp = a.output.join(format!("eval_{}_{}.json", a.method, a.task));
+    let jp = a.output.join(format!("eval_{}_{}.json", m.name(), kind.name()));
     crate::util::write_atomic(&jp, &serde_json::to_vec_pretty(&json)?)?;
     let md = format!(
-        "| method | {task} |\n|---|---|\n| {m} | {mean:.3} ± {std:.3} |\n\n{n} goals; {it} Adam iterations \
-         each, lr {lr}, loss {loss}, contact weight {c}, {steps} steps, {parts} particles per object.\n",
-        task = a.task,
-        m = a.method,
+        "| method | {task} |\n|---|---|\n| {name} | {mean:.3} ± {std:.3} |\n\n{n} goals; {steps} steps; {parts} \
+         particles scored (all of them){refine}.\n",
+        task = kind.name(),
+        name = m.name(),
         n = v.len(),
-        it = a.iterations,
-        lr = a.lr,
-        loss = a.loss,
-        c = a.contact,
-        steps = a.steps.map_or("the horizon's".to_string(), |s| s.to_string()),
-        parts = a.particles.map_or("the task's".to_string(), |s| s.to_string()),
+        parts = env.particles().len(),
+        refine = if m.refines() {
+            format!(
+                "; refinement: {} Adam iterations, lr {}, gradients at {} particles per object, Sinkhorn loss on \
+                 {}-point subsamples, contact weight {}",
+                rp.iterations,
+                rp.lr,
+                rp.particles.map_or("the task's".into(), |p| p.to_string()),
+                rp.loss_points,
+                rp.contact
+            )
+        } else {
+            String::new()
+        },
     );
-    let mp = a.output.join(format!("eval_{}_{}.md", a.method, a.task));
+    let mp = a.output.join(format!("eval_{}_{}.md", m.name(), kind.name()));
     crate::util::write_atomic(&mp, md.as_bytes())?;
     println!("{md}wrote {} and {}", jp.display(), mp.display());
-    Ok(())
+    Ok(json)
 }

@@ -12,6 +12,10 @@ use dexdeform_core::task::demo::{self, Script};
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
 use glam::{Quat, Vec3};
 
+/// Demonstration indices from this one on are never used for training: evaluation goals come from
+/// them.
+pub const FIRST_HELD_OUT: u64 = 1000;
+
 /// Arguments of `dexdeform goals`.
 #[derive(clap::Args)]
 pub struct Args {
@@ -24,8 +28,8 @@ pub struct Args {
     /// Number of goals.
     #[arg(long, default_value_t = 5)]
     pub count: u64,
-    /// First held-out demonstration index.
-    #[arg(long, default_value_t = 1000)]
+    /// First held-out demonstration index (at least 1000: lower indices are training demonstrations).
+    #[arg(long, default_value_t = FIRST_HELD_OUT)]
     pub first: u64,
     /// Largest augmentation translation in x and z (simulation units); 0 = none.
     #[arg(long, default_value_t = 0.0)]
@@ -75,6 +79,22 @@ pub fn augment(points: &[[f32; 3]], tx: f32, tz: f32, angle: f32) -> Vec<[f32; 3
 pub fn make(a: &Args) -> Result<Vec<Goal>> {
     let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
     let variant = a.variant.clone().unwrap_or_else(|| kind.variants()[0].to_string());
+    anyhow::ensure!(
+        kind.variants().contains(&variant.as_str()),
+        "task {} has no variant {variant:?} (variants: {:?})",
+        a.task,
+        kind.variants()
+    );
+    anyhow::ensure!(
+        a.first >= FIRST_HELD_OUT && a.first.checked_add(a.count).is_some(),
+        "--first {}: held-out demonstrations start at index {FIRST_HELD_OUT} (lower ones are training \
+         indices) and --first + --count must not overflow",
+        a.first
+    );
+    anyhow::ensure!(a.count > 0 && a.count <= 10_000, "--count {}: expected 1 to 10000 goals", a.count);
+    for (name, v) in [("--translate", a.translate), ("--rotate", a.rotate)] {
+        anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} {v}: expected a finite value ≥ 0");
+    }
     std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
     let mut env =
         Env::<64>::new(kind, EnvParams { particles_per_object: a.particles, ..Default::default() })?;

@@ -1,5 +1,5 @@
-//! `dexdeform train perception|vae|skill`: train the scene model, the scene VAE and the skill model
-//! into one run folder (RUN/config.json, RUN/<stage>.safetensors, RUN/<stage>-loss.png,
+//! `dexdeform train perception|vae|skill|bc`: train the scene model, the scene VAE, the skill model
+//! and the behaviour-cloning baseline into one run folder (RUN/config.json, RUN/<stage>.safetensors, RUN/<stage>-loss.png,
 //! RUN/<stage>-history.json). Checkpoints are atomic and hold the Adam state, batches depend only on
 //! (seed, step), so `--resume` after a kill continues exactly from the last checkpoint.
 
@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
+use dexdeform_core::bc::{self, BcConfig, BcInput, BcPolicy};
 use dexdeform_core::perception::checkpoint::{self, Adam};
 use dexdeform_core::perception::data::{occupancy_sample, OccupancyConfig, OccupancySet, Trajectory};
 use dexdeform_core::perception::{OccupancyBatch, PerceptionConfig, PointBatch, ScenePerception, SceneVae};
@@ -25,6 +26,8 @@ pub enum Stage {
     Vae(Args),
     /// Skill encoder, dynamics and action decoder on the VAE latents of the trajectories.
     Skill(Args),
+    /// The behaviour-cloning baseline: a goal-conditioned point-cloud policy (action MSE).
+    Bc(Args),
 }
 
 /// Model size presets.
@@ -50,19 +53,20 @@ pub struct Args {
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     pub preset: Preset,
-    /// Training iterations (perception 2000, vae 2000, skill 2000).
+    /// Training iterations (perception 2000, vae 2000, skill 2000, bc 2000).
     #[arg(long)]
     pub iters: Option<u64>,
-    /// Batch size (perception 8, vae 8, skill 16).
+    /// Batch size (perception 8, vae 8, skill 16, bc 128 as the paper's BC).
     #[arg(long)]
     pub batch: Option<usize>,
-    /// Adam learning rate (1e-3).
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f64,
+    /// Adam learning rate (perception, vae, skill 1e-3; bc 3e-4 as the paper's BC).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Seed of initialisation, batches and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Continue from RUN/<stage>.safetensors.
+    /// Continue from RUN/<stage>.safetensors when it exists (its stored configuration, optimizer state
+    /// and history); start fresh when it does not.
     #[arg(long)]
     pub resume: bool,
     /// Make this many synthetic trajectories in DATA when it holds none.
@@ -102,6 +106,7 @@ pub fn run(s: Stage) -> Result<()> {
         Stage::Perception(a) => perception(a),
         Stage::Vae(a) => vae(a),
         Stage::Skill(a) => skill(a),
+        Stage::Bc(a) => bc(a),
     }
 }
 
@@ -119,18 +124,25 @@ struct History {
     val: Vec<(u64, f32)>,
 }
 
+/// Whether `--resume` finds a checkpoint of `stage` to continue.
+fn resuming(a: &Args, stage: &str) -> bool {
+    a.resume && a.output.join(format!("{stage}.safetensors")).exists()
+}
+
 /// The shared loop: resume, step, validate, checkpoint, plot.
+#[allow(clippy::too_many_arguments)]
 fn train_loop(
     stage: &str,
     a: &Args,
     iters: u64,
+    lr: f64,
     vm: &VarMap,
     step_fn: &mut dyn FnMut(&mut Adam, u64) -> Result<f32>,
     val_fn: &mut dyn FnMut() -> Result<f32>,
 ) -> Result<()> {
     let ckpt = a.output.join(format!("{stage}.safetensors"));
     let hist_path = a.output.join(format!("{stage}-history.json"));
-    let mut opt = Adam::new(vm, a.lr)?;
+    let mut opt = Adam::new(vm, lr)?;
     let mut hist = History::default();
     if a.resume && ckpt.exists() {
         let state = checkpoint::load(&ckpt, vm)?;
@@ -210,7 +222,10 @@ fn pick(n: usize, b: usize, rng: &mut Pcg32) -> Vec<usize> {
     (0..b).map(|_| rng.below(n as u32) as usize).collect()
 }
 
-fn record(a: &Args, stage: &str, model: serde_json::Value, iters: u64, batch: usize) -> Result<()> {
+/// The learning rate of most stages unless `--lr` says otherwise.
+const LR: f64 = 1e-3;
+
+fn record(a: &Args, stage: &str, model: serde_json::Value, iters: u64, batch: usize, lr: f64) -> Result<()> {
     learn::write_config(
         &a.output,
         stage,
@@ -220,7 +235,7 @@ fn record(a: &Args, stage: &str, model: serde_json::Value, iters: u64, batch: us
             "seed": a.seed,
             "iters": iters,
             "batch": batch,
-            "lr": a.lr,
+            "lr": lr,
             "data": a.data.display().to_string(),
             "occupancy": occupancy_config(),
             "val_fraction": a.val_fraction,
@@ -230,7 +245,7 @@ fn record(a: &Args, stage: &str, model: serde_json::Value, iters: u64, batch: us
 
 fn perception(a: Args) -> Result<()> {
     let dev = Device::Cpu;
-    let cfg = if a.resume {
+    let cfg = if resuming(&a, "perception") {
         learn::stage_config(&a.output, "perception", "model")?
     } else {
         perception_config(a.preset)
@@ -238,7 +253,7 @@ fn perception(a: Args) -> Result<()> {
     let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let (train, val) = occupancy_sets(&a, &trajs)?;
-    record(&a, "perception", serde_json::to_value(&cfg)?, iters, bs)?;
+    record(&a, "perception", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
     let vm = VarMap::new();
     let model = ScenePerception::new(&cfg, checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
     let (reso, pad) = (cfg.encoder.plane_reso, cfg.encoder.padding);
@@ -263,7 +278,7 @@ fn perception(a: Args) -> Result<()> {
         eprintln!("validation accuracy {:.4}", acc / n as f32);
         Ok(tot / n as f32)
     };
-    train_loop("perception", &a, iters, &vm, &mut step_fn, &mut val_fn)
+    train_loop("perception", &a, iters, a.lr.unwrap_or(LR), &vm, &mut step_fn, &mut val_fn)
 }
 
 /// The trained perception stage of a run.
@@ -288,7 +303,7 @@ fn vae(a: Args) -> Result<()> {
     let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let (train, val) = occupancy_sets(&a, &trajs)?;
-    record(&a, "vae", serde_json::to_value(&pcfg.vae)?, iters, bs)?;
+    record(&a, "vae", serde_json::to_value(&pcfg.vae)?, iters, bs, a.lr.unwrap_or(LR))?;
     let vm = VarMap::new();
     let vae = SceneVae::new(pcfg.vae.clone(), checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
     let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
@@ -312,7 +327,7 @@ fn vae(a: Args) -> Result<()> {
         }
         Ok(tot / n as f32)
     };
-    train_loop("vae", &a, iters, &vm, &mut step_fn, &mut val_fn)
+    train_loop("vae", &a, iters, a.lr.unwrap_or(LR), &vm, &mut step_fn, &mut val_fn)
 }
 
 /// The VAE posterior mean of every frame of every trajectory, `[F][S]`, cached in the run folder.
@@ -382,7 +397,7 @@ fn skill(a: Args) -> Result<()> {
     checkpoint::load(&a.output.join("vae.safetensors"), &vvm)?;
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let act_dim = trajs[0].1.actions.first().map_or(0, Vec::len);
-    let cfg = if a.resume {
+    let cfg = if resuming(&a, "skill") {
         learn::stage_config(&a.output, "skill", "model")?
     } else {
         let mut c = match a.preset {
@@ -423,7 +438,7 @@ fn skill(a: Args) -> Result<()> {
     }
     let lat = latents(&a, &perc, &vae, &trajs, &dev)?;
     let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(16));
-    record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs)?;
+    record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
     let idx: Vec<usize> = (0..trajs.len()).collect();
     let (tr, va) = learn::split(&idx, a.val_fraction);
     let vm = VarMap::new();
@@ -453,5 +468,106 @@ fn skill(a: Args) -> Result<()> {
         let ids: Vec<(usize, usize)> = va.iter().map(|&t| (t, starts[t][0])).collect();
         Ok(model.loss(&sample(&ids)?, None)?.total.to_scalar()?)
     };
-    train_loop("skill", &a, iters, &vm, &mut step_fn, &mut val_fn)
+    train_loop("skill", &a, iters, a.lr.unwrap_or(LR), &vm, &mut step_fn, &mut val_fn)
+}
+
+/// The paper's BC learning rate (appendix: Adam 3e-4).
+const BC_LR: f64 = 3e-4;
+
+/// Validation samples of the bc stage (drawn once from the held-out trajectories).
+const BC_VAL_SAMPLES: usize = 256;
+
+fn bc(a: Args) -> Result<()> {
+    let dev = Device::Cpu;
+    let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
+    let act_dim = trajs[0].1.actions.first().map_or(0, Vec::len);
+    for (p, t) in &trajs {
+        let n = t.actions.first().map_or(0, Vec::len);
+        if t.actions.is_empty() || n != act_dim {
+            bail!(
+                "{}: {} actions of {n} components, the first trajectory ({}) has {act_dim}",
+                p.display(),
+                t.actions.len(),
+                trajs[0].0.display()
+            );
+        }
+    }
+    let cfg: BcConfig = if resuming(&a, "bc") {
+        learn::stage_config(&a.output, "bc", "model")?
+    } else {
+        match a.preset {
+            Preset::Small => BcConfig::small(act_dim),
+            Preset::Paper => BcConfig::paper(act_dim),
+        }
+    };
+    if cfg.act_dim != act_dim {
+        bail!(
+            "{}: the bc stage predicts {} action values, the data in {} have {act_dim}",
+            a.output.join("config.json").display(),
+            cfg.act_dim,
+            a.data.display()
+        );
+    }
+    let (iters, bs, lr) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(128), a.lr.unwrap_or(BC_LR));
+    record(&a, "bc", serde_json::to_value(&cfg)?, iters, bs, lr)?;
+    let hold: Vec<Vec<usize>> = trajs.iter().map(|(_, t)| t.frame_of_step()).collect();
+    let idx: Vec<usize> = (0..trajs.len()).collect();
+    let (tr, va) = learn::split(&idx, a.val_fraction);
+    // Every (trajectory, step) pair is one sample; batches draw them uniformly with replacement.
+    let pairs = |ids: &[usize]| -> Vec<(usize, usize)> {
+        ids.iter().flat_map(|&t| (0..trajs[t].1.actions.len()).map(move |s| (t, s))).collect()
+    };
+    let (train_pairs, val_pairs) = (pairs(&tr), pairs(&va));
+    let batch = |ids: &[(usize, usize)], rng: &mut Pcg32| -> Result<(Tensor, Tensor)> {
+        let mut inputs = Vec::with_capacity(ids.len());
+        let mut target = Vec::with_capacity(ids.len() * act_dim);
+        for &(t, s) in ids {
+            inputs.push(BcInput::from_trajectory(&trajs[t].1, &hold[t], s, &cfg, rng)?);
+            target.extend_from_slice(&trajs[t].1.actions[s]);
+        }
+        let refs: Vec<&BcInput> = inputs.iter().collect();
+        Ok((bc::input_tensor(&refs, &dev)?, Tensor::from_vec(target, (ids.len(), act_dim), &dev)?))
+    };
+    let mut vrng = Pcg32::new(a.seed, 3);
+    let val_ids: Vec<(usize, usize)> = (0..BC_VAL_SAMPLES.min(val_pairs.len()))
+        .map(|_| val_pairs[vrng.below(val_pairs.len() as u32) as usize])
+        .collect();
+    let val_batches =
+        val_ids.chunks(bs.max(1)).map(|c| Ok((c.len(), batch(c, &mut vrng)?))).collect::<Result<Vec<_>>>()?;
+    eprintln!(
+        "bc: {} train samples ({} trajectories), {} validation samples; {} points per input",
+        train_pairs.len(),
+        tr.len(),
+        val_ids.len(),
+        cfg.points()
+    );
+    let vm = VarMap::new();
+    let model = BcPolicy::new(cfg.clone(), checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
+    let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
+        let mut rng = Pcg32::new(a.seed, 100 + step);
+        let ids: Vec<(usize, usize)> =
+            (0..bs).map(|_| train_pairs[rng.below(train_pairs.len() as u32) as usize]).collect();
+        let (x, y) = batch(&ids, &mut rng)?;
+        let loss = model.loss(&x, &y)?;
+        opt.step(&loss.backward()?)?;
+        Ok(loss.to_scalar()?)
+    };
+    let mut val_fn = || -> Result<f32> {
+        let mut tot = 0.0;
+        for (n, (x, y)) in &val_batches {
+            tot += model.loss(x, y)?.to_scalar::<f32>()? * *n as f32;
+        }
+        Ok(tot / val_ids.len().max(1) as f32)
+    };
+    let t0 = std::time::Instant::now();
+    let start = a.resume.then(|| a.output.join("bc.safetensors")).filter(|p| p.exists());
+    train_loop("bc", &a, iters, lr, &vm, &mut step_fn, &mut val_fn)?;
+    if start.is_none() {
+        println!(
+            "bc: {iters} iterations in {:.1} s ({:.3} s per iteration, batch {bs})",
+            t0.elapsed().as_secs_f64(),
+            t0.elapsed().as_secs_f64() / iters.max(1) as f64
+        );
+    }
+    Ok(())
 }
