@@ -151,8 +151,114 @@ fn glyph(c: char) -> Option<[u8; 5]> {
         '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
         '-' => [0b000, 0b000, 0b111, 0b000, 0b000],
         'e' => [0b000, 0b111, 0b111, 0b100, 0b111],
+        '+' => [0b000, 0b010, 0b111, 0b010, 0b000],
+        '/' => [0b001, 0b001, 0b010, 0b100, 0b100],
+        ':' => [0b000, 0b010, 0b000, 0b010, 0b000],
+        '(' => [0b001, 0b010, 0b010, 0b010, 0b001],
+        ')' => [0b100, 0b010, 0b010, 0b010, 0b100],
+        '%' => [0b101, 0b001, 0b010, 0b100, 0b101],
+        '=' => [0b000, 0b111, 0b000, 0b111, 0b000],
+        '_' => [0b000, 0b000, 0b000, 0b000, 0b111],
+        c if c.is_ascii_alphabetic() => letter(c.to_ascii_uppercase()),
         _ => return None,
     })
+}
+
+/// 3×5 glyphs of the capital letters (lower case is drawn in capitals, but for the `e` above).
+fn letter(c: char) -> [u8; 5] {
+    const L: [[u8; 5]; 26] = [
+        [0b010, 0b101, 0b111, 0b101, 0b101], // A
+        [0b110, 0b101, 0b110, 0b101, 0b110], // B
+        [0b011, 0b100, 0b100, 0b100, 0b011], // C
+        [0b110, 0b101, 0b101, 0b101, 0b110], // D
+        [0b111, 0b100, 0b110, 0b100, 0b111], // E
+        [0b111, 0b100, 0b110, 0b100, 0b100], // F
+        [0b011, 0b100, 0b101, 0b101, 0b011], // G
+        [0b101, 0b101, 0b111, 0b101, 0b101], // H
+        [0b111, 0b010, 0b010, 0b010, 0b111], // I
+        [0b001, 0b001, 0b001, 0b101, 0b010], // J
+        [0b101, 0b101, 0b110, 0b101, 0b101], // K
+        [0b100, 0b100, 0b100, 0b100, 0b111], // L
+        [0b101, 0b111, 0b111, 0b101, 0b101], // M
+        [0b110, 0b101, 0b101, 0b101, 0b101], // N
+        [0b010, 0b101, 0b101, 0b101, 0b010], // O
+        [0b110, 0b101, 0b110, 0b100, 0b100], // P
+        [0b010, 0b101, 0b101, 0b110, 0b011], // Q
+        [0b110, 0b101, 0b110, 0b101, 0b101], // R
+        [0b011, 0b100, 0b010, 0b001, 0b110], // S
+        [0b111, 0b010, 0b010, 0b010, 0b010], // T
+        [0b101, 0b101, 0b101, 0b101, 0b111], // U
+        [0b101, 0b101, 0b101, 0b101, 0b010], // V
+        [0b101, 0b101, 0b111, 0b111, 0b101], // W
+        [0b101, 0b101, 0b010, 0b101, 0b101], // X
+        [0b101, 0b101, 0b010, 0b010, 0b010], // Y
+        [0b111, 0b001, 0b010, 0b100, 0b111], // Z
+    ];
+    L[(c as u8 - b'A') as usize]
+}
+
+/// One group of a bar chart: a label under it and one value (with an error bar) per series.
+pub struct BarGroup<'a> {
+    /// Label drawn under the group.
+    pub label: &'a str,
+    /// (value, half-width of its error bar) per series; `None` draws no bar (no number).
+    pub bars: Vec<Option<(f64, f64)>>,
+}
+
+/// A grouped bar chart on a fixed y range `[0, y_max]` with numbered ticks, a title on top, group
+/// labels under the x axis and each bar's value above it. Series colours in order; the caller names
+/// them (the title or a legend beside the file).
+pub fn bar_chart(
+    title: &str,
+    groups: &[BarGroup<'_>],
+    colors: &[[u8; 3]],
+    y_max: f64,
+    width: usize,
+    height: usize,
+) -> Image {
+    let mut img = Image { width, height, rgb: vec![255; width * height * 3] };
+    let (l, r, t, b) = (62usize, 15usize, 40usize, 40usize);
+    let grey = [90, 90, 90];
+    let pw = (width - l - r) as f64;
+    let ph = (height - t - b) as f64;
+    let y_px = |v: f64| t as f64 + ph * (1.0 - (v / y_max).clamp(0.0, 1.0));
+    draw_text(&mut img, title, l as isize, 12, [30, 30, 30]);
+    draw_line(&mut img, (l as f64, t as f64), (l as f64, (height - b) as f64), grey);
+    draw_line(&mut img, (l as f64, (height - b) as f64), ((width - r) as f64, (height - b) as f64), grey);
+    for k in 0..=4 {
+        let v = y_max * k as f64 / 4.0;
+        let y = y_px(v);
+        draw_line(&mut img, (l as f64 - 5.0, y), (l as f64, y), grey);
+        let label = tick_label(v);
+        draw_text(&mut img, &label, (l as isize - 7 - 8 * label.len() as isize).max(0), y as isize - 5, grey);
+    }
+    let gw = pw / groups.len().max(1) as f64;
+    for (gi, g) in groups.iter().enumerate() {
+        let x0 = l as f64 + gw * gi as f64;
+        let lw = 8 * g.label.chars().count() as isize;
+        draw_text(&mut img, g.label, (x0 + gw / 2.0) as isize - lw / 2, (height - b) as isize + 10, grey);
+        let n = g.bars.len().max(1) as f64;
+        let bw = (gw * 0.8 / n).max(1.0);
+        for (si, bar) in g.bars.iter().enumerate() {
+            let Some((v, e)) = *bar else { continue };
+            let c = colors[si % colors.len().max(1)];
+            let xa = x0 + gw * 0.1 + bw * si as f64;
+            let (top, base) = (y_px(v.max(0.0)), y_px(0.0));
+            for x in xa.round() as isize..(xa + bw - 2.0).round() as isize {
+                for y in top.round() as isize..=base.round() as isize {
+                    put(&mut img, x, y, c);
+                }
+            }
+            let xm = xa + (bw - 2.0) / 2.0;
+            if e > 0.0 {
+                draw_line(&mut img, (xm, y_px(v - e)), (xm, y_px(v + e)), [20, 20, 20]);
+            }
+            let label = format!("{v:.2}");
+            let lw = 8 * label.len() as isize;
+            draw_text(&mut img, &label, xm as isize - lw / 2, top as isize - 13, [20, 20, 20]);
+        }
+    }
+    img
 }
 
 /// Draw `text` with its top-left corner at `(x, y)`, glyphs scaled 2×, 8 pixels a character.
@@ -211,8 +317,30 @@ mod tests {
         assert_eq!(tick_label(0.000123), "1e-4");
         assert_eq!(tick_label(-2.5), "-2.50");
         let bytes = png_bytes(&img).unwrap();
-        let dec = png::Decoder::new(std::io::Cursor::new(bytes));
+        let dec = png::Decoder::new(std::io::Cursor::new(bytes.clone()));
         let reader = dec.read_info().unwrap();
         assert_eq!(reader.info().width, 320);
+    }
+
+    #[test]
+    fn bar_chart_draws_each_bar_to_its_height_and_the_labels() {
+        let groups = [
+            BarGroup { label: "TrajOpt", bars: vec![Some((0.5, 0.1)), Some((1.0, 0.0))] },
+            BarGroup { label: "DexDeform", bars: vec![Some((0.25, 0.0)), None] },
+        ];
+        let (blue, red) = ([40, 80, 200], [200, 40, 40]);
+        let img = bar_chart("Folding", &groups, &[blue, red], 1.0, 400, 300);
+        let count = |c: [u8; 3]| img.rgb.chunks(3).filter(|p| *p == c).count();
+        // Bar areas are proportional to the values: blue 0.5 + 0.25, red 1.0 (the same width).
+        let (b, r) = (count(blue) as f64, count(red) as f64);
+        assert!((b / r - 0.75).abs() < 0.05, "blue {b} red {r}");
+        // Letters are drawn: the label row under the axis holds text pixels.
+        let grey = (262..275)
+            .flat_map(|y| (0..400).map(move |x| (y, x)))
+            .filter(|&(y, x)| img.rgb[(y * 400 + x) * 3..][..3] == [90, 90, 90])
+            .count();
+        assert!(grey > 100, "{grey} label pixels");
+        assert_eq!(letter('D'), [0b110, 0b101, 0b101, 0b101, 0b110]);
+        assert!(glyph('x').is_some() && glyph('~').is_none());
     }
 }

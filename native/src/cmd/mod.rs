@@ -1,15 +1,19 @@
 //! One module per subcommand.
+pub mod bc;
 pub mod bench;
 pub mod demos;
 pub mod emd;
 pub mod eval;
+pub mod explore;
 pub mod goals;
 pub mod hand;
 pub mod pipeline;
 pub mod plan;
+pub mod protocol;
 pub mod render;
 pub mod retarget;
 pub mod sample;
+pub mod table;
 pub mod train;
 pub mod traj;
 pub mod trajopt;

@@ -1,141 +1,270 @@
-//! `dexdeform pipeline`: the main job on the embedded default configuration — a scripted
-//! demonstration of the default task with renders and its score against the intended shape, then
-//! the TrajOpt baseline from zero actions and DexDeform's refinement of the demonstration through
-//! the differentiable simulator toward that shape, each scored the same way.
+//! `dexdeform pipeline`: DexDeform end to end on one task, at a scale set by flags — scripted
+//! demonstrations → perception, scene VAE and skill model trained on them → exploration (Algorithm 2)
+//! → held-out goals → evaluation of the chosen methods → the table beside the paper's numbers.
+//!
+//! Every step is an ordinary `dexdeform` command line, printed before it runs, so any step can be rerun
+//! or changed by hand. Every step resumes: demonstrations and goals already made are kept, training
+//! continues from its checkpoint, the exploration from its round and goal, the evaluation from its
+//! finished goals. A killed pipeline rerun with the same flags ends with the same files.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
-use dexdeform_core::io::ply;
 
-use super::{demos, trajopt};
-
-/// Arguments of `dexdeform pipeline`.
-#[derive(clap::Args)]
+/// Arguments of `dexdeform pipeline`. The defaults are the main job's small scale (about 20 minutes on
+/// two cores); `scripts/table1.sh` passes larger ones.
+#[derive(clap::Args, Clone)]
 pub struct Args {
-    /// Output folder (a `pipeline/` folder is made inside).
+    /// Output folder (a `pipeline/` folder is made inside unless `--folder` names another).
     #[arg(long, default_value = "out")]
     pub out: PathBuf,
+    /// Name of the folder inside `--out`.
+    #[arg(long, default_value = "pipeline")]
+    pub folder: String,
     /// Task.
     #[arg(long, default_value = "folding")]
     pub task: String,
-    /// Variant.
-    #[arg(long, default_value = "front")]
-    pub variant: String,
-    /// Particles per object of the demonstration (default: the task's).
+    /// Variant of the demonstrations and goals (default: the task's first).
     #[arg(long)]
-    pub particles: Option<usize>,
-    /// Particles per object for the optimisations (gradients through 250 steps cost time).
-    #[arg(long, default_value_t = 2000)]
-    pub opt_particles: usize,
-    /// Adam iterations of the refinement.
-    #[arg(long, default_value_t = 3)]
-    pub iterations: usize,
-    /// Adam iterations of the TrajOpt baseline (as `scripts/eval-trajopt.sh` runs it).
-    #[arg(long, default_value_t = 20)]
-    pub baseline_iterations: usize,
-    /// Particles per object of the TrajOpt baseline's scene.
-    #[arg(long, default_value_t = 500)]
-    pub baseline_particles: usize,
-    /// Environment steps the TrajOpt baseline optimises from zero actions.
-    #[arg(long, default_value_t = 80)]
-    pub baseline_steps: usize,
+    pub variant: Option<String>,
+    /// Scripted demonstrations to train on (indices 0.., never the held-out 1000..).
+    #[arg(long, default_value_t = 8)]
+    pub demos: u64,
+    /// Held-out goals (demonstrations 1000..).
+    #[arg(long, default_value_t = 5)]
+    pub goals: u64,
+    /// Particles per object of every scene: demonstrations, exploration, evaluation (0: the task's).
+    #[arg(long, default_value_t = 1000)]
+    pub particles: usize,
+    /// Environment steps per episode (default: the task's horizon).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Training iterations of each of perception, VAE and skill model.
+    #[arg(long, default_value_t = 300)]
+    pub train_iters: u64,
+    /// Model sizes.
+    #[arg(long, value_enum, default_value_t = super::train::Preset::Small)]
+    pub preset: super::train::Preset,
+    /// Rounds of exploration.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
+    /// Goals per exploration round (default: one per demonstration).
+    #[arg(long)]
+    pub goals_per_round: Option<usize>,
+    /// Skill-model fine-tuning iterations after a round that accepted a trajectory.
+    #[arg(long, default_value_t = 200)]
+    pub finetune_iters: u64,
+    /// Methods to evaluate, comma-separated (eval's names).
+    #[arg(long, value_delimiter = ',', default_value = "trajopt,skill-only,dexdeform")]
+    pub methods: Vec<String>,
+    /// BC training iterations (when `bc` is among the methods).
+    #[arg(long, default_value_t = 1000)]
+    pub bc_iters: u64,
+    /// Adam iterations of every refinement through the simulator (exploration, DexDeform, TrajOpt).
+    #[arg(long, default_value_t = 5)]
+    pub refine_iterations: usize,
+    /// Particles per object of the refinement's gradients (0: as `--particles`).
+    #[arg(long, default_value_t = 0)]
+    pub refine_particles: usize,
+    /// Most Adam iterations of a cold plan (default: the planner's).
+    #[arg(long)]
+    pub plan_iterations: Option<usize>,
+    /// Seed of everything that draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// One printed, then executed, `dexdeform` command line.
+fn step(log: &mut Vec<serde_json::Value>, what: &str, args: Vec<String>) -> Result<()> {
+    println!("\n== {what}\n$ dexdeform {}", args.join(" "));
+    let t = Instant::now();
+    crate::run_command_line(&args).with_context(|| format!("{what}: dexdeform {}", args.join(" ")))?;
+    let s = t.elapsed().as_secs_f64();
+    println!("   ({s:.0} s)");
+    log.push(
+        serde_json::json!({ "step": what, "command": format!("dexdeform {}", args.join(" ")), "wall_s": s }),
+    );
+    Ok(())
+}
+
+fn p(path: &Path) -> String {
+    path.display().to_string()
+}
+
+fn strs(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
 }
 
 /// Run the pipeline.
 pub fn run(a: Args) -> Result<()> {
-    let dir = a.out.join("pipeline");
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    println!("[1/3] scripted demonstration of {} / {}", a.task, a.variant);
-    let d = demos::Args {
-        task: a.task.clone(),
-        variant: Some(a.variant.clone()),
-        count: 1,
-        first: 0,
-        particles: a.particles,
-        stride: 5,
-        render: true,
-        score_points: 3000,
-        output: dir.join("demos"),
-    };
-    let demo = demos::make(&d)?.pop().context("no demonstration made")?;
-    let example = dir.join("example.npz");
-    std::fs::copy(&demo.file, &example).with_context(|| format!("copying to {}", example.display()))?;
-    // The goal of the optimisations: the shape the demonstration intends, at the optimisation's
-    // particle count (the same seed, so the same sampling).
-    let kind = dexdeform_core::task::TaskKind::from_name(&a.task).context("task")?;
-    let env = dexdeform_core::task::Env::<64>::new(
-        kind,
-        dexdeform_core::task::EnvParams { particles_per_object: Some(a.opt_particles), ..Default::default() },
-    )?;
-    let goal =
-        dexdeform_core::task::demo::goal(kind, &a.variant, env.particles()).context("intended shape")?;
-    let goal_path = dir.join("goal.ply");
-    crate::util::write_atomic(&goal_path, &ply::write(&ply::PointCloud { points: goal, labels: vec![] }))?;
-    println!(
-        "[2/3] TrajOpt baseline from zero actions ({} iterations, {} steps, {} particles)",
-        a.baseline_iterations, a.baseline_steps, a.baseline_particles
+    let kind = dexdeform_core::task::TaskKind::from_name(&a.task)
+        .with_context(|| format!("unknown task {:?}", a.task))?;
+    let variant = a.variant.clone().unwrap_or_else(|| kind.variants()[0].to_string());
+    anyhow::ensure!(
+        kind.variants().contains(&variant.as_str()),
+        "task {} has no variant {variant:?}",
+        a.task
     );
-    let base = trajopt::Args {
-        task: a.task.clone(),
-        goal: goal_path.clone(),
-        init: None,
-        steps: Some(a.baseline_steps),
-        iterations: a.baseline_iterations,
-        lr: 0.05,
-        contact: 1.0,
-        loss: "sinkhorn".into(),
-        particles: Some(a.baseline_particles),
-        seed: Some(0),
-        output: dir.join("trajopt.npz"),
+    anyhow::ensure!(
+        a.demos >= 2,
+        "--demos {}: the exploration's default ε needs at least 2 demonstrations",
+        a.demos
+    );
+    anyhow::ensure!(a.goals >= 1, "--goals 0: nothing to evaluate");
+    for m in &a.methods {
+        anyhow::ensure!(
+            ["dexdeform", "skill-only", "nn-trajopt", "trajopt", "trajopt-contact", "bc"]
+                .contains(&m.as_str()),
+            "--methods: unknown method {m:?}"
+        );
+    }
+    let dir = a.out.join(&a.folder);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (data, run, goals, explore, eval) =
+        (dir.join("data"), dir.join("run"), dir.join("goals"), dir.join("explore"), dir.join("eval"));
+    let parts = a.particles.to_string();
+    let refine_particles = if a.refine_particles == 0 { a.particles } else { a.refine_particles }.to_string();
+    let preset = format!("{:?}", a.preset).to_lowercase();
+    let start = Instant::now();
+    let mut log = Vec::new();
+    let scene = |v: &mut Vec<String>| {
+        if a.particles > 0 {
+            v.extend(strs(&["--particles", &parts]));
+        }
+        if let Some(s) = a.steps {
+            v.extend(["--steps".to_string(), s.to_string()]);
+        }
     };
-    let baseline = trajopt::optimise(&base)?;
-    println!("[3/3] refinement of the demonstration ({} iterations)", a.iterations);
-    // The demonstration's actions at the optimisation's particle count. A small step: Adam moves every
-    // action by about lr in its first iterations, and 250 steps of drift undo a delicate fold.
-    // No contact term: the demonstration already touches, and the term would pull the fingertips
-    // back to the dough when the script lifts the hand away.
-    let refine = trajopt::Args {
-        init: Some(demo.file.clone()),
-        output: dir.join("refined.npz"),
-        steps: None,
-        iterations: a.iterations,
-        lr: 0.002,
-        contact: 0.0,
-        particles: Some(a.opt_particles),
-        ..base
+    let refine = |v: &mut Vec<String>| {
+        v.extend(strs(&[
+            "--refine-iterations",
+            &a.refine_iterations.to_string(),
+            "--refine-particles",
+            &refine_particles,
+        ]));
+        if let Some(i) = a.plan_iterations {
+            v.extend(["--iterations".to_string(), i.to_string()]);
+        }
     };
-    let refined = trajopt::optimise(&refine)?;
+
+    // 1. Demonstrations (kept when all are there).
+    let made = (0..a.demos).all(|i| data.join(format!("{}_{variant}_{i:02}.npz", kind.name())).exists());
+    if made {
+        println!("\n== demonstrations: {} already in {}", a.demos, data.display());
+    } else {
+        let mut v =
+            strs(&["demos", "--task", &a.task, "--variant", &variant, "--count", &a.demos.to_string(), "-o"]);
+        v.push(p(&data));
+        if a.particles > 0 {
+            v.extend(strs(&["--particles", &parts]));
+        }
+        step(&mut log, "scripted demonstrations", v)?;
+    }
+    // 2. The models, trained on the demonstrations alone (Skill-Only plans with these).
+    for stage in ["perception", "vae", "skill"] {
+        let mut v = strs(&["train", stage, "--data"]);
+        v.extend([p(&data), "-o".into(), p(&run)]);
+        v.extend(strs(&[
+            "--iters",
+            &a.train_iters.to_string(),
+            "--preset",
+            &preset,
+            "--seed",
+            &a.seed.to_string(),
+            "--resume",
+        ]));
+        step(&mut log, &format!("train {stage}"), v)?;
+    }
+    // 3. Held-out goals.
+    if goals.join("goals.json").exists() {
+        println!("\n== goals: kept {}", goals.join("goals.json").display());
+    } else {
+        let mut v =
+            strs(&["goals", "--task", &a.task, "--variant", &variant, "--count", &a.goals.to_string(), "-o"]);
+        v.push(p(&goals));
+        if a.particles > 0 {
+            v.extend(strs(&["--particles", &parts]));
+        }
+        step(&mut log, "held-out goals", v)?;
+    }
+    // 4. Exploration (Algorithm 2), when DexDeform is evaluated.
+    let dexdeform = a.methods.iter().any(|m| m == "dexdeform");
+    if dexdeform {
+        let mut v = strs(&["explore", "--task", &a.task, "--model"]);
+        v.extend([p(&run), "-o".into(), p(&explore)]);
+        v.extend(strs(&[
+            "--rounds",
+            &a.rounds.to_string(),
+            "--finetune-iterations",
+            &a.finetune_iters.to_string(),
+        ]));
+        v.extend(strs(&["--seed", &a.seed.to_string()]));
+        if let Some(g) = a.goals_per_round {
+            v.extend(["--goals-per-round".to_string(), g.to_string()]);
+        }
+        scene(&mut v);
+        refine(&mut v);
+        step(&mut log, "exploration (Algorithm 2)", v)?;
+    }
+    // 5. BC, when asked for.
+    if a.methods.iter().any(|m| m == "bc") {
+        let mut v = strs(&["train", "bc", "--data"]);
+        v.extend([p(&data), "-o".into(), p(&run)]);
+        v.extend(strs(&["--iters", &a.bc_iters.to_string(), "--seed", &a.seed.to_string(), "--resume"]));
+        step(&mut log, "train bc", v)?;
+    }
+    // 6. Evaluation.
+    for m in &a.methods {
+        let mut v = strs(&["eval", "--method", m, "--task", &a.task, "--goals"]);
+        v.extend([p(&goals), "-o".into(), p(&eval), "--seed".into(), a.seed.to_string()]);
+        match m.as_str() {
+            "dexdeform" => v.extend(["--model".into(), p(&explore.join("model"))]),
+            "skill-only" | "bc" => v.extend(["--model".into(), p(&run)]),
+            "nn-trajopt" => v.extend(["--demos".into(), p(&data)]),
+            _ => {}
+        }
+        scene(&mut v);
+        refine(&mut v);
+        step(&mut log, &format!("eval {m}"), v)?;
+    }
+    // 7. The table.
+    let results = super::table::collect(std::slice::from_ref(&eval))?;
+    let md = super::table::write(&results, &dir)?;
     let summary = serde_json::json!({
-        "task": a.task,
-        "variant": a.variant,
-        "demonstration": demo,
-        "trajopt_baseline": baseline,
-        "refined_demonstration": refined,
-        "goal": goal_path,
-        "example_for_the_page": example,
+        "task": a.task, "variant": variant, "demonstrations": a.demos, "goals": a.goals,
+        "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iters, "preset": a.preset,
+        "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles,
+        "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
+        "outputs": {
+            "demonstrations": data, "models": run, "goals": goals, "exploration": explore, "evaluations": eval,
+            "table": dir.join("table1.md"),
+        },
+        "git_commit": super::protocol::git_commit(),
     });
     let path = dir.join("summary.json");
     crate::util::write_atomic(&path, &serde_json::to_vec_pretty(&summary)?)?;
-    println!("\nnormalized improvement against the intended shape:");
-    println!("  scripted demonstration  {:.3}  ({})", demo.normalized_improvement, demo.file.display());
-    println!(
-        "  TrajOpt baseline        {:.3}  ({}; {} particles, {} steps from zero actions)",
-        baseline.normalized_improvement,
-        dir.join("trajopt.npz").display(),
-        a.baseline_particles,
-        a.baseline_steps
-    );
-    println!(
-        "  refined demonstration   {:.3}  ({}; unrefined, in the same {}-particle scene: {:.3})",
-        refined.normalized_improvement,
-        dir.join("refined.npz").display(),
-        a.opt_particles,
-        refined.initial_normalized_improvement
-    );
-    if let Some(g) = &demo.gif {
-        println!("render: {}", g.display());
+    println!("\n{md}");
+    println!("Outputs ({:.0} s this run):", start.elapsed().as_secs_f64());
+    println!("  demonstrations      {}", data.display());
+    println!("  models (demos only) {}", run.display());
+    if dexdeform {
+        println!(
+            "  exploration         {} (rounds.json, rounds.png; explored models in model/)",
+            explore.display()
+        );
     }
-    println!("summary: {}", path.display());
+    println!("  held-out goals      {}", goals.display());
+    println!(
+        "  evaluations         {} (eval_<method>_{}.json, one .npz per goal)",
+        eval.display(),
+        kind.name()
+    );
+    println!(
+        "  table               {} (and table1.json, table1_{}.png)",
+        dir.join("table1.md").display(),
+        kind.name()
+    );
+    println!("  summary             {}", path.display());
     Ok(())
 }
