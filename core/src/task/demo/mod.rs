@@ -8,9 +8,12 @@ use glam::{Quat, Vec3};
 
 use super::env::{Env, EnvError};
 use super::spec::TaskKind;
+use super::EnvParams;
 use crate::geom::{Pose, Shape};
 use crate::hand::teleop::{self, TeleopInput, TeleopParams};
-use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM_JOINTS};
+use crate::hand::{
+    kinematics, CapsuleConvention, HandError, HandModel, HandState, HandTask, Rig, Side, NUM_JOINTS,
+};
 use crate::rng::Pcg32;
 
 pub mod bun;
@@ -76,11 +79,16 @@ impl Script {
     /// The action that moves the hands from `hands` toward the script's targets at `step`. A fixed-base
     /// hand (Flip) gets only the 20 joint values; its waypoints' base pose is not used.
     pub fn action<const N: usize>(&self, env: &Env<N>) -> Vec<f32> {
-        let step = env.step_index();
-        let rig = env.rig();
-        let mut out = Vec::with_capacity(env.action_dim());
+        self.action_at(env.step_index(), env.rig(), env.hands())
+    }
+
+    /// The action at environment step `step` for hands in `states` of `rig`: the script reads the
+    /// hands' states and the step, never the dough, so its hands' motion can be replayed without the
+    /// simulator ([`hand_rollout`]).
+    pub fn action_at(&self, step: usize, rig: &Rig, states: &[HandState]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(rig.action_dim());
         for (h, wps) in self.hands.iter().enumerate() {
-            let state = &env.hands()[h];
+            let state = &states[h];
             let wp = wps.iter().find(|w| w.step > step).or(wps.last()).copied();
             let hand = &rig.hands[h];
             let Some(wp) = wp else {
@@ -113,6 +121,34 @@ impl Script {
     pub fn steps(&self) -> usize {
         self.hands.iter().flat_map(|w| w.last().map(|w| w.step)).max().unwrap_or(0)
     }
+}
+
+/// The hands' states at every environment step of `script` in `task` (index 0 the task's initial
+/// states, then one entry per step up to the script's end or the horizon), from the hands' kinematics
+/// alone: the same states [`run`] gives at any particle count, since actions depend on the hands only.
+pub fn hand_rollout(task: TaskKind, script: &Script) -> Result<Vec<Vec<HandState>>, HandError> {
+    let hand_task = HandTask::by_name(task.name())?;
+    let rig = Rig::for_task(hand_task, EnvParams::default().capsules);
+    let mut states = Rig::initial_states(hand_task);
+    let end = script.steps().min(task.spec().horizon);
+    let mut out = Vec::with_capacity(end + 1);
+    out.push(states.clone());
+    for step in 0..end {
+        let a = script.action_at(step, &rig, &states);
+        states = rig.step(&states, &a)?;
+        out.push(states.clone());
+    }
+    Ok(out)
+}
+
+/// Height of the table plane (world y): the top of the floor's 3-cell boundary band, 3/64, where the
+/// dough rests; a hand below it is inside the table.
+pub const TABLE_Y: f32 = 3.0 / 64.0;
+
+/// Lowest point (world y) of every collider of every hand in `states` of `task`'s rig.
+pub fn hands_lowest_y(rig: &Rig, states: &[HandState]) -> f32 {
+    let shapes = rig.shapes();
+    rig.colliders(states).iter().zip(&shapes).map(|(p, s)| lowest_y(s, p)).fold(f32::INFINITY, f32::min)
 }
 
 /// Lowest point of a collider shape at a pose along the unit direction `up` (its coordinate `·up`).
@@ -446,6 +482,74 @@ pub(crate) mod testing {
 mod tests {
     use super::testing::run_demo;
     use super::*;
+
+    /// Lowest point of any collider over demonstrations 0..`count` of `task`/`variant` (whole
+    /// episodes, the hands' kinematics alone), with the demonstration, step, hand and collider where
+    /// it is.
+    fn lowest_over_episodes(task: TaskKind, variant: &str, count: u64) -> (f32, u64, usize, usize, usize) {
+        let hand_task = HandTask::by_name(task.name()).unwrap();
+        let rig = Rig::for_task(hand_task, EnvParams::default().capsules);
+        let shapes = rig.shapes();
+        let mut worst = (f32::INFINITY, 0, 0, 0, 0);
+        for index in 0..count {
+            let script = Script::new(task, variant, &Rig::initial_states(hand_task), index).unwrap();
+            for (step, states) in hand_rollout(task, &script).unwrap().iter().enumerate() {
+                for (c, (pose, shape)) in rig.colliders(states).iter().zip(&shapes).enumerate() {
+                    let y = lowest_y(shape, pose);
+                    // Wholly below the floor is outside the simulation box, where the original's
+                    // task set-ups park an idle hand; it touches nothing.
+                    if -lowest_along(shape, pose, -Vec3::Y) < 0.0 {
+                        continue;
+                    }
+                    if y < worst.0 {
+                        worst =
+                            (y, index, step, c / crate::hand::NUM_COLLIDERS, c % crate::hand::NUM_COLLIDERS);
+                    }
+                }
+            }
+        }
+        worst
+    }
+
+    /// How far below the table plane each demonstrator's colliders go, over whole episodes of ten
+    /// demonstrations per variant (colliders inside the simulation box). Flip stays above. The others
+    /// are measured exceptions (docs/notes/physical-demonstrations.md): held above the table (a guard
+    /// that raised the hand by whatever the next step lacked, tried on 2026-12-24), Folding's
+    /// demonstrations fell from NI 0.70 to 0.11 (4 per variant, 2,000 particles) and Rope's from 0.56
+    /// to 0.24: at 64 cells per unit a finger cannot get under a one-cell-thick sheet without entering
+    /// the table's boundary band. Bun and Dumpling start a hand partly below the floor (the original's
+    /// set-up). The bounds are today's depths plus 2 mm (Folding back, sideways, goes deepest: 10 cm), so a demonstrator that dips deeper fails here.
+    #[test]
+    fn every_demonstrator_keeps_every_collider_above_the_table_or_is_a_measured_exception() {
+        // (task, deepest allowed lowest point below the table plane, metres of simulation units).
+        // Folding back leads with the hand's side, which goes deepest (10 cm).
+        let allowed = |task: TaskKind, variant: &str| match (task, variant) {
+            (TaskKind::Folding, "back") => 0.101,
+            (TaskKind::Folding, _) => 0.0466,
+            (TaskKind::Rope, _) => 0.0426,
+            (TaskKind::Bun, _) => 0.205,
+            (TaskKind::Dumpling, _) => 0.1165,
+            (TaskKind::Wrap, _) => 0.0664,
+            (TaskKind::Flip, _) => 0.0,
+        };
+        for task in TaskKind::ALL {
+            for &variant in task.variants() {
+                let depth = allowed(task, variant);
+                let (y, index, step, hand, collider) = lowest_over_episodes(task, variant, 10);
+                std::println!(
+                    "{} {variant}: lowest collider point y {y:.4} (table {TABLE_Y:.4}) in demo {index}, \
+                     step {step}, hand {hand}, collider {collider}",
+                    task.name()
+                );
+                assert!(
+                    y >= TABLE_Y - depth,
+                    "{} {variant}: a collider {:.4} below the table plane (allowed {depth})",
+                    task.name(),
+                    TABLE_Y - y
+                );
+            }
+        }
+    }
 
     #[test]
     fn a_folding_demo_folds_toward_its_goal_and_indices_differ() {
