@@ -29,20 +29,23 @@ pub struct Args {
     #[arg(long)]
     pub variant: Option<String>,
     /// Scripted demonstrations to train on (indices 0.., never the held-out 1000..).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 4)]
     pub demos: u64,
     /// Held-out goals (demonstrations 1000..).
     #[arg(long, default_value_t = 5)]
     pub goals: u64,
     /// Particles per object of every scene: demonstrations, exploration, evaluation (0: the task's).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 500)]
     pub particles: usize,
     /// Environment steps per episode (default: the task's horizon).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Training iterations of each of perception, VAE and skill model.
+    /// Training iterations of perception and VAE.
     #[arg(long, default_value_t = 300)]
     pub train_iters: u64,
+    /// Training iterations of the skill model (cheap next to perception: about 40 per second here).
+    #[arg(long, default_value_t = 3000)]
+    pub skill_iters: u64,
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = super::train::Preset::Small)]
     pub preset: super::train::Preset,
@@ -62,14 +65,20 @@ pub struct Args {
     #[arg(long, default_value_t = 1000)]
     pub bc_iters: u64,
     /// Adam iterations of every refinement through the simulator (exploration, DexDeform, TrajOpt).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 4)]
     pub refine_iterations: usize,
     /// Particles per object of the refinement's gradients (0: as `--particles`).
     #[arg(long, default_value_t = 0)]
     pub refine_particles: usize,
-    /// Most Adam iterations of a cold plan (default: the planner's).
-    #[arg(long)]
-    pub plan_iterations: Option<usize>,
+    /// Most Adam iterations of a cold plan (the planner's own default: 300, stopping early).
+    #[arg(long, default_value_t = 100)]
+    pub plan_iterations: usize,
+    /// Skills executed between re-plans (M; the released code: 1).
+    #[arg(long, default_value_t = 2)]
+    pub execute: usize,
+    /// Most Adam iterations of a warm-started re-plan (the planner's own default: 40).
+    #[arg(long, default_value_t = 20)]
+    pub replan_iterations: usize,
     /// Seed of everything that draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -143,9 +152,11 @@ pub fn run(a: Args) -> Result<()> {
             "--refine-particles",
             &refine_particles,
         ]));
-        if let Some(i) = a.plan_iterations {
-            v.extend(["--iterations".to_string(), i.to_string()]);
-        }
+        v.extend(["--iterations".to_string(), a.plan_iterations.to_string()]);
+    };
+    let planned = |v: &mut Vec<String>| {
+        v.extend(["--execute".to_string(), a.execute.to_string()]);
+        v.extend(["--replan-iterations".to_string(), a.replan_iterations.to_string()]);
     };
 
     // 1. Demonstrations (kept when all are there).
@@ -167,7 +178,7 @@ pub fn run(a: Args) -> Result<()> {
         v.extend([p(&data), "-o".into(), p(&run)]);
         v.extend(strs(&[
             "--iters",
-            &a.train_iters.to_string(),
+            &if stage == "skill" { a.skill_iters } else { a.train_iters }.to_string(),
             "--preset",
             &preset,
             "--seed",
@@ -205,6 +216,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         scene(&mut v);
         refine(&mut v);
+        planned(&mut v);
         step(&mut log, "exploration (Algorithm 2)", v)?;
     }
     // 5. BC, when asked for.
@@ -226,6 +238,9 @@ pub fn run(a: Args) -> Result<()> {
         }
         scene(&mut v);
         refine(&mut v);
+        if ["dexdeform", "skill-only"].contains(&m.as_str()) {
+            planned(&mut v);
+        }
         step(&mut log, &format!("eval {m}"), v)?;
     }
     // 7. The table.
@@ -233,7 +248,9 @@ pub fn run(a: Args) -> Result<()> {
     let md = super::table::write(&results, &dir)?;
     let summary = serde_json::json!({
         "task": a.task, "variant": variant, "demonstrations": a.demos, "goals": a.goals,
-        "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iters, "preset": a.preset,
+        "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iters,
+        "skill_iters": a.skill_iters, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
+        "replan_iterations": a.replan_iterations,
         "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
         "outputs": {

@@ -203,9 +203,10 @@ fn settings_line(o: &Ours) -> String {
     )];
     if let Some(p) = s.get("planner").filter(|p| !p.is_null()) {
         parts.push(format!(
-            "planner J = {}, {} skills, {} + {} re-plan Adam iterations at most, tolerance {}",
+            "planner J = {}, {} skills, {} executed per plan, {} + {} re-plan Adam iterations at most, tolerance {}",
             p["plan"]["candidates"],
             p["plan"]["skills"],
+            p["execute"],
             p["plan"]["iterations"],
             p["replan_iterations"],
             p["plan"]["tolerance"]
@@ -215,7 +216,8 @@ fn settings_line(o: &Ours) -> String {
         parts.push(format!(
             "refinement {} Adam iterations at lr {}, gradients at {} particles per object, loss on {} points",
             r["iterations"],
-            r["lr"],
+            // Stored as f32 widened to f64: printed at f32 precision (0.01, not 0.009999999776482582).
+            r["lr"].as_f64().map_or("?".into(), |v| (v as f32).to_string()),
             r["particles"].as_u64().map_or("all".into(), |p| p.to_string()),
             r["loss_points"]
         ));

@@ -49,15 +49,16 @@ pub struct Args {
     /// The planner's settings (as `dexdeform plan`).
     #[command(flatten)]
     pub planner: PlannerArgs,
-    /// Timed repetitions of each part of one iteration (after one warm-up); the median is reported.
-    #[arg(long, default_value_t = 5)]
+    /// Timed repetitions of each part of one iteration (after one warm-up); the fastest is reported
+    /// (on a shared host the minimum is the stable statistic: medians of 5 gave a backward of −0.6 ms).
+    #[arg(long, default_value_t = 7)]
     pub reps: usize,
     /// Skip the closed-loop plan (only the per-iteration split).
     #[arg(long)]
     pub parts_only: bool,
 }
 
-fn median_ms(reps: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<f64> {
+fn best_ms(reps: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<f64> {
     f()?;
     let mut v = Vec::with_capacity(reps.max(1));
     for _ in 0..reps.max(1) {
@@ -65,11 +66,10 @@ fn median_ms(reps: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<f64> {
         f()?;
         v.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    v.sort_by(f64::total_cmp);
-    Ok(v[v.len() / 2])
+    Ok(v.into_iter().fold(f64::INFINITY, f64::min))
 }
 
-/// The cost of one planner iteration, split into parts (ms, medians over `reps`).
+/// The cost of one planner iteration, split into parts (ms, the fastest of `reps`).
 fn iteration_split(
     planner: &Planner<'_>,
     s0: &Tensor,
@@ -95,35 +95,35 @@ fn iteration_split(
     };
     let h = chain(z.as_tensor())?;
     let planes = planner.vae.decode(&h)?;
-    let dynamics = median_ms(reps, &mut || {
+    let dynamics = best_ms(reps, &mut || {
         chain(z.as_tensor())?;
         Ok(())
     })?;
-    let vae = median_ms(reps, &mut || {
+    let vae = best_ms(reps, &mut || {
         planner.vae.decode(&h)?;
         Ok(())
     })?;
-    let occupancy = median_ms(reps, &mut || {
+    let occupancy = best_ms(reps, &mut || {
         let logits = planner.occupancy.forward(&planes, &q)?;
         let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         logp.narrow(2, OBJECT as usize, 1)?.squeeze(2)?.mean(1)?.neg()?;
         Ok(())
     })?;
-    let forward = median_ms(reps, &mut || {
+    let forward = best_ms(reps, &mut || {
         planner.objective(s0, z.as_tensor(), &q)?;
         Ok(())
     })?;
-    let forward_backward = median_ms(reps, &mut || {
+    let forward_backward = best_ms(reps, &mut || {
         planner.objective(s0, z.as_tensor(), &q)?.sum_all()?.backward()?;
         Ok(())
     })?;
     let grads = planner.objective(s0, z.as_tensor(), &q)?.sum_all()?.backward()?;
     let mut opt = Adam::from_vars(vec![("z".into(), z.clone())], 0.1)?;
-    let step = median_ms(reps, &mut || {
+    let step = best_ms(reps, &mut || {
         opt.step(&grads)?;
         Ok(())
     })?;
-    let total = median_ms(reps, &mut || {
+    let total = best_ms(reps, &mut || {
         let grads = planner.objective(s0, z.as_tensor(), &q)?.sum_all()?.backward()?;
         opt.step(&grads)?;
         Ok(())
@@ -134,6 +134,8 @@ fn iteration_split(
         "ms_vae_decoder": vae,
         "ms_occupancy_decoder": occupancy,
         "ms_forward": forward,
+        "ms_forward_backward": forward_backward,
+        // By difference of two minima: an estimate, not a measurement of its own.
         "ms_backward": forward_backward - forward,
         "ms_optimiser_step": step,
         "ms_iteration": total,

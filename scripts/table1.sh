@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# The paper's Table 1 on our simulator, task by task: for each task, `dexdeform pipeline` trains the
+# models on the task's scripted demonstrations, explores (Algorithm 2) and evaluates TrajOpt, BC,
+# NN-TrajOpt, Skill-Only and DexDeform on 5 held-out goals; then `dexdeform table` writes
+# docs/results/table1.md / .json / table1_<task>.png with the paper's numbers beside ours, and the
+# task's trained models (after exploration) are copied to models/<task>/.
+#
+# Resumable: every step of the pipeline resumes (demonstrations and goals kept, training from its
+# checkpoint, exploration from its round and goal, evaluation from its finished goals), so after a kill
+# rerun the same command. Run a subset with `bash scripts/table1.sh folding rope`.
+#
+# The scale (every reduced setting is written beside the numbers, in table1.md and each summary.json):
+# evaluation and exploration scenes at the tasks' full particle counts and horizons; the refinement's
+# gradients at REFINE_PARTICLES per object; small model preset. Override with the variables below.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-out}
+TASKS=("$@")
+[ ${#TASKS[@]} -gt 0 ] || TASKS=(folding rope bun dumpling wrap flip)
+DEMOS=${DEMOS:-10}
+TRAIN_ITERS=${TRAIN_ITERS:-1000}
+SKILL_ITERS=${SKILL_ITERS:-5000}
+ROUNDS=${ROUNDS:-2}
+REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
+REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
+PARTICLES=${PARTICLES:-0}
+METHODS=${METHODS:-trajopt,bc,nn-trajopt,skill-only,dexdeform}
+
+cargo build --release -p dexdeform
+bin=target/release/dexdeform
+for task in "${TASKS[@]}"; do
+  echo "==== $task ($(date -u +%H:%M) UTC)"
+  "$bin" pipeline --out "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
+    --particles "$PARTICLES" --train-iters "$TRAIN_ITERS" --skill-iters "$SKILL_ITERS" --rounds "$ROUNDS" \
+    --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS"
+  # The task's models, for the browser and for planning without training.
+  mkdir -p "models/$task"
+  src="$OUT/table1/$task/explore/model"
+  [ -d "$src" ] || src="$OUT/table1/$task/run"
+  for f in "$src"/*.safetensors "$src"/config.json "$src"/*-history.json; do
+    [ -e "$f" ] && cp -f "$f" "models/$task/"
+  done
+  du -sh "models/$task"
+  # The evaluations' JSON (per goal, settings, wall time, commit) beside the table.
+  mkdir -p "docs/results/table1/$task"
+  cp -f "$OUT/table1/$task"/eval/eval_*.json "docs/results/table1/$task/"
+  cp -f "$OUT/table1/$task"/summary.json "docs/results/table1/$task/summary.json"
+  [ -f "$OUT/table1/$task/explore/rounds.json" ] && cp -f "$OUT/table1/$task"/explore/rounds.{json,png} "docs/results/table1/$task/"
+  "$bin" table --results docs/results/table1 -o docs/results
+done
+echo "Table 1: docs/results/table1.md (and table1.json, table1_<task>.png); models in models/<task>/"
