@@ -386,8 +386,13 @@ pub fn closed_loop<const N: usize>(
             if a.iter().any(|x| !x.is_finite()) {
                 return Err(PlanError::NonFinite { step: env.step_index() });
             }
-            env.step(a)?;
-            on_step(env, a);
+            // Executed within [−1, 1], the range of every recorded action (teleop and the scripts
+            // clamp to it): the decoder's output is unbounded, and skills optimised away from the
+            // prior decoded to |a| ≈ 2 on average, which drove the free base off the scene (the
+            // environment, like the original, does not clamp the base's translation and rotation).
+            let a: Vec<f32> = a.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+            env.step(&a)?;
+            on_step(env, &a);
         }
         rounds.push(Round {
             step,

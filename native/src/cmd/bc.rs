@@ -102,6 +102,8 @@ pub fn rollout_steps(
         let step = env.step_index();
         let input = observe(env, cfg, goal, seed)?;
         let a = policy.policy.act(&input, &dev).with_context(|| format!("bc policy at step {step}"))?;
+        // Within [−1, 1], the range of every recorded action, as the planner executes its actions.
+        let a: Vec<f32> = a.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect();
         env.step(&a)?;
         on_step(env, &a);
         actions.push(a);

@@ -395,9 +395,6 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
     for (k, g) in list.iter().enumerate() {
         let goal = super::trajopt::read_goal(&g.file)?;
         let key = serde_json::json!({ "goal_digest": protocol::file_digest(&g.file)?, "settings": settings });
-        // Compared with the stored key after the same trip through JSON text (floats parse back
-        // exactly only then).
-        let key: serde_json::Value = serde_json::from_str(&key.to_string())?;
         let stem = format!("{}_{}_{k:02}", m.name(), kind.name());
         let done = a.output.join(format!("{stem}.json"));
         let previous: Option<GoalOutcome> = std::fs::read(&done)

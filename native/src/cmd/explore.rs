@@ -264,9 +264,6 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
         "model_digest": protocol::file_digest(&a.model.join("skill.safetensors"))
             .with_context(|| format!("{}: no trained skill stage", a.model.display()))?,
     });
-    // Compared with the stored settings after the same trip through JSON text (floats parse back
-    // exactly only then).
-    let settings: serde_json::Value = serde_json::from_str(&settings.to_string())?;
     let setup: Setup = if setup_path.exists() {
         let bytes =
             std::fs::read(&setup_path).with_context(|| format!("reading {}", setup_path.display()))?;
