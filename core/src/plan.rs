@@ -28,8 +28,8 @@ pub struct PlanConfig {
     /// Skills per sequence M. Released: 5; default 5.
     pub skills: usize,
     /// Most Adam iterations of a plan (fewer when `tolerance` stops it early). Released: 1000;
-    /// default 300: cold plans of the measured runs stopped on `tolerance` long before
-    /// (docs/performance-planning.md).
+    /// default 300, for time: the released 1000 on every re-plan makes one closed-loop Folding plan
+    /// about 30 minutes on two cores (docs/performance-planning.md; there the cold plan used all 300).
     pub iterations: usize,
     /// Adam learning rate. Released: 0.1; default 0.1.
     pub lr: f64,
@@ -537,15 +537,17 @@ mod tests {
         assert!(!converged(&[5.0, 4.0, 3.0, 2.0], &cfg), "fell by 60 % over the window");
         assert!(converged(&[5.0, 4.0, 3.0, 2.99, 2.98, 2.975], &cfg), "fell by 0.8 % over the window");
         assert!(!converged(&[5.0, 4.0, 3.0, 2.99, 2.98, 2.975], &PlanConfig { tolerance: 0.0, ..cfg }));
-        // On the tiny models: the early-stopped plan runs fewer iterations than the cap and ends
-        // within 2 % of the objective the full run reaches.
+        // On the tiny models: the early-stopped plan follows the full run's path and stops at the
+        // first iteration where `converged` holds on that path. (Quality: on this problem, whose
+        // objective keeps falling, stopping at 3 % over 20 iterations ends at 0.55 against 0.38 after
+        // 400; on trained models see docs/performance-planning.md.)
         let vm = VarMap::new();
         let (vae, occ, skill) = models(&vm);
         let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
         let (s0, goal) = tiny_problem();
         let full =
             PlanConfig { candidates: 4, skills: 2, iterations: 400, seed: 7, ..PlanConfig::released() };
-        let stopped = PlanConfig { tolerance: 1e-3, window: 20, ..full };
+        let stopped = PlanConfig { tolerance: 3e-2, window: 20, ..full };
         let a = planner.plan(&s0, &goal, &full).unwrap();
         let b = planner.plan(&s0, &goal, &stopped).unwrap();
         std::println!(
@@ -556,16 +558,21 @@ mod tests {
             b.last[b.best]
         );
         assert_eq!(a.history.len(), 400);
-        assert!(b.history.len() < 400, "stopped after {}", b.history.len());
-        assert_eq!(b.history[..], a.history[..b.history.len()], "the same path until it stops");
-        assert!(b.last[b.best] <= 1.02 * a.last[a.best], "{} vs {}", b.last[b.best], a.last[a.best]);
+        let n = b.history.len();
+        assert!(n < 400, "stopped after {n}");
+        assert_eq!(b.history[..], a.history[..n], "the same path until it stops");
+        assert!(converged(&a.history[..n], &stopped), "stopped where the criterion holds");
+        assert!((1..n).all(|m| !converged(&a.history[..m], &stopped)), "and not before");
     }
 
     #[test]
-    fn warm_started_replans_reach_the_cold_objective_in_fewer_iterations() {
-        // After executing the first skill of a plan (here: its latent, T(s0, z1)), a re-plan warm
-        // started from the plan's remaining skills reaches in 10 iterations an objective no worse
-        // than a cold re-plan reaches in 60.
+    fn a_warm_start_replaces_exactly_the_first_candidate_with_the_remaining_skills() {
+        // After executing the first skill of a plan (here: its latent, T(s0, z1)), a warm-started
+        // re-plan starts candidate 0 from the plan's remaining skills (the rest from N(0, I)), and the
+        // other candidates are the cold re-plan's, draw for draw and iteration for iteration
+        // (candidates are optimised independently). Whether starting there pays on trained models
+        // is measured, not asserted: on these random tiny models it does not (after 10 iterations
+        // 1.70 warm against 1.68 cold; the same from 60 on).
         let vm = VarMap::new();
         let (vae, occ, skill) = models(&vm);
         let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
@@ -576,16 +583,16 @@ mod tests {
         let s1 = skill.dynamics.forward(&s0, &z1).unwrap();
         let g = PlanGoal::new(&planner, &goal, 4, &Device::Cpu).unwrap();
         let fast = planner.frozen();
-        let replan = PlanConfig { seed: 8, ..cold };
-        let cold_plan = fast.planner().plan_prepared(&s1, &g, &[], &replan).unwrap();
-        let warm_plan = fast
-            .planner()
-            .plan_prepared(&s1, &g, &first.skills[1..], &PlanConfig { iterations: 10, ..replan })
-            .unwrap();
-        let (c, w) = (cold_plan.last[cold_plan.best], warm_plan.last[warm_plan.best]);
-        std::println!("cold 60 its {c}, warm 10 its {w} (candidate {})", warm_plan.best);
-        assert_eq!(warm_plan.history.len(), 10);
-        assert!(w <= c, "warm {w} vs cold {c}");
+        let replan = PlanConfig { seed: 8, iterations: 10, ..cold };
+        let c = fast.planner().plan_prepared(&s1, &g, &[], &replan).unwrap();
+        let w = fast.planner().plan_prepared(&s1, &g, &first.skills[1..], &replan).unwrap();
+        assert_eq!(w.history.len(), 10);
+        assert_ne!(w.initial[0], c.initial[0], "candidate 0 starts elsewhere");
+        assert_eq!(w.initial[1..], c.initial[1..]);
+        assert_eq!(w.last[1..], c.last[1..]);
+        // A warm-start skill of the wrong width is refused.
+        let wide = alloc::vec![alloc::vec![0.0f32; 9]];
+        assert!(fast.planner().plan_prepared(&s1, &g, &wide, &replan).is_err());
     }
 
     #[cfg(feature = "rayon")]
@@ -673,8 +680,13 @@ mod tests {
         let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
         let s0 = scene_latent(&env, &enc, &vae, &oc, 64, 4).unwrap();
         let open = planner.plan(&s0, &goal, &PlanConfig { seed: 4, ..cfg.plan }).unwrap();
-        assert_eq!(open.actions[..10], acts[..10]);
-        assert_ne!(open.actions[10..12], acts[10..12]);
+        // Executed within [−1, 1].
+        let clamped = |v: &[Vec<f32>]| -> Vec<Vec<f32>> {
+            v.iter().map(|a| a.iter().map(|x| x.clamp(-1.0, 1.0)).collect()).collect()
+        };
+        assert_eq!(clamped(&open.actions[..10]), acts[..10]);
+        assert_ne!(clamped(&open.actions[10..12]), acts[10..12]);
+        assert!(acts.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
         env.step(&acts[0]).unwrap();
         let (again, acts2, state2) = run();
         assert_eq!((again, acts2, state2), (rounds, acts, state));

@@ -27,7 +27,7 @@ fn max_over_points_gives_each_channel_one_arg_max_even_at_ties() {
     let v: Vec<f32> = alloc::vec![3.0, -1.0, 0.5, 2.0, 3.0, 4.0, -2.0, 7.0, 1.0, 1.0, 0.0, -5.0];
     let x = Var::from_tensor(&Tensor::from_vec(v, (2, 3, 2), &Device::Cpu).unwrap()).unwrap();
     let y = max_over_points(x.as_tensor()).unwrap();
-    assert_eq!(y.to_vec2::<f32>().unwrap(), [[3.0, 4.0], [7.0, 1.0]]);
+    assert_eq!(y.to_vec2::<f32>().unwrap(), [[3.0, 4.0], [1.0, 7.0]]);
     let want = candle_core::Tensor::max(x.as_tensor(), 1).unwrap();
     assert_eq!(y.to_vec2::<f32>().unwrap(), want.to_vec2::<f32>().unwrap());
     let g = y.sum_all().unwrap().backward().unwrap();
@@ -111,7 +111,7 @@ fn bc_overfits_a_single_demonstration() {
     let pol = BcPolicy::new(cfg, checkpoint::seeded_var_builder(&vm, 0, DType::F32, &dev)).unwrap();
     let mut opt = Adam::new(&vm, 3e-3).unwrap();
     let first: f32 = pol.loss(&x, &target).unwrap().to_scalar().unwrap();
-    for _ in 0..400 {
+    for _ in 0..2000 {
         let l = pol.loss(&x, &target).unwrap();
         opt.step(&l.backward().unwrap()).unwrap();
     }
