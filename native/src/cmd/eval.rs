@@ -448,7 +448,7 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                     }
                     Method::Trajopt | Method::TrajoptContact => (vec![0.0; steps * dim], None),
                 };
-                let (before, _) = protocol::replay(
+                let (before, before_traj) = protocol::replay(
                     &mut env,
                     protocol::SCENE_SEED,
                     &init,
@@ -477,16 +477,8 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                     let best = hist.iter().map(|h| h.shape_loss).fold(f64::INFINITY, f64::min);
                     (s, hist.first().map(|h| [h.shape_loss, best]), t)
                 } else {
-                    let (s, t) = protocol::replay(
-                        &mut env,
-                        protocol::SCENE_SEED,
-                        &init,
-                        &goal,
-                        &g.variant,
-                        source,
-                        params,
-                    )?;
-                    (s, None, t)
+                    // Nothing refined: the episode is the one just replayed.
+                    (before.clone(), None, before_traj)
                 };
                 traj::write(&traj_path, &t)?;
                 let o = GoalOutcome {
