@@ -2,8 +2,6 @@
 
 use std::path::{Path, PathBuf};
 
-use dexdeform_core::io::trajectory::{Recorder, Source};
-use dexdeform_core::task::demo::Script;
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
 
 use super::*;
@@ -22,19 +20,10 @@ fn env(kind: TaskKind) -> Env<64> {
     Env::<64>::new(kind, EnvParams { particles_per_object: Some(PARTICLES), ..EnvParams::default() }).unwrap()
 }
 
-/// The first `steps` steps of Folding demonstration `index` (variant `variant`), recorded as
-/// `dexdeform demos` records them (every 5th step a frame).
+/// The first `steps` steps of Folding demonstration `index` of `variant`, written to `dir` as
+/// `dexdeform demos` names it.
 fn record(dir: &Path, variant: &str, index: u64, steps: usize) {
-    let mut e = env(TaskKind::Folding);
-    e.reset(index).unwrap();
-    let script = Script::new(TaskKind::Folding, variant, e.hands(), index).unwrap();
-    let mut rec = Recorder::new(&e, variant, index, Source::Scripted, serde_json::json!({}), 5);
-    for _ in 0..steps {
-        let a = script.action(&e);
-        e.step(&a).unwrap();
-        rec.record(&e, &a);
-    }
-    let t = rec.finish(&e);
+    let t = crate::cmd::testing::folding_demo(&mut env(TaskKind::Folding), variant, index, steps);
     crate::cmd::traj::write(&dir.join(format!("folding_{variant}_{index:04}.npz")), &t).unwrap();
 }
 

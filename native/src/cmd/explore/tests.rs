@@ -10,8 +10,7 @@ use std::sync::OnceLock;
 
 use clap::Parser;
 use dexdeform_core::io::ply;
-use dexdeform_core::io::trajectory::{Recorder, Source};
-use dexdeform_core::task::demo::Script;
+use dexdeform_core::io::trajectory::Source;
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
 
 use super::*;
@@ -34,16 +33,7 @@ fn env() -> Env<64> {
 
 /// The first `steps` steps of Folding demonstration `index` of `variant`, recorded as `demos` does.
 fn record(variant: &str, index: u64, steps: usize) -> dexdeform_core::io::trajectory::Trajectory {
-    let mut e = env();
-    e.reset(index).unwrap();
-    let script = Script::new(TaskKind::Folding, variant, e.hands(), index).unwrap();
-    let mut rec = Recorder::new(&e, variant, index, Source::Scripted, serde_json::json!({}), 5);
-    for _ in 0..steps {
-        let a = script.action(&e);
-        e.step(&a).unwrap();
-        rec.record(&e, &a);
-    }
-    rec.finish(&e)
+    crate::cmd::testing::folding_demo(&mut env(), variant, index, steps)
 }
 
 fn train_args(data: &Path, run: &Path, batch: usize) -> train::Args {
