@@ -62,8 +62,10 @@ impl Default for PlanConfig {
 pub struct Plan {
     /// Skills of the best candidate, `[M][Z]`.
     pub skills: Vec<Vec<f32>>,
-    /// Its decoded actions, `[M·K][A]`.
+    /// Its decoded actions, `[M·K][A]` (open loop, at the latents the dynamics predict).
     pub actions: Vec<Vec<f32>>,
+    /// Skills of every candidate after optimisation, `[J][M][Z]` (`skills` is `candidates[best]`).
+    pub candidates: Vec<Vec<Vec<f32>>>,
     /// Index of the best candidate.
     pub best: usize,
     /// Objective of each candidate before optimisation.
@@ -156,14 +158,14 @@ impl Planner<'_> {
     }
 
     /// Plan from `s0` toward a prepared goal. The initial skills are drawn from N(0, I) with
-    /// `cfg.seed` (as [`Planner::plan`]); when `warm` holds skills `[≤M][Z]`, they replace the first
-    /// skills of candidate 0 (a warm start from an earlier plan). Call it on
+    /// `cfg.seed` (as [`Planner::plan`]); `starts[j]`, skills `[≤M][Z]`, replaces the first skills of
+    /// candidate j (a warm start from an earlier plan, or a recorded skill sequence). Call it on
     /// [`FrozenModels::planner`] to skip the weight gradients.
     pub fn plan_prepared(
         &self,
         s0: &Tensor,
         goal: &PlanGoal,
-        warm: &[Vec<f32>],
+        starts: &[Vec<Vec<f32>>],
         cfg: &PlanConfig,
     ) -> Result<Plan> {
         if goal.candidates != cfg.candidates {
@@ -178,12 +180,19 @@ impl Planner<'_> {
         let zdim = self.skill.config().latent_dim;
         let mut rng = Pcg32::new(cfg.seed, 0x504c414e);
         let mut init: Vec<f32> = (0..cfg.candidates * cfg.skills * zdim).map(|_| rng.normal_f32()).collect();
-        if cfg.candidates > 0 {
-            for (i, s) in warm.iter().take(cfg.skills).enumerate() {
+        if starts.len() > cfg.candidates {
+            candle_core::bail!("plan: {} start sequences for {} candidates", starts.len(), cfg.candidates);
+        }
+        for (j, start) in starts.iter().enumerate() {
+            for (i, s) in start.iter().take(cfg.skills).enumerate() {
                 if s.len() != zdim {
-                    candle_core::bail!("plan: warm-start skill {i} has {} values, latent is {zdim}", s.len());
+                    candle_core::bail!(
+                        "plan: skill {i} of start sequence {j} has {} values, latent is {zdim}",
+                        s.len()
+                    );
                 }
-                init[i * zdim..(i + 1) * zdim].copy_from_slice(s);
+                let at = (j * cfg.skills + i) * zdim;
+                init[at..at + zdim].copy_from_slice(s);
             }
         }
         let z = Var::from_tensor(
@@ -210,7 +219,8 @@ impl Planner<'_> {
         let zb = z.as_tensor().narrow(0, best, 1)?.squeeze(0)?;
         let actions = self.decode(s0, &zb)?;
         let skills = zb.to_dtype(candle_core::DType::F32)?.to_vec2()?;
-        Ok(Plan { skills, actions, best, initial, last, history })
+        let candidates = z.as_tensor().to_dtype(candle_core::DType::F32)?.to_vec3()?;
+        Ok(Plan { skills, actions, candidates, best, initial, last, history })
     }
 
     /// Decode skills `[M, Z]` from `s0` `[1, S]` into `[M·K][A]` actions (open loop).
@@ -254,6 +264,14 @@ pub enum PlanError {
     /// The simulator refused an action or diverged.
     #[error("executing the plan: {0}")]
     Env(#[from] crate::task::EnvError),
+    /// Scoring a candidate's simulated outcome failed.
+    #[error("scoring a candidate at environment step {step}: {source}")]
+    Score {
+        /// Environment step.
+        step: usize,
+        /// The error.
+        source: crate::metric::SinkhornError,
+    },
     /// A decoded action is NaN or infinite.
     #[error("decoded action for environment step {step} has a non-finite value")]
     NonFinite {
@@ -281,7 +299,30 @@ pub struct ClosedLoopConfig {
     /// candidate starts near its optimum, so tens of iterations replace the cold plan's hundreds.
     /// Default 40 (docs/performance-planning.md).
     pub replan_iterations: Option<usize>,
+    /// Skills of every candidate simulated from the current state to choose the executed one: the
+    /// candidate whose simulated scene ends nearest the goal (Sinkhorn on [`SELECT_POINTS`] points)
+    /// is executed. The released planner (`plan_action_emb`) unrolls every candidate's M skills in
+    /// the simulator and keeps the best by the task's criterion; 0 chooses by the latent objective
+    /// alone. Default 2: 20 steps per candidate, so that selection costs J·20 steps per round
+    /// instead of J·50 (docs/performance-planning.md).
+    #[serde(default)]
+    pub select_skills: usize,
+    /// Re-encode the observed scene every this many steps while a skill runs and decode its actions
+    /// at that latent. The released planner re-encodes at every step (`state2hidden` in
+    /// `unroll_action_emb`); default 5, the demonstrations' frame stride, at which the action decoder
+    /// saw its training latents. 0 decodes open loop at the latents the dynamics predict.
+    #[serde(default)]
+    pub observe_every: usize,
+    /// Start candidates from the skill library's sequences at the current step (see
+    /// [`SkillLibrary`]): after the warm candidate, up to J − 2 of them, those with the lowest
+    /// objective first; at least one candidate stays a fresh N(0, I) draw. Released: false (every
+    /// candidate from N(0, I)); default true.
+    #[serde(default)]
+    pub library: bool,
 }
+
+/// Points per cloud when scoring candidates' simulated outcomes (a selection, not the reported score).
+pub const SELECT_POINTS: usize = 1000;
 
 impl ClosedLoopConfig {
     /// The released closed loop: [`PlanConfig::released`] for every re-plan, one skill executed
@@ -294,6 +335,9 @@ impl ClosedLoopConfig {
             steps: None,
             warm_start: false,
             replan_iterations: None,
+            select_skills: PlanConfig::released().skills,
+            observe_every: 1,
+            library: false,
         }
     }
 }
@@ -304,6 +348,9 @@ impl Default for ClosedLoopConfig {
             plan: PlanConfig::default(),
             warm_start: true,
             replan_iterations: Some(40),
+            select_skills: 2,
+            observe_every: 5,
+            library: true,
             ..Self::released()
         }
     }
@@ -320,6 +367,45 @@ pub struct Round {
     pub executed: usize,
     /// Adam iterations the plan ran.
     pub iterations: usize,
+    /// The executed candidate.
+    #[serde(default)]
+    pub chosen: usize,
+    /// Simulated Sinkhorn distance to the goal of every candidate (empty: chosen by the objective).
+    #[serde(default)]
+    pub selection: Vec<f64>,
+    /// The library episode each library-started candidate came from, in candidate order after the
+    /// warm candidate (if any).
+    #[serde(default)]
+    pub library: Vec<usize>,
+}
+
+/// Skill sequences of recorded episodes: per episode, the skill encoder's posterior means of its
+/// consecutive skills, `[skills][Z]`, skill i covering steps i·K … (i + 1)·K. `dexdeform train
+/// skill` stores the library of its training episodes beside the model; the planner starts
+/// candidates from the sequences at the step it plans from (a data-driven stand-in for the learned
+/// skill prior of the original's optional `SkillNetPrior`: N(0, I) draws rarely decode into the
+/// coordinated motions a few demonstrations show).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SkillLibrary {
+    /// `[episode][skill][Z]`.
+    pub episodes: Vec<Vec<Vec<f32>>>,
+}
+
+impl SkillLibrary {
+    /// The sequences of at most `m` skills starting at environment step `step` (skills of K steps):
+    /// `(episode, skills)` for every episode that has a skill starting there.
+    pub fn at(&self, step: usize, k: usize, m: usize) -> Vec<(usize, Vec<Vec<f32>>)> {
+        if k == 0 || !step.is_multiple_of(k) {
+            return Vec::new();
+        }
+        let i = step / k;
+        self.episodes
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| i < e.len())
+            .map(|(n, e)| (n, e[i..(i + m).min(e.len())].to_vec()))
+            .collect()
+    }
 }
 
 /// The scene latent `[1, S]` (VAE posterior mean) of the environment's current scene, encoded as
@@ -350,9 +436,63 @@ pub fn scene_latent<const N: usize>(
     Ok(vae.encode(&planes)?.0)
 }
 
+/// Execute the first `steps` actions of skills `zs` `[M][Z]` in `env`, from the scene whose latent
+/// is `s0`: every `cfg.observe_every` steps the scene is re-observed and encoded and the actions are
+/// decoded at that latent (0: open loop, at the latents the dynamics predict from `s0`). Actions are
+/// executed within [−1, 1]. The same state, skills and config give the same steps, bit for bit.
+#[allow(clippy::too_many_arguments)]
+fn execute_skills<const N: usize>(
+    env: &mut crate::task::Env<N>,
+    encoder: &SceneEncoder,
+    planner: &Planner<'_>,
+    s0: &Tensor,
+    zs: &[Vec<f32>],
+    steps: usize,
+    oc: &OccupancyConfig,
+    cfg: &ClosedLoopConfig,
+    on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
+) -> core::result::Result<(), PlanError> {
+    let k = planner.skill.config().horizon;
+    let start = env.step_index();
+    let model = |source| PlanError::Model { step: start, source };
+    let dev = s0.device();
+    let mut s = s0.clone();
+    let mut open = Vec::new();
+    if cfg.observe_every == 0 {
+        let flat: Vec<f32> = zs.iter().flatten().copied().collect();
+        let z = Tensor::from_vec(flat, (zs.len(), zs.first().map_or(0, Vec::len)), dev).map_err(model)?;
+        open = planner.decode(s0, &z).map_err(model)?;
+    }
+    for i in 0..steps.min(zs.len() * k) {
+        let a = if cfg.observe_every == 0 {
+            open[i].clone()
+        } else {
+            if i > 0 && i.is_multiple_of(cfg.observe_every) {
+                let seed = cfg.plan.seed ^ (0x4f42_5345_0000 + env.step_index() as u64);
+                s = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, seed).map_err(model)?;
+            }
+            let z = Tensor::from_slice(&zs[i / k], (1, zs[i / k].len()), dev).map_err(model)?;
+            let a = planner.skill.decoder.forward(&s, &z).map_err(model)?;
+            a.squeeze(0).and_then(|a| a.to_vec1::<f32>()).map_err(model)?
+        };
+        if a.iter().any(|x| !x.is_finite()) {
+            return Err(PlanError::NonFinite { step: env.step_index() });
+        }
+        // Executed within [−1, 1], the range of every recorded action (teleop and the scripts
+        // clamp to it): the decoder's output is unbounded, and skills optimised away from the
+        // prior decoded to |a| ≈ 2 on average, which drove the free base off the scene (the
+        // environment, like the original, does not clamp the base's translation and rotation).
+        let a: Vec<f32> = a.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+        env.step(&a)?;
+        on_step(env, &a);
+    }
+    Ok(())
+}
+
 /// Algorithm 1: until `cfg.steps` (or the horizon), encode the scene, plan toward `goal`, decode the
 /// first `cfg.execute` skills into actions and execute them in `env`; `on_step` sees every executed
-/// step. Returns the rounds.
+/// step. With `cfg.library`, candidates start from `library`'s sequences at each round's step.
+/// Returns the rounds.
 pub fn closed_loop<const N: usize>(
     env: &mut crate::task::Env<N>,
     encoder: &SceneEncoder,
@@ -360,6 +500,7 @@ pub fn closed_loop<const N: usize>(
     goal: &[[f32; 3]],
     oc: &OccupancyConfig,
     cfg: &ClosedLoopConfig,
+    library: &SkillLibrary,
     on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
 ) -> core::result::Result<Vec<Round>, PlanError> {
     let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
@@ -380,32 +521,87 @@ pub fn closed_loop<const N: usize>(
         if !warm.is_empty() {
             pc.iterations = cfg.replan_iterations.unwrap_or(cfg.plan.iterations);
         }
-        let plan = fast.plan_prepared(&s0, &prepared, &warm, &pc).map_err(model)?;
-        let n = (execute * k).min(end - step).min(plan.actions.len());
-        for a in &plan.actions[..n] {
-            if a.iter().any(|x| !x.is_finite()) {
-                return Err(PlanError::NonFinite { step: env.step_index() });
-            }
-            // Executed within [−1, 1], the range of every recorded action (teleop and the scripts
-            // clamp to it): the decoder's output is unbounded, and skills optimised away from the
-            // prior decoded to |a| ≈ 2 on average, which drove the free base off the scene (the
-            // environment, like the original, does not clamp the base's translation and rotation).
-            let a: Vec<f32> = a.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
-            env.step(&a)?;
-            on_step(env, &a);
+        let mut starts: Vec<Vec<Vec<f32>>> = Vec::new();
+        if !warm.is_empty() {
+            starts.push(warm.clone());
         }
+        let mut from_library = Vec::new();
+        let slots = pc.candidates.saturating_sub(starts.len() + 1);
+        if cfg.library && slots > 0 {
+            let mut seeds = library.at(step, k, pc.skills);
+            if seeds.len() > slots {
+                // Keep the sequences with the lowest objective (missing skills: the prior mean).
+                let zdim = planner.skill.config().latent_dim;
+                let mut flat = alloc::vec![0.0f32; seeds.len() * pc.skills * zdim];
+                for (j, (_, seq)) in seeds.iter().enumerate() {
+                    for (i, z) in seq.iter().enumerate() {
+                        let at = (j * pc.skills + i) * zdim;
+                        flat[at..at + zdim].copy_from_slice(z);
+                    }
+                }
+                let goal_d = PlanGoal::new(planner, goal, seeds.len(), &Device::Cpu).map_err(model)?;
+                let z =
+                    Tensor::from_vec(flat, (seeds.len(), pc.skills, zdim), &Device::Cpu).map_err(model)?;
+                let obj: Vec<f32> = fast
+                    .objective(&s0, &z, goal_d.queries())
+                    .and_then(|o| o.to_dtype(candle_core::DType::F32))
+                    .and_then(|o| o.to_vec1())
+                    .map_err(model)?;
+                let mut order: Vec<usize> = (0..seeds.len()).collect();
+                order.sort_by(|&a, &b| obj[a].total_cmp(&obj[b]).then(a.cmp(&b)));
+                let keep: Vec<_> = order[..slots].iter().map(|&j| seeds[j].clone()).collect();
+                seeds = keep;
+            }
+            for (n, seq) in seeds {
+                from_library.push(n);
+                starts.push(seq);
+            }
+        }
+        let plan = fast.plan_prepared(&s0, &prepared, &starts, &pc).map_err(model)?;
+        let mut selection = Vec::new();
+        let chosen = if cfg.select_skills > 0 && plan.candidates.len() > 1 {
+            // The env's own goal (if any) is set aside: its per-step reward would cost a Sinkhorn
+            // score on every simulated step.
+            let own_goal = env.goal().map(<[_]>::to_vec);
+            env.set_goal(None)?;
+            let saved = env.get_state();
+            let n = (cfg.select_skills.min(pc.skills) * k).min(end - step);
+            for zs in &plan.candidates {
+                env.set_state(&saved)?;
+                execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, &mut |_, _| {})?;
+                let d = crate::metric::sinkhorn::score_against(
+                    env.particles(),
+                    goal,
+                    SELECT_POINTS,
+                    &crate::metric::SinkhornParams::default(),
+                )
+                .map_err(|source| PlanError::Score { step, source })?;
+                selection.push(d);
+            }
+            env.set_state(&saved)?;
+            env.set_goal(own_goal)?;
+            selection.iter().enumerate().fold(0, |b, (i, &d)| if d < selection[b] { i } else { b })
+        } else {
+            plan.best
+        };
+        let zs = &plan.candidates[chosen];
+        let n = (execute * k).min(end - step).min(zs.len() * k);
+        execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, on_step)?;
         rounds.push(Round {
             step,
-            objective: (plan.initial[plan.best], plan.last[plan.best]),
+            objective: (plan.initial[chosen], plan.last[chosen]),
             executed: n,
             iterations: plan.history.len(),
+            chosen,
+            selection,
+            library: from_library,
         });
         if n == 0 {
             break;
         }
         if cfg.warm_start {
             // Skills fully executed are dropped; a partly executed one (a cut budget) ends the loop.
-            warm = plan.skills.get(execute..).map(<[_]>::to_vec).unwrap_or_default();
+            warm = zs.get(execute..).map(<[_]>::to_vec).unwrap_or_default();
         }
     }
     Ok(rounds)
@@ -585,14 +781,14 @@ mod tests {
         let fast = planner.frozen();
         let replan = PlanConfig { seed: 8, iterations: 10, ..cold };
         let c = fast.planner().plan_prepared(&s1, &g, &[], &replan).unwrap();
-        let w = fast.planner().plan_prepared(&s1, &g, &first.skills[1..], &replan).unwrap();
+        let w = fast.planner().plan_prepared(&s1, &g, &[first.skills[1..].to_vec()], &replan).unwrap();
         assert_eq!(w.history.len(), 10);
         assert_ne!(w.initial[0], c.initial[0], "candidate 0 starts elsewhere");
         assert_eq!(w.initial[1..], c.initial[1..]);
         assert_eq!(w.last[1..], c.last[1..]);
         // A warm-start skill of the wrong width is refused.
         let wide = alloc::vec![alloc::vec![0.0f32; 9]];
-        assert!(fast.planner().plan_prepared(&s1, &g, &wide, &replan).is_err());
+        assert!(fast.planner().plan_prepared(&s1, &g, &[wide], &replan).is_err());
     }
 
     #[cfg(feature = "rayon")]
@@ -616,12 +812,10 @@ mod tests {
         assert_eq!(one.skills, two.skills);
     }
 
-    #[test]
-    fn closed_loop_replans_from_the_simulated_scene_until_the_step_budget() {
+    /// A tiny scene encoder and a 26-action skill model for closed loops on the Folding scene.
+    fn closed_loop_models(vm: &VarMap) -> (SceneEncoder, SceneVae, OccupancyDecoder, SkillModel) {
         use crate::perception::SceneEncoderConfig;
-        use crate::task::{Env, EnvParams, TaskKind};
-        let vm = VarMap::new();
-        let vb = crate::perception::checkpoint::seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu);
+        let vb = crate::perception::checkpoint::seeded_var_builder(vm, 1, DType::F32, &Device::Cpu);
         let enc = SceneEncoder::new(
             SceneEncoderConfig {
                 hidden: 8,
@@ -635,13 +829,21 @@ mod tests {
             vb.pp("enc"),
         )
         .unwrap();
-        let (vae, occ, _) = models(&vm);
+        let (vae, occ, _) = models(vm);
         let mut sc = SkillConfig::small(26);
         sc.state_dim = 16;
         sc.latent_dim = 8;
         sc.dynamics_hidden = alloc::vec![16];
         sc.decoder_hidden = alloc::vec![16];
         let skill = SkillModel::new(sc, vb.pp("skill26")).unwrap();
+        (enc, vae, occ, skill)
+    }
+
+    #[test]
+    fn closed_loop_replans_from_the_simulated_scene_until_the_step_budget() {
+        use crate::task::{Env, EnvParams, TaskKind};
+        let vm = VarMap::new();
+        let (enc, vae, occ, skill) = closed_loop_models(&vm);
         let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
         let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
         let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
@@ -658,14 +860,24 @@ mod tests {
             execute: 1,
             hand_points: 64,
             steps: Some(12),
+            select_skills: 0,
+            observe_every: 0,
             ..ClosedLoopConfig::released()
         };
         let run = || {
             let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
             let mut acts = Vec::new();
-            let rounds =
-                closed_loop(&mut env, &enc, &planner, &goal, &oc, &cfg, &mut |_, a| acts.push(a.to_vec()))
-                    .unwrap();
+            let rounds = closed_loop(
+                &mut env,
+                &enc,
+                &planner,
+                &goal,
+                &oc,
+                &cfg,
+                &SkillLibrary::default(),
+                &mut |_, a| acts.push(a.to_vec()),
+            )
+            .unwrap();
             (rounds, acts, env.particle_state().clone())
         };
         let (rounds, acts, state) = run();
@@ -690,5 +902,107 @@ mod tests {
         env.step(&acts[0]).unwrap();
         let (again, acts2, state2) = run();
         assert_eq!((again, acts2, state2), (rounds, acts, state));
+    }
+
+    #[test]
+    fn closed_loop_executes_the_candidate_whose_simulated_outcome_is_nearest_the_goal() {
+        // Three candidates, each simulated for one skill with the scene re-encoded every 5 steps;
+        // the executed one is the nearest to the goal, and executing it reproduces its simulated
+        // outcome bit for bit (the same state, skills and observation seeds).
+        use crate::task::{Env, EnvParams, TaskKind};
+        let vm = VarMap::new();
+        let (enc, vae, occ, skill) = closed_loop_models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
+        let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
+        let oc = OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() };
+        let cfg = ClosedLoopConfig {
+            plan: PlanConfig { candidates: 3, skills: 2, iterations: 2, seed: 9, ..PlanConfig::released() },
+            execute: 1,
+            hand_points: 64,
+            steps: Some(10),
+            select_skills: 1,
+            observe_every: 5,
+            library: true,
+            ..ClosedLoopConfig::released()
+        };
+        // One recorded episode of two skills: it starts candidate 0 of the first round.
+        let lib = SkillLibrary { episodes: alloc::vec![alloc::vec![alloc::vec![0.3f32; 8]; 2]] };
+        let mut env = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        let mut acts = Vec::new();
+        let rounds =
+            closed_loop(&mut env, &enc, &planner, &goal, &oc, &cfg, &lib, &mut |_, a| acts.push(a.to_vec()))
+                .unwrap();
+        assert_eq!(rounds.len(), 1);
+        let r = &rounds[0];
+        assert_eq!(r.library, [0]);
+        assert_eq!(r.selection.len(), 3);
+        assert!(r.selection.iter().any(|&d| d != r.selection[0]), "candidates differ: {:?}", r.selection);
+        let min = r.selection.iter().copied().fold(f64::INFINITY, f64::min);
+        assert_eq!(r.selection[r.chosen], min);
+        let now = crate::metric::sinkhorn::score_against(
+            env.particles(),
+            &goal,
+            SELECT_POINTS,
+            &crate::metric::SinkhornParams::default(),
+        )
+        .unwrap();
+        assert_eq!(now, min, "executing the chosen candidate reproduces its simulated outcome");
+        assert_eq!(acts.len(), 10);
+        // Re-encoding mid-skill changes the decoded actions (chosen by the objective in both, so the
+        // same candidate): the first 5 steps decode at the same latent, the next 5 do not.
+        let run = |observe_every: usize| {
+            let c = ClosedLoopConfig { select_skills: 0, observe_every, ..cfg };
+            let mut env = Env::<64>::new(
+                TaskKind::Folding,
+                EnvParams { particles_per_object: Some(200), ..Default::default() },
+            )
+            .unwrap();
+            let mut acts = Vec::new();
+            closed_loop(&mut env, &enc, &planner, &goal, &oc, &c, &SkillLibrary::default(), &mut |_, a| {
+                acts.push(a.to_vec())
+            })
+            .unwrap();
+            acts
+        };
+        let (observed, open) = (run(5), run(0));
+        assert_eq!(observed[..5], open[..5]);
+        assert_ne!(observed[5..], open[5..]);
+    }
+
+    #[test]
+    fn the_library_starts_candidates_from_recorded_skills_at_the_planning_step() {
+        let ep = |n: usize, base: f32| -> Vec<Vec<f32>> {
+            (0..n).map(|i| alloc::vec![base + i as f32; 8]).collect()
+        };
+        let lib = SkillLibrary { episodes: alloc::vec![ep(3, 0.0), ep(1, 10.0)] };
+        assert_eq!(lib.at(0, 10, 2), alloc::vec![(0, ep(2, 0.0)), (1, ep(1, 10.0))]);
+        assert_eq!(lib.at(20, 10, 2), alloc::vec![(0, alloc::vec![alloc::vec![2.0f32; 8]])]);
+        assert!(lib.at(15, 10, 2).is_empty(), "mid-skill steps have no sequence");
+        assert!(lib.at(30, 10, 2).is_empty());
+        // A start sequence replaces exactly the skills it holds: candidate 1 starts at the library's
+        // two skills, so its initial objective is theirs; candidate 0 and 2 are the unseeded draws.
+        let vm = VarMap::new();
+        let (vae, occ, skill) = models(&vm);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let (s0, goal) = tiny_problem();
+        let cfg = PlanConfig { candidates: 3, skills: 2, iterations: 0, seed: 7, ..PlanConfig::released() };
+        let g = PlanGoal::new(&planner, &goal, 3, &Device::Cpu).unwrap();
+        let seeded = planner.plan_prepared(&s0, &g, &[alloc::vec![], ep(2, 0.5)], &cfg).unwrap();
+        let plain = planner.plan_prepared(&s0, &g, &[], &cfg).unwrap();
+        assert_eq!(seeded.candidates[1], ep(2, 0.5));
+        assert_eq!(seeded.candidates[0], plain.candidates[0]);
+        assert_eq!(seeded.candidates[2], plain.candidates[2]);
+        let z = Tensor::from_vec(ep(2, 0.5).concat(), (1, 2, 8), &Device::Cpu).unwrap();
+        let g1 = PlanGoal::new(&planner, &goal, 1, &Device::Cpu).unwrap();
+        let direct = planner.objective(&s0, &z, g1.queries()).unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!(
+            (seeded.initial[1] - direct).abs() <= 1e-5 * direct.abs(),
+            "{} vs {direct}",
+            seeded.initial[1]
+        );
+        assert!(planner
+            .plan_prepared(&s0, &g, &[alloc::vec![], alloc::vec![], alloc::vec![], alloc::vec![]], &cfg)
+            .is_err());
     }
 }

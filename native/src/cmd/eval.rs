@@ -168,6 +168,8 @@ pub struct SkillModels {
     pub vae: SceneVae,
     /// Skill model.
     pub skill: SkillModel,
+    /// The skill library of the run's training episodes.
+    pub library: dexdeform_core::plan::SkillLibrary,
 }
 
 impl SkillModels {
@@ -191,7 +193,8 @@ impl SkillModels {
             skill.config().act_dim,
             kind.name()
         );
-        Ok(Self { perception, vae, skill })
+        let library = super::plan::load_library(run)?;
+        Ok(Self { perception, vae, skill, library })
     }
 }
 
@@ -212,7 +215,7 @@ pub fn plan_episode(
     let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let pb = crate::util::progress(total as u64, "plan");
     let mut actions = Vec::with_capacity(total * env.action_dim());
-    closed_loop(env, &models.perception.encoder, &planner, &sub, &oc, cfg, &mut |_, a| {
+    closed_loop(env, &models.perception.encoder, &planner, &sub, &oc, cfg, &models.library, &mut |_, a| {
         actions.extend_from_slice(a);
         pb.inc(1);
     })?;

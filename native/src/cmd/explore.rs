@@ -210,6 +210,7 @@ fn copy_run(from: &Path, to: &Path) -> Result<()> {
         let p = e?.path();
         let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let keep = name == "config.json"
+            || name == super::plan::LIBRARY_FILE
             || name.ends_with("-history.json")
             || ["perception", "vae", "skill"].iter().any(|s| name == format!("{s}.safetensors"));
         if keep && p.is_file() {

@@ -13,7 +13,7 @@ use dexdeform_core::io::trajectory::{Recorder, Source};
 use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint;
 use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
-use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, PlanConfig, Planner};
+use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
@@ -93,6 +93,18 @@ pub struct PlannerArgs {
     /// Goal points used by the planner (a seeded subsample).
     #[arg(long, default_value_t = 1024)]
     pub goal_points: usize,
+    /// Skills of every candidate simulated to choose the executed one by its Sinkhorn distance to
+    /// the goal (released: all, 5; 0: choose by the latent objective alone).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().select_skills)]
+    pub select_skills: usize,
+    /// Re-encode the observed scene every this many steps and decode the actions at it (released:
+    /// 1; 0: open loop at the latents the dynamics predict).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().observe_every)]
+    pub observe_every: usize,
+    /// Start every candidate from N(0, I) (the released planner) instead of starting some from the
+    /// run's skill library (the training episodes' skills at the step planned from).
+    #[arg(long)]
+    pub no_library: bool,
 }
 
 impl PlannerArgs {
@@ -113,6 +125,9 @@ impl PlannerArgs {
             steps,
             warm_start: !self.no_warm_start,
             replan_iterations: Some(self.replan_iterations),
+            select_skills: self.select_skills,
+            observe_every: self.observe_every,
+            library: !self.no_library,
         }
     }
 }
@@ -131,6 +146,39 @@ pub fn goal_points(p: &Path) -> Result<(Vec<[f32; 3]>, Option<String>)> {
     };
     anyhow::ensure!(!pts.is_empty(), "{}: no goal points", p.display());
     Ok((pts, variant))
+}
+
+/// The skill library beside a run's skill model (written by `dexdeform train skill`).
+pub const LIBRARY_FILE: &str = "skill-library.safetensors";
+
+/// The skill library of a run folder (see [`SkillLibrary`]); empty, with a note, for a run trained
+/// before libraries were written.
+pub fn load_library(run: &Path) -> Result<SkillLibrary> {
+    let p = run.join(LIBRARY_FILE);
+    if !p.exists() {
+        eprintln!(
+            "note: {} is missing (a run trained before skill libraries): candidates start from N(0, I) \
+             only; `dexdeform train skill --resume` on the run writes it",
+            p.display()
+        );
+        return Ok(SkillLibrary::default());
+    }
+    let m = learn::load_tensors(&p)?;
+    let mut names: Vec<(usize, &String)> = m
+        .keys()
+        .map(|k| {
+            k.strip_prefix("episode")
+                .and_then(|n| n.parse().ok())
+                .map(|n| (n, k))
+                .with_context(|| format!("{}: unexpected tensor `{k}`", p.display()))
+        })
+        .collect::<Result<_>>()?;
+    names.sort();
+    let episodes = names
+        .into_iter()
+        .map(|(_, k)| m[k].to_vec2::<f32>().with_context(|| format!("{}: tensor `{k}`", p.display())))
+        .collect::<Result<_>>()?;
+    Ok(SkillLibrary { episodes })
 }
 
 /// The trained models of a run folder.
@@ -179,10 +227,12 @@ pub fn run(a: Args) -> Result<()> {
     let mut rec = Recorder::new(&env, &variant, a.seed, Source::Planned, serde_json::json!({}), a.stride);
     let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let pb = crate::util::progress(total as u64, "plan");
-    let rounds = closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &mut |e, act| {
-        rec.record(e, act);
-        pb.inc(1);
-    })?;
+    let library = load_library(&a.model)?;
+    let rounds =
+        closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut |e, act| {
+            rec.record(e, act);
+            pb.inc(1);
+        })?;
     pb.finish_and_clear();
     let mut t = rec.finish(&env);
     t.meta.parameters = serde_json::json!({

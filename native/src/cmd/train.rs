@@ -468,7 +468,26 @@ fn skill(a: Args) -> Result<()> {
         let ids: Vec<(usize, usize)> = va.iter().map(|&t| (t, starts[t][0])).collect();
         Ok(model.loss(&sample(&ids)?, None)?.total.to_scalar()?)
     };
-    train_loop("skill", &a, iters, a.lr.unwrap_or(LR), &vm, &mut step_fn, &mut val_fn)
+    train_loop("skill", &a, iters, a.lr.unwrap_or(LR), &vm, &mut step_fn, &mut val_fn)?;
+    // The library of the training episodes' skills, for the planner's candidates.
+    let k = model.config().horizon;
+    let mut map = std::collections::HashMap::new();
+    for (i, (_, t)) in trajs.iter().enumerate() {
+        let n = t.actions.len() / k;
+        if n == 0 {
+            continue;
+        }
+        let acts: Vec<f32> = t.actions[..n * k].iter().flatten().copied().collect();
+        let sts: Vec<f32> = (0..n * k).flat_map(|s| lat[i][hold[i][s]].iter().copied()).collect();
+        let acts = Tensor::from_vec(acts, (n, k, act_dim), &dev)?;
+        let sts = Tensor::from_vec(sts, (n, k, model.config().state_dim), &dev)?;
+        let (mu, _) = model.encoder.encode(&acts, &sts)?;
+        map.insert(format!("episode{i}"), mu);
+    }
+    let path = a.output.join(super::plan::LIBRARY_FILE);
+    learn::save_tensors(&path, &map)?;
+    println!("skill library: {} episodes, {}", map.len(), path.display());
+    Ok(())
 }
 
 /// The paper's BC learning rate (appendix: Adam 3e-4).

@@ -219,7 +219,12 @@ pub fn run(a: Args) -> Result<()> {
         env.set_goal(Some(goal_all))?;
         let d0 = env.score()?;
         let t = Instant::now();
-        let rounds = closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &mut |_, _| {})?;
+        let library = match &a.model {
+            Some(m) => crate::cmd::plan::load_library(m)?,
+            None => Default::default(),
+        };
+        let rounds =
+            closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut |_, _| {})?;
         let wall = t.elapsed().as_secs_f64();
         let dt = env.score()?;
         let iterations: usize = rounds.iter().map(|r| r.iterations).sum();
