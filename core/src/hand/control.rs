@@ -34,7 +34,7 @@ pub struct ControlParams {
     pub base_translation: f32,
     /// Base rotation per environment step at action 1, radians. Default 0.015.
     pub base_rotation: f32,
-    /// Substeps per environment step. Default 40 (= ceil(2e-3 / 5e-5), REFERENCE.md "Simulator").
+    /// Substeps per environment step. Default 40 (= ceil(2e-3 / 5e-5), docs/reference.md "Simulator").
     pub substeps: usize,
 }
 

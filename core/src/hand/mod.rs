@@ -1,6 +1,6 @@
 //! The Shadow Dexterous Hands: kinematic model from the MJCF DexDeform ships, forward kinematics and
 //! its adjoint, velocity-mode control, colliders for the simulator, surface points for observations,
-//! teleoperation input mapping and keypoint retargeting (REFERENCE.md, "Hand").
+//! teleoperation input mapping and keypoint retargeting (docs/reference.md, "Hand").
 //!
 //! Data flow: actions → [`control`] (joint angles and base pose per environment step) →
 //! [`kinematics`] (world pose of every collider) → the simulator's colliders; gradients flow back

@@ -2,7 +2,7 @@
 //! OpenAI/gym-robotics MJCF): 24 hinge joints, 20 actuators, 19 collision primitives, as Rust tables.
 //!
 //! Lengths in the tables are the MJCF's metres; [`HandModel::new`] multiplies every position and size by the
-//! task scale (2.5 or 2, REFERENCE.md "Hand"), as the original's `mujoco_parser.prepare(scale=…)` does.
+//! task scale (2.5 or 2, docs/reference.md "Hand"), as the original's `mujoco_parser.prepare(scale=…)` does.
 //! Joint positions in the MJCF are all zero, so scaling them is moot.
 //!
 //! Capsule length convention: by default we follow the original ([`CapsuleConvention::Original`]): the MJCF

@@ -1,4 +1,4 @@
-//! The DexDeform score (REFERENCE.md, "Score"): the debiased Sinkhorn divergence between the current
+//! The DexDeform score (docs/reference.md, "Score"): the debiased Sinkhorn divergence between the current
 //! and the goal particles, and the normalized improvement it gives over an episode.
 
 pub mod sinkhorn;

@@ -1,5 +1,5 @@
 //! The debiased Sinkhorn divergence of geomloss `SamplesLoss("sinkhorn", p=1, blur=1e-4)`
-//! (REFERENCE.md, "Score"), computed on the fly for clouds of tens of thousands of points.
+//! (docs/reference.md, "Score"), computed on the fly for clouds of tens of thousands of points.
 //!
 //! The algorithm is geomloss 0.3.1's `sinkhorn_tensorized` + `sinkhorn_loop`, step for step:
 //! - cost `C(x, y) = sqrt(max(|x - y|², 1e-8))` (p = 1, so geomloss's `1/p` factor is 1; the clamp

@@ -1,12 +1,12 @@
 //! Elastoplastic material of one particle: the trial deformation gradient `F* = (I + dt·C)F`, its SVD,
 //! the von Mises return mapping in Hencky strain, and the fixed-corotated Kirchhoff stress
-//! `2μ(F − R)Fᵀ + λJ(J − 1)I` (REFERENCE.md "Simulator"), with its hand-written adjoint.
+//! `2μ(F − R)Fᵀ + λJ(J − 1)I` (docs/reference.md "Simulator"), with its hand-written adjoint.
 //!
 //! Since `F − R = U(Σ − I)Vᵀ`, the stress is `U diag(2μ(σᵢ − 1)σᵢ + λJ(J − 1)) Uᵀ`: computed that way
 //! (equal in exact arithmetic to the original's expression, symmetric by construction). All of it
 //! runs in the state's scalar type: `f32` for the simulator, `f64` for the gradient checks.
-//! Deviation (REFERENCE.md: the original's SVD runs in f64): f32 here, for SIMD width (the material
-//! pass took 1.6 → 0.9 ms per Folding substep); its tested error is ≤ 4e-6·(1 + ‖F‖).
+//! Deviation (docs/reference.md "Simulator": the original's SVD runs in f64): f32 here, for SIMD width
+//! (the material pass took 1.6 → 0.9 ms per Folding substep); its tested error is ≤ 4e-6·(1 + ‖F‖).
 
 use super::real::{Real, M3, V3};
 use super::svd::{clamp_away, svd3, svd3_backward, svd3_soa, Svd, SvdSoa};

@@ -1,4 +1,4 @@
-//! Differentiable 3D MLS-MPM, faithful to the simulator DexDeform runs (REFERENCE.md "Simulator"):
+//! Differentiable 3D MLS-MPM, faithful to the simulator DexDeform runs (docs/reference.md "Simulator"):
 //! APIC transfers with the quadratic B-spline on an `N³` grid over the unit cube (`dx = 1/N`),
 //! fixed-corotated elasticity with a von Mises return mapping in Hencky strain, the original's wall
 //! band, sticky floor and position clamp, and kinematic analytic colliders (capsule, box, sphere) with
@@ -80,7 +80,7 @@ pub use episode::{Episode, EpisodeGrad};
 pub use real::Real;
 pub use sim::{Simulator, StageTimes};
 
-/// Simulation parameters. Every default is the original's (REFERENCE.md "Simulator").
+/// Simulation parameters. Every default is the original's (docs/reference.md "Simulator").
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Params {
     /// Substep length in seconds. Default `5e-5` (DexDeform).

@@ -2,7 +2,7 @@
 //! dough, and a Rope-sized scene. Used by `dexdeform bench mpm`, the criterion benches and tests.
 //!
 //! Until the Shadow hand exists the "hand" is 16 capsules and 3 boxes with the DexDeform collision
-//! sizes × 2.5 (REFERENCE.md "Hand"), laid out like a flat hand whose fingers touch the dough.
+//! sizes × 2.5 (docs/reference.md "Hand"), laid out like a flat hand whose fingers touch the dough.
 
 use alloc::vec::Vec;
 

@@ -32,7 +32,7 @@ pub struct SceneEncoderConfig {
 }
 
 impl SceneEncoderConfig {
-    /// The original's sizes (REFERENCE.md "Learning stack").
+    /// The original's sizes (docs/reference.md "Learning stack").
     pub fn paper() -> Self {
         Self {
             hidden: 64,

@@ -3,7 +3,7 @@
 //! ([`OccupancyDecoder`]) and a VAE that compresses triplanes into a 128-d latent ([`SceneVae`]).
 //!
 //! Every model has a configuration struct with two presets: `paper()` — the original's sizes
-//! (REFERENCE.md "Learning stack") — and `small()` (the `Default`), which trains on a 2-core CPU in
+//! (docs/reference.md "Learning stack") — and `small()` (the `Default`), which trains on a 2-core CPU in
 //! minutes. The custom operations (plane scatter/gather, bilinear sampling, pooling) are in [`ops`],
 //! each with a gradient check.
 

@@ -1,5 +1,5 @@
 //! The six DexDeform tasks as data: objects, materials, gravity, hands and horizons, from the
-//! original's `mpm/assets/env_cfgs/*.yml` (REFERENCE.md "Tasks").
+//! original's `mpm/assets/env_cfgs/*.yml` (docs/reference.md "Tasks").
 
 use crate::sampling::Solid;
 
@@ -71,7 +71,7 @@ pub struct TaskSpec {
 /// The wrapper of Folding, Bun and Dumpling: cylinder r 0.16, h 0.01 at (0.5, 0.061875, 0.6).
 const WRAPPER: Solid = Solid::Cylinder { center: [0.5, 0.061875, 0.6], radius: 0.16, half_height: 0.01 };
 const WRAPPER_OBJECTS: &[ObjectSpec] = &[ObjectSpec { solid: WRAPPER, particles: 10_000 }];
-// Flip's yml sets n_particles 5000 (REFERENCE.md's table says 10k; we follow the task file).
+// Flip's yml sets n_particles 5000 (docs/reference.md "Tasks" lists 10k; we follow the task file).
 const FLIP_OBJECTS: &[ObjectSpec] = &[ObjectSpec {
     solid: Solid::Cylinder { center: [0.5, 0.38, 0.6], radius: 0.1, half_height: 0.003 },
     particles: 5_000,

@@ -21,7 +21,7 @@ pub struct Args {
     pub output: PathBuf,
 }
 
-/// Sample the Folding wrapper (cylinder r 0.16, h 0.01 at (0.5, 0.061875, 0.6); REFERENCE.md "Tasks").
+/// Sample the Folding wrapper (cylinder r 0.16, h 0.01 at (0.5, 0.061875, 0.6); docs/reference.md "Tasks").
 pub fn run(a: Args) -> Result<()> {
     let solid = Solid::Cylinder { center: [0.5, 0.061875, 0.6], radius: 0.16, half_height: 0.01 };
     let mut rng = Pcg32::new(a.seed, 0);

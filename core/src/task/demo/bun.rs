@@ -21,7 +21,7 @@ use crate::task::spec::TaskKind;
 /// Colliders of palm and fingers (not the thumb, 16–18, which on the left hand points down past the
 /// palm's lower edge and passes under the table: the hand is kinematic and the floor holds the dough).
 const PALM_AND_FINGERS: core::ops::Range<usize> = 0..16;
-/// Base speed the waypoints are timed for: 0.01 per step (REFERENCE.md "Control"), axis by axis.
+/// Base speed the waypoints are timed for: 0.01 per step (docs/reference.md "Control"), axis by axis.
 const SPEED: f32 = 0.01;
 /// Base turn rate the waypoints are timed for (0.015 rad per step), less 3 % for the controller's
 /// per-axis clamping.

@@ -27,7 +27,7 @@ use crate::hand::{kinematics, CapsuleConvention, HandModel, HandState, Side, NUM
 use crate::rng::Pcg32;
 use crate::task::spec::TaskKind;
 
-/// Centre of the ball at rest (sphere r 0.06 on the table, REFERENCE.md "Tasks"; a test checks these
+/// Centre of the ball at rest (sphere r 0.06 on the table, docs/reference.md "Tasks"; a test checks these
 /// against the task spec).
 const BALL: Vec3 = Vec3::new(0.5, 0.12768, 0.3);
 /// Ball radius.
