@@ -66,6 +66,8 @@ pub struct Plan {
     pub actions: Vec<Vec<f32>>,
     /// Skills of every candidate after optimisation, `[J][M][Z]` (`skills` is `candidates[best]`).
     pub candidates: Vec<Vec<Vec<f32>>>,
+    /// Skills of every candidate before optimisation, `[J][M][Z]` (the start sequences and draws).
+    pub start: Vec<Vec<Vec<f32>>>,
     /// Index of the best candidate.
     pub best: usize,
     /// Objective of each candidate before optimisation.
@@ -195,6 +197,10 @@ impl Planner<'_> {
                 init[at..at + zdim].copy_from_slice(s);
             }
         }
+        let start: Vec<Vec<Vec<f32>>> = init
+            .chunks(cfg.skills.max(1) * zdim.max(1))
+            .map(|c| c.chunks(zdim.max(1)).map(<[f32]>::to_vec).collect())
+            .collect();
         let z = Var::from_tensor(
             &Tensor::from_vec(init, (cfg.candidates, cfg.skills, zdim), dev)?.to_dtype(s0.dtype())?,
         )?;
@@ -220,7 +226,7 @@ impl Planner<'_> {
         let actions = self.decode(s0, &zb)?;
         let skills = zb.to_dtype(candle_core::DType::F32)?.to_vec2()?;
         let candidates = z.as_tensor().to_dtype(candle_core::DType::F32)?.to_vec3()?;
-        Ok(Plan { skills, actions, candidates, best, initial, last, history })
+        Ok(Plan { skills, actions, candidates, start, best, initial, last, history })
     }
 
     /// Decode skills `[M, Z]` from `s0` `[1, S]` into `[M·K][A]` actions (open loop).
@@ -315,7 +321,8 @@ pub struct ClosedLoopConfig {
     pub observe_every: usize,
     /// Start candidates from the skill library's sequences at the current step (see
     /// [`SkillLibrary`]): after the warm candidate, up to J − 2 of them, those with the lowest
-    /// objective first; at least one candidate stays a fresh N(0, I) draw. Released: false (every
+    /// objective first; at least one candidate stays a fresh N(0, I) draw. Each library-started
+    /// candidate also competes for execution as drawn, unoptimised. Released: false (every
     /// candidate from N(0, I)); default true.
     #[serde(default)]
     pub library: bool,
@@ -367,10 +374,11 @@ pub struct Round {
     pub executed: usize,
     /// Adam iterations the plan ran.
     pub iterations: usize,
-    /// The executed candidate.
+    /// The executed sequence's index in the pool: the J optimised candidates, then the
+    /// library-started candidates as drawn (in `library` order).
     #[serde(default)]
     pub chosen: usize,
-    /// Simulated Sinkhorn distance to the goal of every candidate (empty: chosen by the objective).
+    /// Simulated Sinkhorn distance to the goal of every pool entry (empty: chosen by the objective).
     #[serde(default)]
     pub selection: Vec<f64>,
     /// The library episode each library-started candidate came from, in candidate order after the
@@ -558,15 +566,28 @@ pub fn closed_loop<const N: usize>(
             }
         }
         let plan = fast.plan_prepared(&s0, &prepared, &starts, &pc).map_err(model)?;
+        // The pool the executed sequence is chosen from: the J optimised candidates, then every
+        // library-started one as it was drawn (optimising a recorded skill sequence toward the
+        // goal's occupancy can leave the region where the decoder reproduces recorded motions).
+        let first_library = starts.len() - from_library.len();
+        let mut pool: Vec<(&[Vec<f32>], f32, f32)> = plan
+            .candidates
+            .iter()
+            .zip(plan.initial.iter().zip(&plan.last))
+            .map(|(c, (&i, &l))| (c.as_slice(), i, l))
+            .collect();
+        for j in first_library..starts.len() {
+            pool.push((plan.start[j].as_slice(), plan.initial[j], plan.initial[j]));
+        }
         let mut selection = Vec::new();
-        let chosen = if cfg.select_skills > 0 && plan.candidates.len() > 1 {
+        let chosen = if cfg.select_skills > 0 && pool.len() > 1 {
             // The env's own goal (if any) is set aside: its per-step reward would cost a Sinkhorn
             // score on every simulated step.
             let own_goal = env.goal().map(<[_]>::to_vec);
             env.set_goal(None)?;
             let saved = env.get_state();
             let n = (cfg.select_skills.min(pc.skills) * k).min(end - step);
-            for zs in &plan.candidates {
+            for (zs, _, _) in &pool {
                 env.set_state(&saved)?;
                 execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, &mut |_, _| {})?;
                 let d = crate::metric::sinkhorn::score_against(
@@ -582,14 +603,15 @@ pub fn closed_loop<const N: usize>(
             env.set_goal(own_goal)?;
             selection.iter().enumerate().fold(0, |b, (i, &d)| if d < selection[b] { i } else { b })
         } else {
-            plan.best
+            pool.iter().enumerate().fold(0, |b, (i, p)| if p.2 < pool[b].2 { i } else { b })
         };
-        let zs = &plan.candidates[chosen];
+        let (zs, objective0, objective1) = (pool[chosen].0.to_vec(), pool[chosen].1, pool[chosen].2);
+        let zs = &zs;
         let n = (execute * k).min(end - step).min(zs.len() * k);
         execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, on_step)?;
         rounds.push(Round {
             step,
-            objective: (plan.initial[chosen], plan.last[chosen]),
+            objective: (objective0, objective1),
             executed: n,
             iterations: plan.history.len(),
             chosen,
@@ -936,7 +958,8 @@ mod tests {
         assert_eq!(rounds.len(), 1);
         let r = &rounds[0];
         assert_eq!(r.library, [0]);
-        assert_eq!(r.selection.len(), 3);
+        // Pool: the 3 optimised candidates and the library-started one as drawn.
+        assert_eq!(r.selection.len(), 4);
         assert!(r.selection.iter().any(|&d| d != r.selection[0]), "candidates differ: {:?}", r.selection);
         let min = r.selection.iter().copied().fold(f64::INFINITY, f64::min);
         assert_eq!(r.selection[r.chosen], min);

@@ -59,6 +59,17 @@ pub struct SkillConfig {
     pub decoder_hidden: Vec<usize>,
     /// KL weight β. Released configs: 1e-4.
     pub kl_weight: f64,
+    /// Per-dimension mean of the scene latents the model is trained on (`dexdeform train skill`
+    /// sets it from its training latents). With `state_std`, every network sees standardised
+    /// latents and the dynamics predict the standardised next latent: the VAE's latents are not
+    /// unit-scaled (per-dimension spreads of 1–5, values up to 24 seen), and on raw latents the
+    /// skill loss started near 1e12–1e32 (docs/notes/skill-training.md). Empty: no
+    /// standardisation (models trained before it).
+    #[serde(default)]
+    pub state_mean: Vec<f32>,
+    /// Per-dimension standard deviation of the training latents (see `state_mean`).
+    #[serde(default)]
+    pub state_std: Vec<f32>,
 }
 
 impl SkillConfig {
@@ -77,6 +88,8 @@ impl SkillConfig {
             dynamics_hidden: alloc::vec![512, 256],
             decoder_hidden: alloc::vec![512, 256],
             kl_weight: 1e-4,
+            state_mean: Vec::new(),
+            state_std: Vec::new(),
         }
     }
 
@@ -96,7 +109,92 @@ impl SkillConfig {
             dynamics_hidden: alloc::vec![256, 128],
             decoder_hidden: alloc::vec![256, 128],
             kl_weight: 1e-4,
+            state_mean: Vec::new(),
+            state_std: Vec::new(),
         }
+    }
+}
+
+/// Bound of the skill posterior's log-variance: beyond it the KL term's `exp(logvar)` overflowed
+/// f32 on unscaled inputs (a loss of 1e32 that never recovered).
+pub const LOGVAR_LIMIT: f64 = 10.0;
+
+/// The standardisation of scene latents, `[1, S]` mean and standard deviation.
+#[derive(Clone, Debug)]
+pub struct StateNorm {
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl StateNorm {
+    /// From the config's `state_mean` / `state_std` (`None` when they are empty).
+    pub fn from_config(cfg: &SkillConfig, dev: &candle_core::Device) -> Result<Option<Self>> {
+        if cfg.state_mean.is_empty() && cfg.state_std.is_empty() {
+            return Ok(None);
+        }
+        let s = cfg.state_dim;
+        if cfg.state_mean.len() != s || cfg.state_std.len() != s {
+            candle_core::bail!(
+                "skill config: state_mean has {} and state_std {} values, the latent {s}",
+                cfg.state_mean.len(),
+                cfg.state_std.len()
+            );
+        }
+        if let Some((i, v)) = cfg.state_std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
+            candle_core::bail!("skill config: state_std[{i}] = {v} (must be finite and positive)");
+        }
+        if let Some((i, v)) = cfg.state_mean.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            candle_core::bail!("skill config: state_mean[{i}] = {v} (must be finite)");
+        }
+        Ok(Some(Self {
+            mean: Tensor::from_slice(&cfg.state_mean, (1, s), dev)?,
+            std: Tensor::from_slice(&cfg.state_std, (1, s), dev)?,
+        }))
+    }
+
+    /// The mean and standard deviation of `rows` `[F][S]` per dimension (a floor of 1e-3 on the
+    /// deviation, so that a constant dimension does not divide by zero).
+    pub fn statistics(rows: &[&[f32]]) -> (Vec<f32>, Vec<f32>) {
+        let s = rows.first().map_or(0, |r| r.len());
+        let n = rows.len().max(1) as f64;
+        let mut mean = alloc::vec![0.0f64; s];
+        for r in rows {
+            for (m, &v) in mean.iter_mut().zip(r.iter()) {
+                *m += f64::from(v) / n;
+            }
+        }
+        let mut var = alloc::vec![0.0f64; s];
+        for r in rows {
+            for ((q, &v), m) in var.iter_mut().zip(r.iter()).zip(&mean) {
+                *q += (f64::from(v) - m) * (f64::from(v) - m) / n;
+            }
+        }
+        (
+            mean.iter().map(|&m| m as f32).collect(),
+            var.iter().map(|&q| (libm::sqrt(q) as f32).max(1e-3)).collect(),
+        )
+    }
+
+    /// `(x − mean) / std` of `[B, S]` (or `[B, K, S]`) latents.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (m, d) = if x.rank() == 3 {
+            (self.mean.unsqueeze(0)?, self.std.unsqueeze(0)?)
+        } else {
+            (self.mean.clone(), self.std.clone())
+        };
+        x.broadcast_sub(&m)?.broadcast_div(&d)
+    }
+
+    /// `y · std + mean` of `[B, S]` standardised latents.
+    pub fn inverse(&self, y: &Tensor) -> Result<Tensor> {
+        y.broadcast_mul(&self.std)?.broadcast_add(&self.mean)
+    }
+}
+
+fn norm(n: &Option<StateNorm>, x: &Tensor) -> Result<Tensor> {
+    match n {
+        Some(n) => n.forward(x),
+        None => Ok(x.clone()),
     }
 }
 
@@ -149,6 +247,7 @@ pub struct SkillEncoder {
     head: Mlp,
     fc_mu: Affine,
     fc_logvar: Affine,
+    norm: Option<StateNorm>,
 }
 
 impl SkillEncoder {
@@ -175,12 +274,14 @@ impl SkillEncoder {
         let head = Mlp::new(&[flat, cfg.head, cfg.head], vb.pp("head"))?;
         let fc_mu = crate::perception::ops::affine(cfg.head, cfg.latent_dim, vb.pp("fc_mu"))?;
         let fc_logvar = crate::perception::ops::affine(cfg.head, cfg.latent_dim, vb.pp("fc_logvar"))?;
-        Ok(Self { body, head, fc_mu, fc_logvar })
+        Ok(Self { body, head, fc_mu, fc_logvar, norm: StateNorm::from_config(cfg, vb.device())? })
     }
 
-    /// Posterior mean and log-variance `[B, Z]` of actions `[B, K, A]` and states `[B, K, S]`.
+    /// Posterior mean and log-variance `[B, Z]` (the latter within ±[`LOGVAR_LIMIT`]) of actions
+    /// `[B, K, A]` and states `[B, K, S]`.
     pub fn encode(&self, actions: &Tensor, states: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, k, _) = actions.dims3()?;
+        let states = &norm(&self.norm, states)?;
         let h = match &self.body {
             EncoderBody::Lstm(cells) => {
                 let mut x = Tensor::cat(&[actions, states], 2)?;
@@ -197,7 +298,8 @@ impl SkillEncoder {
             }
         };
         let h = self.head.forward(&h)?;
-        Ok((self.fc_mu.forward(&h)?, self.fc_logvar.forward(&h)?))
+        let logvar = self.fc_logvar.forward(&h)?.clamp(-LOGVAR_LIMIT, LOGVAR_LIMIT)?;
+        Ok((self.fc_mu.forward(&h)?, logvar))
     }
 }
 
@@ -205,6 +307,7 @@ impl SkillEncoder {
 #[derive(Clone, Debug)]
 pub struct SkillDynamics {
     mlp: Mlp,
+    norm: Option<StateNorm>,
 }
 
 impl SkillDynamics {
@@ -213,17 +316,23 @@ impl SkillDynamics {
         let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim];
         sizes.extend(&cfg.dynamics_hidden);
         sizes.push(cfg.state_dim);
-        Ok(Self { mlp: Mlp::new(&sizes, vb)? })
+        let norm = StateNorm::from_config(cfg, vb.device())?;
+        Ok(Self { mlp: Mlp::new(&sizes, vb)?, norm })
     }
 
     /// The same dynamics with detached weights (no weight gradients in backward).
     pub fn detached(&self) -> Self {
-        Self { mlp: self.mlp.detached() }
+        Self { mlp: self.mlp.detached(), norm: self.norm.clone() }
     }
 
-    /// `[B, S]`, `[B, Z]` → `[B, S]`.
+    /// `[B, S]`, `[B, Z]` → `[B, S]` (latents as the VAE gives them; with a standardisation the
+    /// network maps standardised latents to the standardised next latent).
     pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
-        self.mlp.forward(&Tensor::cat(&[state, z], 1)?)
+        let y = self.mlp.forward(&Tensor::cat(&[&norm(&self.norm, state)?, z], 1)?)?;
+        match &self.norm {
+            Some(n) => n.inverse(&y),
+            None => Ok(y),
+        }
     }
 }
 
@@ -231,6 +340,7 @@ impl SkillDynamics {
 #[derive(Clone, Debug)]
 pub struct ActionDecoder {
     mlp: Mlp,
+    norm: Option<StateNorm>,
 }
 
 impl ActionDecoder {
@@ -239,17 +349,18 @@ impl ActionDecoder {
         let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim];
         sizes.extend(&cfg.decoder_hidden);
         sizes.push(cfg.act_dim);
-        Ok(Self { mlp: Mlp::new(&sizes, vb)? })
+        let norm = StateNorm::from_config(cfg, vb.device())?;
+        Ok(Self { mlp: Mlp::new(&sizes, vb)?, norm })
     }
 
     /// The same decoder with detached weights (no weight gradients in backward).
     pub fn detached(&self) -> Self {
-        Self { mlp: self.mlp.detached() }
+        Self { mlp: self.mlp.detached(), norm: self.norm.clone() }
     }
 
     /// `[M, S]`, `[M, Z]` → `[M, A]`.
     pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
-        self.mlp.forward(&Tensor::cat(&[state, z], 1)?)
+        self.mlp.forward(&Tensor::cat(&[&norm(&self.norm, state)?, z], 1)?)
     }
 }
 
@@ -293,7 +404,7 @@ pub struct SkillLoss {
     pub act: Tensor,
     /// KL of the skill posteriors from N(0, I), averaged over the B·N skills.
     pub kl: Tensor,
-    /// Σ (ŝ − s)² / (B·N·S) of the chained dynamics.
+    /// Σ ((ŝ − s) / σ)² / (B·N·S) of the chained dynamics (σ = `state_std`, or 1).
     pub dynamics: Tensor,
 }
 
@@ -386,7 +497,12 @@ impl SkillModel {
             kl.push(kl_normal(&mu, &logvar)?);
             s = self.dynamics.forward(&s, &z)?;
             let target = batch.states.narrow(1, (i + 1) * k, 1)?.squeeze(1)?;
-            dynamics.push((&s - target)?.sqr()?.sum_all()?);
+            // In standardised units when the model standardises (every dimension weighs alike).
+            let err = match &self.dynamics.norm {
+                Some(n) => (&s - target)?.broadcast_div(&n.std)?,
+                None => (&s - target)?,
+            };
+            dynamics.push(err.sqr()?.sum_all()?);
         }
         let act = (Tensor::stack(&act, 0)?.sum_all()? / (b * n * k) as f64)?;
         let kl = (Tensor::stack(&kl, 0)?.sum_all()? / (b * n) as f64)?;

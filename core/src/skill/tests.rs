@@ -42,6 +42,8 @@ pub(crate) fn tiny(encoder: SkillEncoderKind) -> SkillConfig {
         dynamics_hidden: alloc::vec![64, 64],
         decoder_hidden: alloc::vec![64, 64],
         kl_weight: 1e-4,
+        state_mean: Vec::new(),
+        state_std: Vec::new(),
     }
 }
 
@@ -140,4 +142,93 @@ fn skill_batch_rejects_ragged_samples() {
     let a: Vec<&[Vec<f32>]> = alloc::vec![acts[0].as_slice()];
     let s: Vec<&[Vec<f32>]> = alloc::vec![short.as_slice()];
     assert!(SkillBatch::new(&a, &s, &Device::Cpu).is_err());
+}
+
+#[test]
+fn standardised_latents_make_the_model_blind_to_the_latents_scale_and_offset() {
+    // With the same weights, a model standardising with (m, σ) on latents x·σ + m behaves as the
+    // unstandardised model on x: the same posteriors and actions, dynamics outputs mapped back by
+    // y·σ + m, and the same losses. A wrong standardisation (missing, on one network only, or the
+    // dynamics target left unscaled) breaks one of these.
+    let (acts, states) = data(3, 5);
+    let b = batch_of(&acts, &states);
+    let s = 7;
+    let mean: Vec<f32> = (0..s).map(|i| 10.0 - 3.0 * i as f32).collect();
+    let std: Vec<f32> = (0..s).map(|i| 0.5 + 4.0 * i as f32).collect();
+    let scaled: Rows = states
+        .iter()
+        .map(|t| {
+            t.iter().map(|r| r.iter().enumerate().map(|(i, x)| x * std[i] + mean[i]).collect()).collect()
+        })
+        .collect();
+    let bs = batch_of(&acts, &scaled);
+    let build = |cfg: SkillConfig| {
+        let vm = VarMap::new();
+        SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu)).unwrap()
+    };
+    let plain = build(tiny(SkillEncoderKind::Mlp));
+    let normed = build(SkillConfig {
+        state_mean: mean.clone(),
+        state_std: std.clone(),
+        ..tiny(SkillEncoderKind::Mlp)
+    });
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        let err = a.iter().zip(&b).map(|(x, y)| (x - y).abs() / (1.0 + y.abs())).fold(0.0f32, f32::max);
+        assert!(err < 1e-4, "{what}: relative error {err}");
+    };
+    close(&normed.embed(&bs).unwrap(), &plain.embed(&b).unwrap(), "posterior means");
+    let z = plain.embed(&b).unwrap().narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let st = |x: &SkillBatch| x.states.narrow(1, 0, 10).unwrap();
+    close(
+        &normed.decode_actions(&z, &st(&bs)).unwrap(),
+        &plain.decode_actions(&z, &st(&b)).unwrap(),
+        "actions",
+    );
+    let s0 = |x: &SkillBatch| x.states.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let y = plain.dynamics.forward(&s0(&b), &z).unwrap();
+    let m = Tensor::from_slice(&mean, (1, s), &Device::Cpu).unwrap();
+    let d = Tensor::from_slice(&std, (1, s), &Device::Cpu).unwrap();
+    let back = y.broadcast_mul(&d).unwrap().broadcast_add(&m).unwrap();
+    close(&normed.dynamics.forward(&s0(&bs), &z).unwrap(), &back, "dynamics");
+    let (ln, lp) = (normed.loss(&bs, None).unwrap(), plain.loss(&b, None).unwrap());
+    close(&ln.total, &lp.total, "loss");
+    close(&ln.dynamics, &lp.dynamics, "dynamics loss");
+    // The statistics of rows: mean and (population) deviation per dimension.
+    let rows = [[1.0f32, 5.0], [3.0, 5.0]];
+    let r: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+    assert_eq!(StateNorm::statistics(&r), (alloc::vec![2.0, 5.0], alloc::vec![1.0, 1e-3]));
+    // A config whose statistics do not fit the latent is refused.
+    let vm = VarMap::new();
+    let bad = SkillConfig {
+        state_mean: alloc::vec![0.0; 3],
+        state_std: alloc::vec![1.0; 3],
+        ..tiny(SkillEncoderKind::Mlp)
+    };
+    assert!(SkillModel::new(bad, checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu)).is_err());
+}
+
+#[test]
+fn the_posterior_log_variance_stays_bounded_on_huge_inputs() {
+    // Latents of 1e4 without standardisation: the KL term stays finite.
+    let (acts, states) = data(2, 6);
+    let huge: Rows =
+        states.iter().map(|t| t.iter().map(|r| r.iter().map(|x| x * 1e4).collect()).collect()).collect();
+    let b = batch_of(&acts, &huge);
+    let vm = VarMap::new();
+    let model = SkillModel::new(
+        tiny(SkillEncoderKind::Mlp),
+        checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (_, logvar) = model
+        .encoder
+        .encode(&b.actions.narrow(1, 0, 10).unwrap(), &b.states.narrow(1, 0, 10).unwrap())
+        .unwrap();
+    let lv: Vec<f32> = logvar.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(lv.iter().all(|v| v.abs() <= LOGVAR_LIMIT as f32), "{lv:?}");
+    assert!(lv.iter().any(|v| v.abs() == LOGVAR_LIMIT as f32), "these inputs reach the bound");
+    let kl: f32 = model.loss(&b, None).unwrap().kl.to_scalar().unwrap();
+    assert!(kl.is_finite(), "KL {kl}");
 }

@@ -397,7 +397,8 @@ fn skill(a: Args) -> Result<()> {
     checkpoint::load(&a.output.join("vae.safetensors"), &vvm)?;
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let act_dim = trajs[0].1.actions.first().map_or(0, Vec::len);
-    let cfg = if resuming(&a, "skill") {
+    let resumed = resuming(&a, "skill");
+    let mut cfg: SkillConfig = if resumed {
         learn::stage_config(&a.output, "skill", "model")?
     } else {
         let mut c = match a.preset {
@@ -438,9 +439,15 @@ fn skill(a: Args) -> Result<()> {
     }
     let lat = latents(&a, &perc, &vae, &trajs, &dev)?;
     let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(16));
-    record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
     let idx: Vec<usize> = (0..trajs.len()).collect();
     let (tr, va) = learn::split(&idx, a.val_fraction);
+    if !resumed {
+        // Standardise the latents with the training trajectories' statistics (kept on resume and
+        // fine-tuning: the stage config stores them).
+        let rows: Vec<&[f32]> = tr.iter().flat_map(|&t| lat[t].iter().map(Vec::as_slice)).collect();
+        (cfg.state_mean, cfg.state_std) = dexdeform_core::skill::StateNorm::statistics(&rows);
+    }
+    record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
     let vm = VarMap::new();
     let model = SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, a.seed, DType::F32, &dev))?;
     let sample = |ids: &[(usize, usize)]| -> Result<SkillBatch> {
