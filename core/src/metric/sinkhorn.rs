@@ -32,6 +32,20 @@ pub const BLOCK: usize = 64;
 /// Lanes of the f32 partial sums inside a block; fixes the order of the additions on every target.
 const LANES: usize = 16;
 
+/// Smallest accepted blur (metres): 1e-12, eight orders below the default. Below it `1/ε` and the
+/// kernels' f32 exponents `C·log₂e/ε` leave f32's range (at 1e-39 `log₂e/ε` is infinite and the
+/// score came out NaN).
+pub const MIN_BLUR: f64 = 1e-12;
+
+/// Largest accepted ratio of the clouds' diameter to the blur: 1e30. It keeps every f32 exponent
+/// `C·log₂e/ε` of the kernels below about 1.5e30, far inside f32's range, and the default schedule
+/// (scaling 0.5) at most about 100 temperatures.
+pub const MAX_DIAMETER_OVER_BLUR: f64 = 1e30;
+
+/// Most temperatures of an ε schedule: 1,000 (the defaults give 15 on the unit cube; scaling 0.99
+/// from a diameter 10⁴ blurs wide about 920). Each costs four softmins over all pairs.
+pub const MAX_SCHEDULE: usize = 1000;
+
 /// Tunables of the Sinkhorn divergence. Defaults are geomloss's as DexDeform calls it.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SinkhornParams {
@@ -79,17 +93,55 @@ pub enum SinkhornError {
         /// Which parameter and why.
         what: String,
     },
+    /// The clouds span too much for the blur: their diameter is not finite in f32 (coordinates whose
+    /// squared differences overflow), or more than [`MAX_DIAMETER_OVER_BLUR`] blurs, or the ε
+    /// schedule would exceed [`MAX_SCHEDULE`] temperatures.
+    #[error(
+        "the clouds' diameter {diameter:e} m is out of range for blur {blur:e} m and scaling {scaling} \
+         (at most {MAX_DIAMETER_OVER_BLUR:e} blurs and {MAX_SCHEDULE} temperatures; are the points in metres?)"
+    )]
+    Diameter {
+        /// Diagonal of the clouds' joint bounding box (f32 arithmetic, may be infinite).
+        diameter: f64,
+        /// The blur.
+        blur: f64,
+        /// The schedule's scaling.
+        scaling: f64,
+    },
+    /// The computed divergence is NaN or infinite (never reported as a score).
+    #[error("the Sinkhorn divergence came out {value} (non-finite)")]
+    NonFiniteResult {
+        /// The value.
+        value: f64,
+    },
 }
 
 /// geomloss's `epsilon_schedule` for p = 1: `[d] + [exp(e) for e in arange(ln d, ln blur, ln scaling)]
 /// + [blur]`, reproducing numpy's `arange` (length `ceil((stop − start)/step)`, values
-/// `start + i·((start + step) − start)`). A diameter below `blur` is raised to `blur`.
-pub fn epsilon_schedule(diameter: f64, blur: f64, scaling: f64) -> Vec<f64> {
+/// `start + i·((start + step) − start)`). A diameter below `blur` is raised to `blur`. The length
+/// is bounded by construction: a non-finite diameter, blur or scaling, a blur below [`MIN_BLUR`], a
+/// diameter more than [`MAX_DIAMETER_OVER_BLUR`] blurs or a schedule of more than [`MAX_SCHEDULE`]
+/// temperatures is an error.
+pub fn epsilon_schedule(diameter: f64, blur: f64, scaling: f64) -> Result<Vec<f64>, SinkhornError> {
+    let out_of_range = SinkhornError::Diameter { diameter, blur, scaling };
+    if !(blur.is_finite() && blur >= MIN_BLUR) {
+        return Err(SinkhornError::InvalidParams { what: blur_message(blur) });
+    }
+    if !(scaling > 0.0 && scaling < 1.0) {
+        return Err(SinkhornError::InvalidParams { what: scaling_message(scaling) });
+    }
+    if diameter.is_nan() || diameter / blur > MAX_DIAMETER_OVER_BLUR {
+        return Err(out_of_range);
+    }
     let diameter = if diameter > blur { diameter } else { blur };
     let start = libm::log(diameter);
     let stop = libm::log(blur);
     let step = libm::log(scaling);
     let len = libm::ceil((stop - start) / step);
+    // Finite logs (both radii positive and finite, scaling in (0, 1)), so `len` is finite; capped.
+    if !(len.is_finite() && len <= MAX_SCHEDULE as f64) {
+        return Err(out_of_range);
+    }
     let len = if len > 0.0 { len as usize } else { 0 };
     let mut eps = Vec::with_capacity(len + 2);
     eps.push(diameter);
@@ -104,7 +156,7 @@ pub fn epsilon_schedule(diameter: f64, blur: f64, scaling: f64) -> Vec<f64> {
         eps.push(libm::exp(e));
     }
     eps.push(blur);
-    eps
+    Ok(eps)
 }
 
 /// The diagonal of the joint bounding box of two clouds, in f32 as geomloss's `max_diameter`
@@ -180,7 +232,7 @@ struct Sinkhorn {
 
 impl Sinkhorn {
     fn new(a: &[[f32; 3]], b: &[[f32; 3]], params: &SinkhornParams) -> Result<Self, SinkhornError> {
-        check_params(params)?;
+        params.validate()?;
         for (name, c) in [("a", a), ("b", b)] {
             if c.is_empty() {
                 return Err(SinkhornError::EmptyCloud { cloud: name });
@@ -189,12 +241,12 @@ impl Sinkhorn {
                 return Err(SinkhornError::NonFinite { cloud: name, index });
             }
         }
-        let eps_list = epsilon_schedule(max_diameter(a, b), params.blur, params.scaling);
+        let eps_list = epsilon_schedule(max_diameter(a, b), params.blur, params.scaling)?;
         Ok(Self { x: Cloud::new(a), y: Cloud::new(b), params: *params, eps_list })
     }
 
     fn run(&self) -> Result<f64, SinkhornError> {
-        Ok(self.solve().value)
+        finite(self.solve().value)
     }
 
     /// The ε-scaling loop; returns the value and the final extrapolation's potentials (sorted order).
@@ -380,25 +432,56 @@ pub fn sinkhorn_with_gradient(
 ) -> Result<(f64, Vec<[f64; 3]>), SinkhornError> {
     let problem = Sinkhorn::new(a, b, params)?;
     let sol = problem.solve();
+    let value = finite(sol.value)?;
     let g = problem.gradient(&sol);
-    Ok((sol.value, g))
+    if g.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(SinkhornError::NonFiniteResult { value: f64::NAN });
+    }
+    Ok((value, g))
 }
 
-fn check_params(p: &SinkhornParams) -> Result<(), SinkhornError> {
-    let bad = |what: &str| Err(SinkhornError::InvalidParams { what: what.into() });
-    if !(p.blur > 0.0 && p.blur.is_finite()) {
-        return bad("blur must be positive and finite");
+/// `value`, or [`SinkhornError::NonFiniteResult`] when it is NaN or infinite.
+fn finite(value: f64) -> Result<f64, SinkhornError> {
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(SinkhornError::NonFiniteResult { value })
     }
-    if !(p.scaling > 0.0 && p.scaling < 1.0) {
-        return bad("scaling must lie in (0, 1)");
+}
+
+fn blur_message(blur: f64) -> String {
+    alloc::format!("blur {blur:e}: expected a finite number ≥ {MIN_BLUR:e} m")
+}
+
+fn scaling_message(scaling: f64) -> String {
+    alloc::format!("scaling {scaling}: expected a number in (0, 1)")
+}
+
+impl SinkhornParams {
+    /// Check every field's range: `blur` finite and ≥ [`MIN_BLUR`], `scaling` in (0, 1),
+    /// `min_sq_distance` finite and ≥ 0, `truncation` > 0 (infinity allowed).
+    pub fn validate(&self) -> Result<(), SinkhornError> {
+        let bad = |what: String| Err(SinkhornError::InvalidParams { what });
+        if !(self.blur.is_finite() && self.blur >= MIN_BLUR) {
+            return bad(blur_message(self.blur));
+        }
+        if !(self.scaling > 0.0 && self.scaling < 1.0) {
+            return bad(scaling_message(self.scaling));
+        }
+        if !(self.min_sq_distance >= 0.0 && self.min_sq_distance.is_finite()) {
+            return bad(alloc::format!(
+                "min_sq_distance {}: expected a finite number ≥ 0",
+                self.min_sq_distance
+            ));
+        }
+        if self.truncation.is_nan() || self.truncation <= 0.0 {
+            return bad(alloc::format!(
+                "truncation {}: expected a number > 0 (or infinity)",
+                self.truncation
+            ));
+        }
+        Ok(())
     }
-    if !(p.min_sq_distance >= 0.0 && p.min_sq_distance.is_finite()) {
-        return bad("min_sq_distance must be non-negative and finite");
-    }
-    if p.truncation.is_nan() || p.truncation <= 0.0 {
-        return bad("truncation must be positive (or infinite)");
-    }
-    Ok(())
 }
 
 /// `h_j = (log w + pot_j / ε) · log₂e` (base-2 exponent units) in sorted order (f32; `pot = None`
@@ -924,7 +1007,7 @@ mod tests {
         // numpy 2.4: [np.exp(e) for e in np.arange(np.log(d), np.log(1e-4), np.log(0.5))]
         // for d = 0.5303300858899106: 13 values, first 0x1.0f876ccdf6cd9p-1, last 0x1.0f876ccdf6ce6p-13.
         let d = 0.530_330_085_889_910_6;
-        let e = epsilon_schedule(d, 1e-4, 0.5);
+        let e = epsilon_schedule(d, 1e-4, 0.5).unwrap();
         assert_eq!(e.len(), 13 + 2);
         assert_eq!(e[0], d);
         assert_eq!(*e.last().unwrap(), 1e-4);
@@ -933,10 +1016,10 @@ mod tests {
         assert!((e[1] / first - 1.0).abs() < 4e-16, "{:e}", e[1]);
         assert!((e[13] / last - 1.0).abs() < 4e-16, "{:e} vs {last:e}", e[13]);
         // d = sqrt(3): 15 values, d = 0.3: 12 values.
-        assert_eq!(epsilon_schedule(3f64.sqrt(), 1e-4, 0.5).len(), 15 + 2);
-        assert_eq!(epsilon_schedule(0.3, 1e-4, 0.5).len(), 12 + 2);
+        assert_eq!(epsilon_schedule(3f64.sqrt(), 1e-4, 0.5).unwrap().len(), 15 + 2);
+        assert_eq!(epsilon_schedule(0.3, 1e-4, 0.5).unwrap().len(), 12 + 2);
         // Below the blur: only the blur itself (twice, as the loop and the final step use it).
-        assert_eq!(epsilon_schedule(0.0, 1e-4, 0.5), vec![1e-4, 1e-4]);
+        assert_eq!(epsilon_schedule(0.0, 1e-4, 0.5).unwrap(), vec![1e-4, 1e-4]);
     }
 
     #[test]
@@ -1018,6 +1101,70 @@ mod tests {
         assert_eq!(sinkhorn_divergence(&a, &b, &p), Err(SinkhornError::NonFinite { cloud: "b", index: 4 }));
         let q = SinkhornParams { scaling: 1.0, ..p };
         assert!(matches!(sinkhorn_divergence(&a, &a, &q), Err(SinkhornError::InvalidParams { .. })));
+    }
+
+    #[test]
+    fn epsilon_schedule_is_bounded_by_construction() {
+        // A diameter whose f32 squares overflowed (points near 1e30) used to give `inf as usize`
+        // temperatures; now every out-of-range radius is an error, and the length is capped.
+        let p = SinkhornParams::default();
+        for d in [f64::INFINITY, f64::NAN, 1e27] {
+            assert!(
+                matches!(epsilon_schedule(d, p.blur, p.scaling), Err(SinkhornError::Diameter { .. })),
+                "{d}"
+            );
+        }
+        assert!(matches!(epsilon_schedule(1.0, 1e-39, 0.5), Err(SinkhornError::InvalidParams { .. })));
+        assert!(matches!(epsilon_schedule(1.0, f64::NAN, 0.5), Err(SinkhornError::InvalidParams { .. })));
+        assert!(matches!(epsilon_schedule(1.0, 1e-4, 1.0 - 1e-15), Err(SinkhornError::Diameter { .. })));
+        assert!(epsilon_schedule(1.0, 1e-4, 0.99).unwrap().len() <= MAX_SCHEDULE + 2);
+    }
+
+    #[test]
+    fn points_near_1e30_return_promptly() {
+        // Finite coordinates whose differences' squares overflow f32: an error naming the diameter,
+        // at once (this used to allocate without bound and never end).
+        let a = cloud(50, 14, [0.0; 3], [1.0; 3]);
+        let far: Vec<[f32; 3]> = a.iter().map(|p| [p[0] * 1e30, p[1], -p[2] * 1e30]).collect();
+        let e = sinkhorn_divergence(&a, &far, &SinkhornParams::default()).unwrap_err();
+        assert!(matches!(e, SinkhornError::Diameter { diameter, .. } if diameter.is_infinite()), "{e}");
+        assert!(e.to_string().contains("diameter inf m"), "{e}");
+        // All points at one place near 1e30: a finite value (zero), not a hang.
+        let one = vec![[1e30f32, 1e30, 1e30]; 10];
+        let v = sinkhorn_divergence(&one, &one, &SinkhornParams::default()).unwrap();
+        assert!(v.is_finite(), "{v}");
+    }
+
+    #[test]
+    fn a_blur_below_the_minimum_is_refused() {
+        // blur 1e-39 made log₂e/ε infinite in f32 and the score NaN (printed as `null`).
+        let a = cloud(30, 15, [0.0; 3], [1.0; 3]);
+        let b = cloud(30, 16, [0.0; 3], [1.0; 3]);
+        for blur in [1e-39, 0.0, -1.0, f64::NAN, f64::INFINITY, MIN_BLUR / 2.0] {
+            let p = SinkhornParams { blur, ..SinkhornParams::default() };
+            let e = sinkhorn_divergence(&a, &b, &p).unwrap_err();
+            assert!(matches!(e, SinkhornError::InvalidParams { .. }), "blur {blur}: {e}");
+            assert!(e.to_string().contains("blur"), "{e}");
+            assert!(p.validate().is_err());
+        }
+        let p = SinkhornParams { blur: MIN_BLUR, ..SinkhornParams::default() };
+        assert!(sinkhorn_divergence(&a, &b, &p).unwrap().is_finite());
+        assert_eq!(SinkhornParams::default().validate(), Ok(()));
+    }
+
+    #[test]
+    fn a_nan_point_is_refused_with_its_index() {
+        let a = cloud(20, 17, [0.0; 3], [1.0; 3]);
+        let mut b = a.clone();
+        b[13][2] = f32::NAN;
+        let e = sinkhorn_divergence(&b, &a, &SinkhornParams::default()).unwrap_err();
+        assert_eq!(e, SinkhornError::NonFinite { cloud: "a", index: 13 });
+        assert_eq!(e.to_string(), "point 13 of cloud a has a non-finite coordinate");
+        b[13][2] = f32::INFINITY;
+        assert_eq!(
+            sinkhorn_with_gradient(&a, &b, &SinkhornParams::default()).unwrap_err(),
+            SinkhornError::NonFinite { cloud: "b", index: 13 }
+        );
     }
 
     #[test]
