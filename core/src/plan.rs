@@ -278,6 +278,59 @@ pub enum PlanError {
         /// Environment step.
         step: usize,
     },
+    /// A configuration field is outside its documented range (checked before any work starts).
+    #[error("{name} = {value}: expected {expected}")]
+    InvalidConfig {
+        /// The field.
+        name: &'static str,
+        /// Its value, as written.
+        value: alloc::string::String,
+        /// The allowed range.
+        expected: &'static str,
+    },
+}
+
+/// Most candidates J, skills per sequence M and skills simulated for selection: 1,024 (the
+/// released planner: 10 and 5). Each candidate skill is a latent the planner optimises.
+pub const MAX_PLAN_COUNT: usize = 1024;
+
+/// Most Adam iterations of one plan: 10^6 (the released planner: 1,000). The history is
+/// allocated up front.
+pub const MAX_PLAN_ITERATIONS: usize = 1_000_000;
+
+fn invalid(name: &'static str, value: impl core::fmt::Display, expected: &'static str) -> PlanError {
+    PlanError::InvalidConfig { name, value: alloc::format!("{value}"), expected }
+}
+
+impl PlanConfig {
+    /// Check the ranges: `candidates` and `skills` 1 to [`MAX_PLAN_COUNT`], `iterations` at most
+    /// [`MAX_PLAN_ITERATIONS`], `lr` finite and > 0, `tolerance` finite and ≥ 0, `window` at most
+    /// [`MAX_PLAN_ITERATIONS`]; any seed.
+    pub fn validate(&self) -> core::result::Result<(), PlanError> {
+        if !(1..=MAX_PLAN_COUNT).contains(&self.candidates) {
+            return Err(invalid("plan.candidates", self.candidates, "1 to 1024 candidate sequences"));
+        }
+        if !(1..=MAX_PLAN_COUNT).contains(&self.skills) {
+            return Err(invalid("plan.skills", self.skills, "1 to 1024 skills per sequence"));
+        }
+        if self.iterations > MAX_PLAN_ITERATIONS {
+            return Err(invalid("plan.iterations", self.iterations, "0 to 1000000 iterations"));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(invalid("plan.lr", self.lr, "a finite learning rate > 0"));
+        }
+        if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
+            return Err(invalid(
+                "plan.tolerance",
+                self.tolerance,
+                "a finite fraction ≥ 0 (0: never stop early)",
+            ));
+        }
+        if self.window > MAX_PLAN_ITERATIONS {
+            return Err(invalid("plan.window", self.window, "0 to 1000000 iterations"));
+        }
+        Ok(())
+    }
 }
 
 /// Parameters of closed-loop planning (Algorithm 1).
@@ -339,6 +392,39 @@ impl ClosedLoopConfig {
             observe_every: 1,
             library: false,
         }
+    }
+}
+
+impl ClosedLoopConfig {
+    /// Check the ranges: the plan's ([`PlanConfig::validate`]), `execute` at least 1 (values above
+    /// `plan.skills` run all the skills), `hand_points` 1 to 10^6, `steps` (when given) 1 to 10^6,
+    /// `replan_iterations` and `observe_every` at most 10^6, `select_skills` at most
+    /// [`MAX_PLAN_COUNT`].
+    pub fn validate(&self) -> core::result::Result<(), PlanError> {
+        self.plan.validate()?;
+        if !(1..=MAX_PLAN_COUNT).contains(&self.execute) {
+            return Err(invalid("execute", self.execute, "1 to 1024 skills executed per plan"));
+        }
+        if !(1..=1_000_000).contains(&self.hand_points) {
+            return Err(invalid("hand_points", self.hand_points, "1 to 1000000 points per hand"));
+        }
+        if let Some(s) = self.steps {
+            if !(1..=1_000_000).contains(&s) {
+                return Err(invalid("steps", s, "1 to 1000000 environment steps"));
+            }
+        }
+        if let Some(r) = self.replan_iterations {
+            if r > MAX_PLAN_ITERATIONS {
+                return Err(invalid("replan_iterations", r, "0 to 1000000 iterations"));
+            }
+        }
+        if self.select_skills > MAX_PLAN_COUNT {
+            return Err(invalid("select_skills", self.select_skills, "0 (latent objective) to 1024 skills"));
+        }
+        if self.observe_every > 1_000_000 {
+            return Err(invalid("observe_every", self.observe_every, "0 (open loop) to 1000000 steps"));
+        }
+        Ok(())
     }
 }
 
@@ -503,6 +589,7 @@ pub fn closed_loop<const N: usize>(
     library: &SkillLibrary,
     on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
 ) -> core::result::Result<Vec<Round>, PlanError> {
+    cfg.validate()?;
     let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let k = planner.skill.config().horizon;
     let execute = cfg.execute.clamp(1, cfg.plan.skills.max(1));
@@ -641,6 +728,33 @@ mod tests {
         sc.decoder_hidden = alloc::vec![32, 32];
         let skill = SkillModel::new(sc, vb.pp("skill")).unwrap();
         (vae, occ, skill)
+    }
+
+    #[test]
+    fn out_of_range_configs_are_refused() {
+        assert!(ClosedLoopConfig::default().validate().is_ok());
+        assert!(ClosedLoopConfig::released().validate().is_ok());
+        let d = ClosedLoopConfig::default();
+        for (c, name) in [
+            (ClosedLoopConfig { plan: PlanConfig { candidates: 0, ..d.plan }, ..d }, "plan.candidates"),
+            (ClosedLoopConfig { plan: PlanConfig { skills: 0, ..d.plan }, ..d }, "plan.skills"),
+            (ClosedLoopConfig { plan: PlanConfig { lr: f64::NAN, ..d.plan }, ..d }, "plan.lr"),
+            (ClosedLoopConfig { plan: PlanConfig { tolerance: -1.0, ..d.plan }, ..d }, "plan.tolerance"),
+            (
+                ClosedLoopConfig { plan: PlanConfig { iterations: usize::MAX, ..d.plan }, ..d },
+                "plan.iterations",
+            ),
+            (ClosedLoopConfig { execute: 0, ..d }, "execute"),
+            (ClosedLoopConfig { steps: Some(0), ..d }, "steps"),
+            (ClosedLoopConfig { hand_points: 0, ..d }, "hand_points"),
+        ] {
+            match c.validate() {
+                Err(PlanError::InvalidConfig { name: n, .. }) => assert_eq!(n, name),
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+        let e = ClosedLoopConfig { execute: 0, ..d }.validate().unwrap_err();
+        assert_eq!(e.to_string(), "execute = 0: expected 1 to 1024 skills executed per plan");
     }
 
     #[test]

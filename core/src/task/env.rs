@@ -60,7 +60,31 @@ pub enum EnvError {
     /// A saved state does not fit this environment.
     #[error("state does not fit this environment: {0}")]
     State(String),
+    /// A parameter is outside its documented range (checked before any work starts).
+    #[error("{name} = {value}: expected {expected}")]
+    InvalidParameter {
+        /// The parameter (field name).
+        name: &'static str,
+        /// Its value, as written.
+        value: String,
+        /// The allowed range.
+        expected: &'static str,
+    },
 }
+
+impl EnvError {
+    /// [`EnvError::InvalidParameter`] for `name` = `value`.
+    pub fn invalid(name: &'static str, value: impl core::fmt::Display, expected: &'static str) -> Self {
+        Self::InvalidParameter { name, value: alloc::format!("{value}"), expected }
+    }
+}
+
+/// Most particles per object an environment accepts: 10^7, a thousand times the largest task's
+/// (10,000), about 1 GB of particle state per scene; refused before anything is allocated.
+pub const MAX_PARTICLES_PER_OBJECT: usize = 10_000_000;
+
+/// Most points per cloud of the reward's score subsample (10^7; 0 means all particles).
+pub const MAX_SCORE_POINTS: usize = 10_000_000;
 
 /// Knobs of an environment. Defaults reproduce the task.
 #[derive(Clone, Debug, PartialEq)]
@@ -76,6 +100,26 @@ pub struct EnvParams {
     pub score_points: usize,
     /// Score parameters (geomloss's defaults as DexDeform calls it).
     pub sinkhorn: SinkhornParams,
+}
+
+impl EnvParams {
+    /// Check the ranges: particles per object 1 to [`MAX_PARTICLES_PER_OBJECT`], score points at
+    /// most [`MAX_SCORE_POINTS`], the Sinkhorn parameters ([`SinkhornParams::validate`]).
+    pub fn validate(&self) -> Result<(), EnvError> {
+        if let Some(n) = self.particles_per_object {
+            if !(1..=MAX_PARTICLES_PER_OBJECT).contains(&n) {
+                return Err(EnvError::invalid(
+                    "particles_per_object",
+                    n,
+                    "1 to 10000000 particles per object",
+                ));
+            }
+        }
+        if self.score_points > MAX_SCORE_POINTS {
+            return Err(EnvError::invalid("score_points", self.score_points, "0 (all) to 10000000 points"));
+        }
+        self.sinkhorn.validate().map_err(EnvError::Score)
+    }
 }
 
 impl Default for EnvParams {
@@ -138,6 +182,7 @@ pub struct Env<const N: usize = 64> {
 impl<const N: usize> Env<N> {
     /// The environment of `kind` with `params`, reset with seed 0.
     pub fn new(kind: TaskKind, params: EnvParams) -> Result<Self, EnvError> {
+        params.validate()?;
         let spec = kind.spec();
         let hand_task =
             HandTask::by_name(kind.name()).map_err(|source| EnvError::Hand { step: 0, source })?;
@@ -430,6 +475,31 @@ mod tests {
 
     fn small(kind: TaskKind) -> Env<64> {
         Env::new(kind, EnvParams { particles_per_object: Some(400), ..EnvParams::default() }).unwrap()
+    }
+
+    #[test]
+    fn out_of_range_params_are_refused_before_allocating() {
+        assert_eq!(EnvParams::default().validate(), Ok(()));
+        for (p, name) in [
+            (
+                EnvParams { particles_per_object: Some(100_000_000_000), ..EnvParams::default() },
+                "particles_per_object",
+            ),
+            (EnvParams { particles_per_object: Some(0), ..EnvParams::default() }, "particles_per_object"),
+            (EnvParams { score_points: usize::MAX, ..EnvParams::default() }, "score_points"),
+        ] {
+            // Refused by `Env::new` at once: 1e11 particles used to abort on allocation.
+            match Env::<64>::new(TaskKind::Folding, p) {
+                Err(EnvError::InvalidParameter { name: n, .. }) => assert_eq!(n, name),
+                Err(e) => panic!("{name}: {e}"),
+                Ok(_) => panic!("{name}: accepted"),
+            }
+        }
+        let p = EnvParams {
+            sinkhorn: SinkhornParams { blur: 1e-39, ..SinkhornParams::default() },
+            ..EnvParams::default()
+        };
+        assert!(matches!(p.validate(), Err(EnvError::Score(SinkhornError::InvalidParams { .. }))));
     }
 
     #[test]

@@ -7,5 +7,8 @@ pub mod loss;
 pub mod spec;
 pub mod trajopt;
 
-pub use env::{Env, EnvError, EnvParams, EnvState, Observation, Step, HAND_LABEL};
+pub use env::{
+    Env, EnvError, EnvParams, EnvState, Observation, Step, HAND_LABEL, MAX_PARTICLES_PER_OBJECT,
+    MAX_SCORE_POINTS,
+};
 pub use spec::{HandMode, ObjectSpec, TaskKind, TaskSpec};

@@ -40,6 +40,51 @@ fn default_contact() -> f64 {
     1.0
 }
 
+/// Most Adam iterations of an optimisation: 10^6 (each runs the episode forward and back through
+/// the simulator, seconds at the tasks' sizes: weeks). The loss history is allocated up front.
+pub const MAX_ITERATIONS: usize = 1_000_000;
+
+/// Most points per cloud of [`Objective::Sinkhorn`]: 10^7.
+pub const MAX_LOSS_POINTS: usize = 10_000_000;
+
+impl TrajOptParams {
+    /// Check the ranges: `lr` finite and > 0, `iterations` at most [`MAX_ITERATIONS`], `beta1` and
+    /// `beta2` in [0, 1), `contact` finite and ≥ 0 (NaN used to switch the term off silently), the
+    /// Sinkhorn objective's points 1 to [`MAX_LOSS_POINTS`], the shape loss weights finite and ≥ 0.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(EnvError::invalid("lr", self.lr, "a finite learning rate > 0"));
+        }
+        if self.iterations > MAX_ITERATIONS {
+            return Err(EnvError::invalid("iterations", self.iterations, "0 to 1000000 iterations"));
+        }
+        for (name, b) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&b) {
+                return Err(EnvError::invalid(name, b, "a number in [0, 1)"));
+            }
+        }
+        if !(self.contact.is_finite() && self.contact >= 0.0) {
+            return Err(EnvError::invalid(
+                "contact",
+                self.contact,
+                "a finite weight ≥ 0 (0 turns the term off)",
+            ));
+        }
+        if let Objective::Sinkhorn { points } = self.objective {
+            if !(1..=MAX_LOSS_POINTS).contains(&points) {
+                return Err(EnvError::invalid("objective.points", points, "1 to 10000000 points per cloud"));
+            }
+        }
+        let l = &self.loss;
+        for (name, w) in [("loss.density", l.density), ("loss.sdf", l.sdf), ("loss.occupancy", l.occupancy)] {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(EnvError::invalid(name, w, "a finite number ≥ 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The loss on the final particles.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -112,6 +157,7 @@ pub fn optimise<const N: usize>(
     params: &TrajOptParams,
     mut progress: impl FnMut(&Iteration),
 ) -> Result<TrajOptResult, EnvError> {
+    params.validate()?;
     let dim = env.action_dim();
     let steps = init.len() / dim.max(1);
     let loss = ShapeLoss::<N>::new(goal, params.loss);
@@ -213,6 +259,35 @@ pub fn fingertips(rig: &Rig) -> Vec<usize> {
 mod tests {
     use super::*;
     use crate::task::{EnvParams, TaskKind};
+
+    #[test]
+    fn out_of_range_parameters_are_refused_before_any_work() {
+        assert_eq!(TrajOptParams::default().validate(), Ok(()));
+        let d = TrajOptParams::default();
+        for (p, name) in [
+            (TrajOptParams { contact: f64::NAN, ..d }, "contact"),
+            (TrajOptParams { contact: -1.0, ..d }, "contact"),
+            (TrajOptParams { lr: 0.0, ..d }, "lr"),
+            (TrajOptParams { lr: f32::INFINITY, ..d }, "lr"),
+            (TrajOptParams { iterations: 100_000_000_000, ..d }, "iterations"),
+            (TrajOptParams { beta2: 1.0, ..d }, "beta2"),
+            (TrajOptParams { objective: Objective::Sinkhorn { points: 0 }, ..d }, "objective.points"),
+        ] {
+            match p.validate() {
+                Err(EnvError::InvalidParameter { name: n, .. }) => assert_eq!(n, name),
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+        // Refused at the entry point, before the goal or the simulator are touched.
+        let mut env = Env::<64>::new(
+            TaskKind::Folding,
+            EnvParams { particles_per_object: Some(50), ..EnvParams::default() },
+        )
+        .unwrap();
+        let bad = TrajOptParams { contact: f64::NAN, ..d };
+        let e = optimise(&mut env, &[], &[], &bad, |_| {}).unwrap_err();
+        assert!(e.to_string().starts_with("contact = NaN: expected"), "{e}");
+    }
 
     #[test]
     fn optimisation_lowers_the_loss_toward_a_pressed_goal() {
