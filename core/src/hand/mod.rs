@@ -60,4 +60,14 @@ pub enum HandError {
         /// What is wrong, naming the field.
         what: alloc::string::String,
     },
+    /// A parameter is outside its documented range (checked before any work starts).
+    #[error("{name} = {value}: expected {expected}")]
+    InvalidParameter {
+        /// The parameter.
+        name: &'static str,
+        /// Its value, as written.
+        value: alloc::string::String,
+        /// The allowed range.
+        expected: &'static str,
+    },
 }

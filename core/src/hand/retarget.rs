@@ -376,6 +376,16 @@ pub fn retarget_frames(
     frames: &[FrameKeypoints],
     params: &RetargetParams,
 ) -> Result<Retargeted, HandError> {
+    if let Some(cap) = params.max_base_action {
+        // f32::clamp(-cap, cap) panics on a negative or NaN cap.
+        if cap.is_nan() || cap < 0.0 {
+            return Err(HandError::InvalidParameter {
+                name: "max_base_action",
+                value: format!("{cap}"),
+                expected: "a cap ≥ 0 per component per step (infinity: none)",
+            });
+        }
+    }
     let rig = Rig::for_task(task, CapsuleConvention::Original);
     let mut state = Rig::initial_states(task);
     let rts: Vec<Retargeter> = task
@@ -493,6 +503,17 @@ mod tests {
         q[0] = wrist[0];
         q[1] = wrist[1];
         q
+    }
+
+    #[test]
+    fn a_negative_or_nan_base_cap_is_an_error_not_a_panic() {
+        // f32::clamp(-cap, cap) panicked on these.
+        let task = HandTask::by_name("folding").unwrap();
+        for cap in [-1.0, f32::NAN] {
+            let p = RetargetParams { max_base_action: Some(cap), ..RetargetParams::default() };
+            let e = retarget_frames(task, &[], &p).unwrap_err();
+            assert!(matches!(e, HandError::InvalidParameter { name: "max_base_action", .. }), "{cap}: {e}");
+        }
     }
 
     #[test]
