@@ -12,8 +12,9 @@ mod util;
 #[derive(Parser)]
 #[command(name = "dexdeform", version, about, long_about = None)]
 struct Cli {
-    /// Worker threads for parallel kernels (default: all cores). Results do not depend on it.
-    #[arg(long, global = true)]
+    /// Worker threads for parallel kernels (default: all cores; 1 to 4 × the cores). Results do not
+    /// depend on it.
+    #[arg(long, global = true, value_parser = cmd::args::threads)]
     threads: Option<usize>,
     #[command(subcommand)]
     command: Command,

@@ -27,6 +27,39 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Fail fast before a long computation: make `dir` (and its parents) when missing and check that a
+/// file can be created in it (a probe file, removed at once).
+pub fn ensure_writable_dir(dir: &Path) -> Result<()> {
+    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+    anyhow::ensure!(!dir.is_file(), "output folder {} is an existing file", dir.display());
+    std::fs::create_dir_all(dir).with_context(|| format!("creating output folder {}", dir.display()))?;
+    let probe = dir.join(format!(".dexdeform-probe{}", std::process::id()));
+    std::fs::File::create(&probe)
+        .with_context(|| format!("output folder {} is not writable", dir.display()))?;
+    std::fs::remove_file(&probe).ok();
+    Ok(())
+}
+
+/// Fail fast for an output file: not an existing folder, and its folder made and writable
+/// ([`ensure_writable_dir`]).
+pub fn ensure_output_file(path: &Path) -> Result<()> {
+    anyhow::ensure!(!path.is_dir(), "output {} is an existing folder; expected a file path", path.display());
+    anyhow::ensure!(path.file_name().is_some(), "output {} has no file name", path.display());
+    ensure_writable_dir(path.parent().unwrap_or(Path::new(".")))
+}
+
+/// Fail fast for an input folder: it must exist and be a folder (a mistyped path is an error, not an
+/// empty folder made and used). `hint` ends the message (may be empty).
+pub fn ensure_input_dir(dir: &Path, flag: &str, hint: &str) -> Result<()> {
+    anyhow::ensure!(
+        dir.is_dir(),
+        "{flag} {}: {}{hint}",
+        dir.display(),
+        if dir.exists() { "not a folder" } else { "no such folder" }
+    );
+    Ok(())
+}
+
 /// Seconds between two plain progress lines when stderr is not a terminal.
 const PLAIN_EVERY: Duration = Duration::from_secs(5);
 

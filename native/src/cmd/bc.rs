@@ -123,17 +123,17 @@ pub struct Args {
     /// Goals: `.ply` clouds or trajectory `.npz` files (final particles), or folders of `.ply`.
     #[arg(long, required = true, num_args = 1..)]
     pub goal: Vec<PathBuf>,
-    /// Particles per object (default: the task's counts).
-    #[arg(long)]
+    /// Particles per object (default: the task's counts; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
     /// Seed of the initial particles and of the observations.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Environment steps (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
-    /// Points per cloud for the score (seeded subsample; 0 = all particles).
-    #[arg(long, default_value_t = 0)]
+    /// Points per cloud for the score (seeded subsample; 0 = all particles; at most 10^7).
+    #[arg(long, default_value_t = 0, value_parser = super::args::points_or_all)]
     pub score_points: usize,
     /// Write the per-goal scores here as JSON.
     #[arg(short, long)]
@@ -158,6 +158,9 @@ pub fn run(a: Args) -> Result<()> {
         } else {
             files.push(g.clone());
         }
+    }
+    if let Some(o) = &a.output {
+        crate::util::ensure_output_file(o)?;
     }
     let params =
         EnvParams { particles_per_object: a.particles, score_points: a.score_points, ..EnvParams::default() };

@@ -21,23 +21,24 @@ pub struct Args {
     /// Variant (Folding: front, back, left, right); all variants when omitted.
     #[arg(long)]
     pub variant: Option<String>,
-    /// Demonstrations per variant.
-    #[arg(long, default_value_t = 10)]
+    /// Demonstrations per variant (1 to 100000).
+    #[arg(long, default_value_t = 10, value_parser = super::args::u64_in::<1, 100_000>)]
     pub count: u64,
-    /// First demonstration index (seeds the demonstrator's random parameters and the particles).
-    #[arg(long, default_value_t = 0)]
+    /// First demonstration index (seeds the demonstrator's random parameters and the particles;
+    /// --first + --count must not overflow).
+    #[arg(long, default_value_t = 0, value_parser = super::args::u64_in::<0, { u64::MAX - 100_000 }>)]
     pub first: u64,
-    /// Particles per object (default: the task's counts).
-    #[arg(long)]
+    /// Particles per object (default: the task's counts; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
-    /// Environment steps between stored particle frames.
-    #[arg(long, default_value_t = 5)]
+    /// Environment steps between stored particle frames (1 to 10^6).
+    #[arg(long, default_value_t = 5, value_parser = super::args::steps)]
     pub stride: usize,
     /// Render a GIF and key frames of each demonstration.
     #[arg(long)]
     pub render: bool,
-    /// Points per cloud for the score (seeded subsample; 0 = all particles).
-    #[arg(long, default_value_t = 3000)]
+    /// Points per cloud for the score (seeded subsample; 0 = all particles; at most 10^7).
+    #[arg(long, default_value_t = 3000, value_parser = super::args::points_or_all)]
     pub score_points: usize,
     /// Output folder.
     #[arg(short, long)]
@@ -71,14 +72,17 @@ pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
         Some(v) => bail!("task {} has no variant {v:?} (variants: {:?})", a.task, kind.variants()),
         None => kind.variants().iter().map(|s| s.to_string()).collect(),
     };
-    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    let end = a.first.checked_add(a.count).with_context(|| {
+        format!("--first {} + --count {} overflows the demonstration index", a.first, a.count)
+    })?;
+    crate::util::ensure_writable_dir(&a.output)?;
     let params = EnvParams { particles_per_object: a.particles, ..EnvParams::default() };
     let mut env = Env::<64>::new(kind, params)?;
     let total = variants.len() as u64 * a.count;
     let pb = crate::util::progress(total * kind.spec().horizon as u64, "demos");
     let mut out = Vec::new();
     for variant in &variants {
-        for index in a.first..a.first + a.count {
+        for index in a.first..end {
             env.reset(index)?;
             let script = Script::new(kind, variant, env.hands(), index)
                 .with_context(|| format!("no scripted demonstrator for {} / {variant} yet", a.task))?;

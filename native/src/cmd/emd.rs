@@ -17,14 +17,14 @@ pub struct Args {
     /// Print `{"sinkhorn": …, "points": [n_a, n_b]}`.
     #[arg(long)]
     pub json: bool,
-    /// Use at most this many points of each cloud, drawn without replacement.
-    #[arg(long)]
+    /// Use at most this many points of each cloud, drawn without replacement (1 to 10^7).
+    #[arg(long, value_parser = super::args::points)]
     pub subsample: Option<usize>,
     /// Seed of the subsampling (cloud B uses seed + 1).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Target blur radius (m); ε = blur for p = 1.
-    #[arg(long, default_value_t = SinkhornParams::default().blur)]
+    /// Target blur radius (m); ε = blur for p = 1. At least 1e-12.
+    #[arg(long, default_value_t = SinkhornParams::default().blur, value_parser = super::args::blur)]
     pub blur: f64,
 }
 

@@ -77,18 +77,19 @@ pub use super::plan::PlannerArgs;
 /// The refinement's settings on the command line.
 #[derive(clap::Args, Clone, Debug)]
 pub struct RefineArgs {
-    /// Adam iterations of the refinement through the simulator.
-    #[arg(long, default_value_t = 10)]
+    /// Adam iterations of the refinement through the simulator (0 to 10^6).
+    #[arg(long, default_value_t = 10, value_parser = super::args::iterations)]
     pub refine_iterations: usize,
     /// Adam learning rate of the refinement (default: 0.1 from zero actions, as PlasticineLab's
-    /// TrajOpt; 0.01 from planned or demonstrated actions, which a large step would undo).
-    #[arg(long)]
+    /// TrajOpt; 0.01 from planned or demonstrated actions, which a large step would undo; finite, > 0).
+    #[arg(long, value_parser = super::args::positive_f32)]
     pub refine_lr: Option<f32>,
-    /// Particles per object of the scene the refinement's gradients are taken in (0: the task's).
-    #[arg(long, default_value_t = 1000)]
+    /// Particles per object of the scene the refinement's gradients are taken in (0: the task's;
+    /// at most 10^7).
+    #[arg(long, default_value_t = 1000, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
     pub refine_particles: usize,
-    /// Points per cloud of the refinement's Sinkhorn loss.
-    #[arg(long, default_value_t = 3000)]
+    /// Points per cloud of the refinement's Sinkhorn loss (1 to 10^7).
+    #[arg(long, default_value_t = 3000, value_parser = super::args::points)]
     pub loss_points: usize,
 }
 
@@ -125,11 +126,11 @@ pub struct Args {
     /// Demonstrations for `nn-trajopt` (default: the data folder the `--model` run was trained on).
     #[arg(long)]
     pub demos: Option<PathBuf>,
-    /// Particles per object of the evaluation scene (default: the task's full counts).
-    #[arg(long)]
+    /// Particles per object of the evaluation scene (default: the task's full counts; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
-    /// Environment steps (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
     /// Seed of the planner's and the policy's subsamples and initial skills.
     #[arg(long, default_value_t = 0)]
@@ -308,19 +309,12 @@ pub fn run(a: Args) -> Result<()> {
 pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
     let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
     let m = a.method;
-    if !a.goals.join("goals.json").exists() {
-        goals::make(&goals::Args {
-            task: a.task.clone(),
-            variant: None,
-            count: 5,
-            first: goals::FIRST_HELD_OUT,
-            translate: 0.0,
-            rotate: 0.0,
-            particles: a.particles,
-            output: a.goals.clone(),
-        })?;
+    if matches!(m, Method::Dexdeform | Method::SkillOnly) {
+        a.planner
+            .config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps)
+            .validate()
+            .context("planner settings")?;
     }
-    let list = read_goals(&a.goals, kind)?;
     // Everything a method needs is loaded and checked before the first goal runs.
     let models = match m {
         Method::Dexdeform | Method::SkillOnly => {
@@ -360,10 +354,21 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
         }
         _ => None,
     };
-    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
-    let probe = a.output.join(".writable");
-    crate::util::write_atomic(&probe, b"")?;
-    std::fs::remove_file(&probe).ok();
+    // The output folder before any long work (the goals are made below when missing).
+    crate::util::ensure_writable_dir(&a.output)?;
+    if !a.goals.join("goals.json").exists() {
+        goals::make(&goals::Args {
+            task: a.task.clone(),
+            variant: None,
+            count: 5,
+            first: goals::FIRST_HELD_OUT,
+            translate: 0.0,
+            rotate: 0.0,
+            particles: a.particles,
+            output: a.goals.clone(),
+        })?;
+    }
+    let list = read_goals(&a.goals, kind)?;
     let contact = if m == Method::TrajoptContact { 1.0 } else { 0.0 };
     let rp = a.refine.params(matches!(m, Method::Trajopt | Method::TrajoptContact), contact);
     let mut env = protocol::scene(kind, a.particles, protocol::SCENE_SEED)?;

@@ -46,34 +46,36 @@ pub struct Args {
     /// Folder of the demonstrations the run was trained on (default: the run's `skill.data`).
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Rounds of exploration (a rerun with more rounds continues a finished run).
-    #[arg(long, default_value_t = 2)]
+    /// Rounds of exploration (a rerun with more rounds continues a finished run; 1 to 100000).
+    #[arg(long, default_value_t = 2, value_parser = super::args::positive_usize)]
     pub rounds: usize,
-    /// Goals tried per round (default: one per original demonstration, the paper's practice).
-    #[arg(long)]
+    /// Goals tried per round (default: one per original demonstration, the paper's practice; 1 to
+    /// 100000).
+    #[arg(long, value_parser = super::args::positive_usize)]
     pub goals_per_round: Option<usize>,
     /// Largest goal translation in x and z (simulation units, the unit cube). Default 0.03: a tenth of
     /// the wrapper's diameter, a shift a hand can still reach by moving the dough, not a new task.
-    #[arg(long, default_value_t = 0.03)]
+    /// 0 to 1.
+    #[arg(long, default_value_t = 0.03, value_parser = super::args::unit_length)]
     pub translate: f32,
     /// Largest goal rotation about y (radians). Default 0.3 (17°): a fold direction between the
-    /// demonstrations' without turning one variant into another (those are 90° apart).
-    #[arg(long, default_value_t = 0.3)]
+    /// demonstrations' without turning one variant into another (those are 90° apart). 0 to 2π.
+    #[arg(long, default_value_t = 0.3, value_parser = super::args::angle)]
     pub rotate: f32,
     /// Acceptance threshold on the final Sinkhorn distance to the goal. Default: the median, over the
     /// original demonstrations, of the distance from one's final shape to the nearest final shape of
     /// another demonstration of the same variant — a trajectory is kept when it ends as close to its
-    /// goal as the demonstrations end to each other. The value used is in `explore.json`.
-    #[arg(long)]
+    /// goal as the demonstrations end to each other. The value used is in `explore.json`. Finite, > 0.
+    #[arg(long, value_parser = super::args::positive_f64)]
     pub epsilon: Option<f64>,
-    /// Particles per object of the exploration scene (default: the task's).
-    #[arg(long)]
+    /// Particles per object of the exploration scene (default: the task's; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
-    /// Environment steps per episode (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps per episode (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
-    /// Skill-model training iterations added after each round that accepted a trajectory.
-    #[arg(long, default_value_t = 500)]
+    /// Skill-model training iterations added after each round that accepted a trajectory (0 to 10^9).
+    #[arg(long, default_value_t = 500, value_parser = super::args::u64_in::<0, { super::args::MAX_TRAIN_ITERS }>)]
     pub finetune_iterations: u64,
     /// Seed of goals, planning and fine-tuning.
     #[arg(long, default_value_t = 0)]
@@ -242,6 +244,7 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
     if let Some(e) = a.epsilon {
         anyhow::ensure!(e.is_finite() && e > 0.0, "--epsilon {e}: expected a finite value > 0");
     }
+    a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps).validate().context("planner settings")?;
     // An accepted episode must be long enough for the fine-tuning to sample from it.
     let steps = a.steps.unwrap_or(kind.spec().horizon).min(kind.spec().horizon);
     let skill: dexdeform_core::skill::SkillConfig = learn::stage_config(&a.model, "skill", "model")?;
@@ -254,6 +257,10 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
         skill.skills,
         skill.horizon
     );
+    if let Some(d) = &a.data {
+        crate::util::ensure_input_dir(d, "--data", " (the demonstrations the run was trained on)")?;
+    }
+    crate::util::ensure_writable_dir(&a.output)?;
     let model_dir = a.output.join("model");
     let data_dir = a.output.join("data");
     let setup_path = a.output.join("explore.json");

@@ -25,20 +25,21 @@ pub struct Args {
     /// Variant (default: the task's first).
     #[arg(long)]
     pub variant: Option<String>,
-    /// Number of goals.
-    #[arg(long, default_value_t = 5)]
+    /// Number of goals (1 to 10000).
+    #[arg(long, default_value_t = 5, value_parser = super::args::u64_in::<1, 10_000>)]
     pub count: u64,
-    /// First held-out demonstration index (at least 1000: lower indices are training demonstrations).
-    #[arg(long, default_value_t = FIRST_HELD_OUT)]
+    /// First held-out demonstration index (at least 1000: lower indices are training demonstrations;
+    /// --first + --count must not overflow).
+    #[arg(long, default_value_t = FIRST_HELD_OUT, value_parser = super::args::u64_in::<FIRST_HELD_OUT, { u64::MAX - 10_000 }>)]
     pub first: u64,
-    /// Largest augmentation translation in x and z (simulation units); 0 = none.
-    #[arg(long, default_value_t = 0.0)]
+    /// Largest augmentation translation in x and z (simulation units, 0 to 1); 0 = none.
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::unit_length)]
     pub translate: f32,
-    /// Largest augmentation rotation about y (radians); 0 = none.
-    #[arg(long, default_value_t = 0.0)]
+    /// Largest augmentation rotation about y (radians, 0 to 2π); 0 = none.
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::angle)]
     pub rotate: f32,
-    /// Particles per object (default: the task's).
-    #[arg(long)]
+    /// Particles per object (default: the task's; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
     /// Output folder.
     #[arg(short, long)]
@@ -95,7 +96,7 @@ pub fn make(a: &Args) -> Result<Vec<Goal>> {
     for (name, v) in [("--translate", a.translate), ("--rotate", a.rotate)] {
         anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} {v}: expected a finite value ≥ 0");
     }
-    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    crate::util::ensure_writable_dir(&a.output)?;
     let mut env =
         Env::<64>::new(kind, EnvParams { particles_per_object: a.particles, ..Default::default() })?;
     let mut rng = Pcg32::new(a.first, 0x90a1);

@@ -52,8 +52,8 @@ pub struct PoseArgs {
     #[arg(long)]
     pub json: bool,
     /// Also write this many seeded points on each hand's collider surfaces to `--ply` (label = hand
-    /// index in the task, 0 first).
-    #[arg(long, default_value_t = 2000)]
+    /// index in the task, 0 first; 1 to 10^7).
+    #[arg(long, default_value_t = 2000, value_parser = super::args::points)]
     pub points: usize,
     /// PLY file for the surface points (none written without it).
     #[arg(long)]

@@ -1,4 +1,5 @@
 //! One module per subcommand.
+pub mod args;
 pub mod bc;
 pub mod bench;
 pub mod demos;

@@ -28,56 +28,64 @@ pub struct Args {
     /// Variant of the demonstrations and goals (default: the task's first).
     #[arg(long)]
     pub variant: Option<String>,
-    /// Scripted demonstrations to train on (indices 0.., never the held-out 1000..).
-    #[arg(long, default_value_t = 4)]
+    /// Scripted demonstrations to train on (indices 0.., never the held-out 1000..; 2 to 1000).
+    #[arg(long, default_value_t = 4, value_parser = super::args::u64_in::<2, { super::goals::FIRST_HELD_OUT }>)]
     pub demos: u64,
-    /// Held-out goals (demonstrations 1000..).
-    #[arg(long, default_value_t = 5)]
+    /// Held-out goals (demonstrations 1000..; 1 to 10000).
+    #[arg(long, default_value_t = 5, value_parser = super::args::u64_in::<1, 10_000>)]
     pub goals: u64,
-    /// Particles per object of every scene: demonstrations, exploration, evaluation (0: the task's).
-    #[arg(long, default_value_t = 500)]
+    /// Particles per object of every scene: demonstrations, exploration, evaluation (0: the task's;
+    /// at most 10^7).
+    #[arg(long, default_value_t = 500, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
     pub particles: usize,
-    /// Environment steps per episode (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps per episode (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
-    /// Training iterations of perception and VAE.
-    #[arg(long, default_value_t = 300)]
+    /// Training iterations of perception and VAE (1 to 10^9).
+    #[arg(long, default_value_t = 300, value_parser = super::args::train_iters)]
     pub train_iters: u64,
-    /// Training iterations of the skill model (cheap next to perception: about 40 per second here).
-    #[arg(long, default_value_t = 3000)]
+    /// Training iterations of the skill model (cheap next to perception: about 40 per second here;
+    /// 1 to 10^9).
+    #[arg(long, default_value_t = 3000, value_parser = super::args::train_iters)]
     pub skill_iters: u64,
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = super::train::Preset::Small)]
     pub preset: super::train::Preset,
-    /// Rounds of exploration.
-    #[arg(long, default_value_t = 1)]
+    /// Rounds of exploration (1 to 100000).
+    #[arg(long, default_value_t = 1, value_parser = super::args::positive_usize)]
     pub rounds: usize,
-    /// Goals per exploration round (default: one per demonstration).
-    #[arg(long)]
+    /// Goals per exploration round (default: one per demonstration; 1 to 100000).
+    #[arg(long, value_parser = super::args::positive_usize)]
     pub goals_per_round: Option<usize>,
-    /// Skill-model fine-tuning iterations after a round that accepted a trajectory.
-    #[arg(long, default_value_t = 200)]
+    /// Skill-model fine-tuning iterations after a round that accepted a trajectory (0 to 10^9).
+    #[arg(long, default_value_t = 200, value_parser = super::args::u64_in::<0, { super::args::MAX_TRAIN_ITERS }>)]
     pub finetune_iters: u64,
     /// Methods to evaluate, comma-separated (eval's names).
-    #[arg(long, value_delimiter = ',', default_value = "trajopt,skill-only,dexdeform")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "trajopt,skill-only,dexdeform",
+        value_parser = ["dexdeform", "skill-only", "nn-trajopt", "trajopt", "trajopt-contact", "bc"]
+    )]
     pub methods: Vec<String>,
-    /// BC training iterations (when `bc` is among the methods).
-    #[arg(long, default_value_t = 1000)]
+    /// BC training iterations (when `bc` is among the methods; 1 to 10^9).
+    #[arg(long, default_value_t = 1000, value_parser = super::args::train_iters)]
     pub bc_iters: u64,
-    /// Adam iterations of every refinement through the simulator (exploration, DexDeform, TrajOpt).
-    #[arg(long, default_value_t = 4)]
+    /// Adam iterations of every refinement through the simulator (exploration, DexDeform, TrajOpt;
+    /// 0 to 10^6).
+    #[arg(long, default_value_t = 4, value_parser = super::args::iterations)]
     pub refine_iterations: usize,
-    /// Particles per object of the refinement's gradients (0: as `--particles`).
-    #[arg(long, default_value_t = 0)]
+    /// Particles per object of the refinement's gradients (0: as `--particles`; at most 10^7).
+    #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
     pub refine_particles: usize,
-    /// Most Adam iterations of a cold plan (the planner's own default: 300, stopping early).
-    #[arg(long, default_value_t = 100)]
+    /// Most Adam iterations of a cold plan (the planner's own default: 300, stopping early; 0 to 10^6).
+    #[arg(long, default_value_t = 100, value_parser = super::args::iterations)]
     pub plan_iterations: usize,
-    /// Skills executed between re-plans (M; the released code: 1).
-    #[arg(long, default_value_t = 2)]
+    /// Skills executed between re-plans (M; the released code: 1; 1 to 1024).
+    #[arg(long, default_value_t = 2, value_parser = super::args::plan_count)]
     pub execute: usize,
-    /// Most Adam iterations of a warm-started re-plan (the planner's own default: 40).
-    #[arg(long, default_value_t = 20)]
+    /// Most Adam iterations of a warm-started re-plan (the planner's own default: 40; 0 to 10^6).
+    #[arg(long, default_value_t = 20, value_parser = super::args::iterations)]
     pub replan_iterations: usize,
     /// Seed of everything that draws.
     #[arg(long, default_value_t = 0)]

@@ -32,23 +32,23 @@ pub struct Args {
     /// Run folder with trained perception, vae and skill stages.
     #[arg(long)]
     pub model: PathBuf,
-    /// Particles per object (default: the task's counts).
-    #[arg(long)]
+    /// Particles per object (default: the task's counts; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
     /// Seed of the initial particles, the skills and the subsamples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Environment steps to run (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps to run (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
     /// The planner's settings.
     #[command(flatten)]
     pub planner: PlannerArgs,
-    /// Points per cloud for the score (seeded subsample; 0 = all particles).
-    #[arg(long, default_value_t = 3000)]
+    /// Points per cloud for the score (seeded subsample; 0 = all particles; at most 10^7).
+    #[arg(long, default_value_t = 3000, value_parser = super::args::points_or_all)]
     pub score_points: usize,
-    /// Environment steps between stored particle frames.
-    #[arg(long, default_value_t = 5)]
+    /// Environment steps between stored particle frames (1 to 10^6).
+    #[arg(long, default_value_t = 5, value_parser = super::args::steps)]
     pub stride: usize,
     /// Output trajectory `.npz`.
     #[arg(short, long)]
@@ -61,45 +61,45 @@ pub struct Args {
 /// one skill executed per plan, lr 0.1 are the defaults of both).
 #[derive(clap::Args, Clone, Debug)]
 pub struct PlannerArgs {
-    /// Candidate skill sequences J (released: 10).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.candidates)]
+    /// Candidate skill sequences J (released: 10; 1 to 1024).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.candidates, value_parser = super::args::plan_count)]
     pub candidates: usize,
-    /// Skills per planned sequence (released: 5).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.skills)]
+    /// Skills per planned sequence (released: 5; 1 to 1024).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.skills, value_parser = super::args::plan_count)]
     pub skills: usize,
-    /// Skills executed before re-planning (M; released: 1).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().execute)]
+    /// Skills executed before re-planning (M; released: 1; 1 to 1024, at most --skills run).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().execute, value_parser = super::args::plan_count)]
     pub execute: usize,
-    /// Most Adam iterations of the first (cold) plan (released: 1000 for every plan).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.iterations)]
+    /// Most Adam iterations of the first (cold) plan (released: 1000 for every plan; 0 to 10^6).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.iterations, value_parser = super::args::iterations)]
     pub iterations: usize,
-    /// Most Adam iterations of a warm-started re-plan (released: no warm start, 1000).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().replan_iterations.unwrap_or(ClosedLoopConfig::default().plan.iterations))]
+    /// Most Adam iterations of a warm-started re-plan (released: no warm start, 1000; 0 to 10^6).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().replan_iterations.unwrap_or(ClosedLoopConfig::default().plan.iterations), value_parser = super::args::iterations)]
     pub replan_iterations: usize,
     /// Early stop: end a plan once the mean objective fell by less than this fraction over the last
-    /// `--window` iterations (0: never; released: 0).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.tolerance)]
+    /// `--window` iterations (0: never; released: 0; finite, ≥ 0).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.tolerance, value_parser = super::args::non_negative_f64)]
     pub tolerance: f64,
-    /// Iterations over which `--tolerance` is judged.
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.window)]
+    /// Iterations over which `--tolerance` is judged (0 to 10^6; 0: never stop early).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.window, value_parser = super::args::iterations)]
     pub window: usize,
     /// Start every re-plan from fresh N(0, I) skills only (the released planner) instead of
     /// warm-starting one candidate from the previous plan's remaining skills.
     #[arg(long)]
     pub no_warm_start: bool,
-    /// Adam learning rate (released: 0.1).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.lr)]
+    /// Adam learning rate (released: 0.1; finite, > 0).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().plan.lr, value_parser = super::args::positive_f64)]
     pub lr: f64,
-    /// Goal points used by the planner (a seeded subsample).
-    #[arg(long, default_value_t = 1024)]
+    /// Goal points used by the planner (a seeded subsample; 1 to 10^7).
+    #[arg(long, default_value_t = 1024, value_parser = super::args::points)]
     pub goal_points: usize,
     /// Skills of every candidate simulated to choose the executed one by its Sinkhorn distance to
-    /// the goal (released: all, 5; 0: choose by the latent objective alone).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().select_skills)]
+    /// the goal (released: all, 5; 0: choose by the latent objective alone; at most 1024).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().select_skills, value_parser = super::args::usize_in::<0, { super::args::MAX_PLAN_COUNT }>)]
     pub select_skills: usize,
     /// Re-encode the observed scene every this many steps and decode the actions at it (released:
-    /// 1; 0: open loop at the latents the dynamics predict).
-    #[arg(long, default_value_t = ClosedLoopConfig::default().observe_every)]
+    /// 1; 0: open loop at the latents the dynamics predict; at most 10^6).
+    #[arg(long, default_value_t = ClosedLoopConfig::default().observe_every, value_parser = super::args::usize_in::<0, { super::args::MAX_STEPS }>)]
     pub observe_every: usize,
     /// Start every candidate from N(0, I) (the released planner) instead of starting some from the
     /// run's skill library (the training episodes' skills at the step planned from).
@@ -199,7 +199,10 @@ pub fn load_models(run: &Path, dev: &Device) -> Result<(ScenePerception, SceneVa
 pub fn run(a: Args) -> Result<()> {
     let dev = Device::Cpu;
     let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps).validate().context("planner settings")?;
     let (perc, vae, skill) = load_models(&a.model, &dev)?;
+    let (goal_all, goal_variant) = goal_points(&a.goal)?;
+    crate::util::ensure_output_file(&a.output)?;
     let params =
         EnvParams { particles_per_object: a.particles, score_points: a.score_points, ..EnvParams::default() };
     let mut env = Env::<64>::new(kind, params)?;
@@ -212,7 +215,6 @@ pub fn run(a: Args) -> Result<()> {
         a.task,
         env.action_dim()
     );
-    let (goal_all, goal_variant) = goal_points(&a.goal)?;
     let mut rng = Pcg32::new(a.seed, 1);
     let goal: Vec<[f32; 3]> =
         (0..a.planner.goal_points).map(|_| goal_all[rng.below(goal_all.len() as u32) as usize]).collect();

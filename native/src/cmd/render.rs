@@ -16,20 +16,21 @@ pub struct Args {
     /// Output: `.png` for a cloud; `.gif` for a trajectory (with `_XX.png` key frames beside it).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Image width in pixels.
-    #[arg(long, default_value_t = 480)]
+    /// Image width in pixels (1 to 8192).
+    #[arg(long, default_value_t = 480, value_parser = super::args::usize_in::<1, { super::args::MAX_PIXELS }>)]
     pub width: usize,
-    /// Image height in pixels.
-    #[arg(long, default_value_t = 360)]
+    /// Image height in pixels (1 to 8192).
+    #[arg(long, default_value_t = 360, value_parser = super::args::usize_in::<1, { super::args::MAX_PIXELS }>)]
     pub height: usize,
     /// Leave the hands out of a trajectory's pictures, to see the dough they hold.
     #[arg(long)]
     pub dough_only: bool,
-    /// Camera position `x,y,z` (sim units; default: the task's camera, or the table camera for a cloud).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    /// Camera position `x,y,z` (sim units, finite; default: the task's camera, or the table camera
+    /// for a cloud).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_parser = super::args::finite_f32)]
     pub eye: Option<Vec<f32>>,
-    /// Point the camera looks at, `x,y,z` (default: that of the camera `--eye` replaces).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    /// Point the camera looks at, `x,y,z` (finite; default: that of the camera `--eye` replaces).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_parser = super::args::finite_f32)]
     pub target: Option<Vec<f32>>,
 }
 

@@ -32,8 +32,9 @@ pub struct Args {
     /// Keypoints are absolute (world position ÷ task scale) instead of relative to the first frame.
     #[arg(long)]
     pub absolute: bool,
-    /// Cap |base action| per component per step (default: unclamped, like the original's control).
-    #[arg(long)]
+    /// Cap |base action| per component per step, a finite number ≥ 0 (default: unclamped, like the
+    /// original's control).
+    #[arg(long, value_parser = super::args::non_negative_f32)]
     pub max_base_action: Option<f32>,
 }
 

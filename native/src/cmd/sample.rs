@@ -10,8 +10,8 @@ use dexdeform_core::sampling::Solid;
 /// Arguments of `dexdeform sample`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Number of particles.
-    #[arg(long, default_value_t = 10_000)]
+    /// Number of particles (1 to 10^7).
+    #[arg(long, default_value_t = 10_000, value_parser = super::args::points)]
     pub count: usize,
     /// Random seed.
     #[arg(long, default_value_t = 0)]

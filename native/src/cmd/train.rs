@@ -53,14 +53,14 @@ pub struct Args {
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     pub preset: Preset,
-    /// Training iterations (perception 2000, vae 2000, skill 2000, bc 2000).
-    #[arg(long)]
+    /// Training iterations (perception 2000, vae 2000, skill 2000, bc 2000; 1 to 10^9).
+    #[arg(long, value_parser = super::args::train_iters)]
     pub iters: Option<u64>,
-    /// Batch size (perception 8, vae 8, skill 16, bc 128 as the paper's BC).
-    #[arg(long)]
+    /// Batch size (perception 8, vae 8, skill 16, bc 128 as the paper's BC; 1 to 4096).
+    #[arg(long, value_parser = super::args::usize_in::<1, { super::args::MAX_BATCH }>)]
     pub batch: Option<usize>,
-    /// Adam learning rate (perception, vae, skill 1e-3; bc 3e-4 as the paper's BC).
-    #[arg(long)]
+    /// Adam learning rate, finite and > 0 (perception, vae, skill 1e-3; bc 3e-4 as the paper's BC).
+    #[arg(long, value_parser = super::args::positive_f64)]
     pub lr: Option<f64>,
     /// Seed of initialisation, batches and noise.
     #[arg(long, default_value_t = 0)]
@@ -69,17 +69,18 @@ pub struct Args {
     /// and history); start fresh when it does not.
     #[arg(long)]
     pub resume: bool,
-    /// Make this many synthetic trajectories in DATA when it holds none.
-    #[arg(long, default_value_t = 0)]
+    /// Make this many synthetic trajectories in DATA when it holds none (0 to 100000; DATA is made
+    /// when it does not exist only with this).
+    #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_EPISODES }>)]
     pub synthetic: usize,
-    /// Fraction of trajectories held out for validation.
-    #[arg(long, default_value_t = 0.2)]
+    /// Fraction of trajectories held out for validation, in [0, 1).
+    #[arg(long, default_value_t = 0.2, value_parser = super::args::unit_fraction)]
     pub val_fraction: f64,
-    /// Iterations between validations.
-    #[arg(long, default_value_t = 100)]
+    /// Iterations between validations (1 to 10^9).
+    #[arg(long, default_value_t = 100, value_parser = super::args::train_iters)]
     pub validate_every: u64,
-    /// Iterations between checkpoints.
-    #[arg(long, default_value_t = 100)]
+    /// Iterations between checkpoints (1 to 10^9).
+    #[arg(long, default_value_t = 100, value_parser = super::args::train_iters)]
     pub checkpoint_every: u64,
     /// Skill encoder (skill stage).
     #[arg(long, value_enum, default_value_t = EncoderArg::Mlp)]
@@ -100,8 +101,30 @@ pub fn occupancy_config() -> OccupancyConfig {
     OccupancyConfig::default()
 }
 
-/// Run a stage.
+/// Run a stage. Inputs are checked before anything is made: DATA must be an existing folder (unless
+/// `--synthetic` asks for trajectories to be made there) and the run folder writable.
 pub fn run(s: Stage) -> Result<()> {
+    let a = match &s {
+        Stage::Perception(a) | Stage::Vae(a) | Stage::Skill(a) | Stage::Bc(a) => a,
+    };
+    if a.synthetic == 0 {
+        crate::util::ensure_input_dir(
+            &a.data,
+            "--data",
+            " (pass a folder of trajectories, or --synthetic N to make some there)",
+        )?;
+    }
+    anyhow::ensure!(
+        a.validate_every > 0 && a.checkpoint_every > 0,
+        "--validate-every and --checkpoint-every must be at least 1"
+    );
+    anyhow::ensure!(a.batch != Some(0), "--batch must be at least 1");
+    anyhow::ensure!(
+        (0.0..1.0).contains(&a.val_fraction),
+        "--val-fraction {}: expected a fraction in [0, 1)",
+        a.val_fraction
+    );
+    crate::util::ensure_writable_dir(&a.output)?;
     match s {
         Stage::Perception(a) => perception(a),
         Stage::Vae(a) => vae(a),

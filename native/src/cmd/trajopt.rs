@@ -28,24 +28,25 @@ pub struct Args {
     /// Start from this trajectory's actions (refinement); zero actions when omitted (baseline).
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// Environment steps to optimise (default: the init's length, or the task's horizon).
-    #[arg(long)]
+    /// Environment steps to optimise (default: the init's length, or the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
-    /// Adam iterations.
-    #[arg(long, default_value_t = 50)]
+    /// Adam iterations (0 to 10^6; 0 scores the initial actions only).
+    #[arg(long, default_value_t = 50, value_parser = super::args::iterations)]
     pub iterations: usize,
-    /// Adam learning rate (PlasticineLab's default 0.1).
-    #[arg(long, default_value_t = 0.1)]
+    /// Adam learning rate, finite and > 0 (PlasticineLab's default 0.1).
+    #[arg(long, default_value_t = 0.1, value_parser = super::args::positive_f32)]
     pub lr: f32,
     /// Loss on the final particles: `sinkhorn` (the score itself, on 3,000-point subsamples) or
     /// `shape` (PlasticineLab's grid density + SDF).
-    #[arg(long, default_value = "sinkhorn")]
+    #[arg(long, default_value = "sinkhorn", value_parser = ["sinkhorn", "shape"])]
     pub loss: String,
-    /// Weight of the fingertip contact term (per metre of mean fingertip-to-dough gap; 0 = off).
-    #[arg(long, default_value_t = 1.0)]
+    /// Weight of the fingertip contact term (per metre of mean fingertip-to-dough gap; finite, ≥ 0;
+    /// 0 = off).
+    #[arg(long, default_value_t = 1.0, value_parser = super::args::non_negative_f64)]
     pub contact: f64,
-    /// Particles per object (default: the task's counts).
-    #[arg(long)]
+    /// Particles per object (default: the task's counts; 1 to 10^7).
+    #[arg(long, value_parser = super::args::particles)]
     pub particles: Option<usize>,
     /// Seed of the initial particles (default: the init's, else 0).
     #[arg(long)]
@@ -92,6 +93,20 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     let goal = read_goal(&a.goal)?;
     let init = a.init.as_deref().map(traj::read).transpose()?;
     let seed = a.seed.or(init.as_ref().map(|t| t.meta.seed)).unwrap_or(0);
+    let objective = match a.loss.as_str() {
+        "sinkhorn" => Objective::Sinkhorn { points: SCORE_POINTS },
+        "shape" => Objective::Shape,
+        other => anyhow::bail!("--loss {other:?}: expected `sinkhorn` or `shape`"),
+    };
+    let p = TrajOptParams {
+        lr: a.lr,
+        iterations: a.iterations,
+        contact: a.contact,
+        objective,
+        ..TrajOptParams::default()
+    };
+    p.validate().context("trajopt settings")?;
+    crate::util::ensure_output_file(&a.output)?;
     let params = EnvParams { particles_per_object: a.particles, ..EnvParams::default() };
     let mut env = Env::<64>::new(kind, params)?;
     env.reset(seed)?;
@@ -120,18 +135,6 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     }
     let d_init = score(env.particles())?;
     env.reset(seed)?;
-    let objective = match a.loss.as_str() {
-        "sinkhorn" => Objective::Sinkhorn { points: SCORE_POINTS },
-        "shape" => Objective::Shape,
-        other => anyhow::bail!("--loss {other:?}: expected `sinkhorn` or `shape`"),
-    };
-    let p = TrajOptParams {
-        lr: a.lr,
-        iterations: a.iterations,
-        contact: a.contact,
-        objective,
-        ..TrajOptParams::default()
-    };
     let pb = crate::util::progress(a.iterations as u64, "trajopt");
     let r = trajopt::optimise(&mut env, &goal, &actions, &p, |it| {
         pb.set_message(format!("loss {:.4}", it.loss));

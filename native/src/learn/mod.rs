@@ -80,7 +80,11 @@ pub fn read_trajectory(p: &Path, cache: Option<&Path>, seed: u64) -> Result<Traj
 /// When the folder holds none and `synthetic > 0`, that many synthetic trajectories are made first
 /// (seeded by `seed`) and written there, so the next run reads the same data.
 pub fn trajectories(dir: &Path, synthetic: usize, seed: u64) -> Result<Vec<(PathBuf, Trajectory)>> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    if synthetic == 0 {
+        crate::util::ensure_input_dir(dir, "trajectory folder", "")?;
+    } else {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let list = |dir: &Path| -> Result<Vec<PathBuf>> {
         let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
             .with_context(|| format!("listing {}", dir.display()))?

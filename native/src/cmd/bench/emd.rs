@@ -23,11 +23,11 @@ pub struct Args {
     /// Print one JSON object per case.
     #[arg(long)]
     pub json: bool,
-    /// Cloud sizes to time (points per cloud).
-    #[arg(long, value_delimiter = ',', default_values_t = [2000, 10000])]
+    /// Cloud sizes to time (points per cloud, each 1 to 10^7).
+    #[arg(long, value_delimiter = ',', default_values_t = [2000, 10000], value_parser = crate::cmd::args::points)]
     pub points: Vec<usize>,
-    /// Timed repetitions per size; the fastest is reported.
-    #[arg(long, default_value_t = 1)]
+    /// Timed repetitions per size; the fastest is reported (1 to 10000).
+    #[arg(long, default_value_t = 1, value_parser = crate::cmd::args::usize_in::<1, { crate::cmd::args::MAX_REPEAT }>)]
     pub repeat: usize,
     /// geomloss reference values (written by `bench/anchors/geomloss_ref.py`): adds geomloss's value,
     /// time and our relative difference to each case it covers.

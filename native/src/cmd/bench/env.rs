@@ -15,8 +15,8 @@ pub struct Args {
     /// Task.
     #[arg(long, default_value = "folding")]
     pub task: String,
-    /// Timed environment steps per case (after 2 warm-up steps).
-    #[arg(long, default_value_t = 10)]
+    /// Timed environment steps per case (after 2 warm-up steps; 1 to 10^6).
+    #[arg(long, default_value_t = 10, value_parser = crate::cmd::args::steps)]
     pub steps: usize,
 }
 

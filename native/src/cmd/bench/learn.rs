@@ -21,11 +21,11 @@ pub struct Args {
     /// Print one JSON object per case.
     #[arg(long)]
     pub json: bool,
-    /// Timed steps per case (after one warm-up step); the median is reported.
-    #[arg(long, default_value_t = 5)]
+    /// Timed steps per case (after one warm-up step); the median is reported (1 to 10000).
+    #[arg(long, default_value_t = 5, value_parser = crate::cmd::args::usize_in::<1, { crate::cmd::args::MAX_REPEAT }>)]
     pub steps: usize,
-    /// Action size of the skill model (26: one Shadow hand with a free base).
-    #[arg(long, default_value_t = 26)]
+    /// Action size of the skill model (26: one Shadow hand with a free base; 1 to 1024).
+    #[arg(long, default_value_t = 26, value_parser = crate::cmd::args::usize_in::<1, 1024>)]
     pub act_dim: usize,
     /// Run only the cases whose name contains this (perception, vae, skill-mlp, skill-lstm).
     #[arg(long)]

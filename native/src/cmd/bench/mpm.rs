@@ -14,19 +14,19 @@ pub struct Args {
     /// Print one JSON object per scene.
     #[arg(long)]
     pub json: bool,
-    /// Environment steps timed per scene (each `substeps` substeps).
-    #[arg(long, default_value_t = 3)]
+    /// Environment steps timed per scene (each `substeps` substeps; 1 to 10^6).
+    #[arg(long, default_value_t = 3, value_parser = crate::cmd::args::steps)]
     pub steps: usize,
     /// Scenes to run (`folding`, `rope`).
     #[arg(long, value_delimiter = ',', default_values_t = ["folding".to_string(), "rope".to_string()])]
     pub scenes: Vec<String>,
-    /// Substeps per environment step (default: the scene's, 40).
-    #[arg(long)]
+    /// Substeps per environment step (default: the scene's, 40; 1 to 10000).
+    #[arg(long, value_parser = crate::cmd::args::usize_in::<1, 10_000>)]
     pub substeps: Option<usize>,
     /// Time the forward and the backward this many times each and report the fastest run (and,
     /// per stage, the fastest run of that stage): on a shared machine the minimum is the figure
-    /// least disturbed by other processes.
-    #[arg(long, default_value_t = 1)]
+    /// least disturbed by other processes. 1 to 10000.
+    #[arg(long, default_value_t = 1, value_parser = crate::cmd::args::usize_in::<1, { crate::cmd::args::MAX_REPEAT }>)]
     pub repeat: usize,
     /// Run each scene inside the rayon pool, so every parallel pass is a rayon fork-join, instead
     /// of from the main thread, where each environment step runs on one thread team (see

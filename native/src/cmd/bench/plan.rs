@@ -33,8 +33,8 @@ pub struct Args {
     /// with seeded random weights; the time per iteration is the same, the plan's quality is not).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Particles per object.
-    #[arg(long, default_value_t = 2000)]
+    /// Particles per object (1 to 10^7).
+    #[arg(long, default_value_t = 2000, value_parser = crate::cmd::args::particles)]
     pub particles: usize,
     /// Goal: a `.ply` point cloud or a trajectory `.npz` (default: the intended shape of the task's
     /// first variant's scripted demonstration, from the initial particles).
@@ -43,15 +43,16 @@ pub struct Args {
     /// Seed of the initial particles, the skills and the subsamples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Environment steps to run (default: the task's horizon).
-    #[arg(long)]
+    /// Environment steps to run (default: the task's horizon; 1 to 10^6).
+    #[arg(long, value_parser = crate::cmd::args::steps)]
     pub steps: Option<usize>,
     /// The planner's settings (as `dexdeform plan`).
     #[command(flatten)]
     pub planner: PlannerArgs,
     /// Timed repetitions of each part of one iteration (after one warm-up); the fastest is reported
     /// (on a shared host the minimum is the stable statistic: medians of 5 gave a backward of −0.6 ms).
-    #[arg(long, default_value_t = 7)]
+    /// 1 to 10000.
+    #[arg(long, default_value_t = 7, value_parser = crate::cmd::args::usize_in::<1, { crate::cmd::args::MAX_REPEAT }>)]
     pub reps: usize,
     /// Skip the closed-loop plan (only the per-iteration split).
     #[arg(long)]
