@@ -118,10 +118,11 @@ pub enum SinkhornError {
 
 /// geomloss's `epsilon_schedule` for p = 1: `[d] + [exp(e) for e in arange(ln d, ln blur, ln scaling)]
 /// + [blur]`, reproducing numpy's `arange` (length `ceil((stop − start)/step)`, values
-/// `start + i·((start + step) − start)`). A diameter below `blur` is raised to `blur`. The length
-/// is bounded by construction: a non-finite diameter, blur or scaling, a blur below [`MIN_BLUR`], a
-/// diameter more than [`MAX_DIAMETER_OVER_BLUR`] blurs or a schedule of more than [`MAX_SCHEDULE`]
-/// temperatures is an error.
+/// `start + i·((start + step) − start)`). A diameter below `blur` is raised to `blur`.
+///
+/// The length is bounded by construction: a non-finite diameter, blur or scaling, a blur below
+/// [`MIN_BLUR`], a diameter more than [`MAX_DIAMETER_OVER_BLUR`] blurs or a schedule of more than
+/// [`MAX_SCHEDULE`] temperatures is an error.
 pub fn epsilon_schedule(diameter: f64, blur: f64, scaling: f64) -> Result<Vec<f64>, SinkhornError> {
     let out_of_range = SinkhornError::Diameter { diameter, blur, scaling };
     if !(blur.is_finite() && blur >= MIN_BLUR) {
