@@ -15,8 +15,9 @@ use dexdeform_core::bc::{BcConfig, BcInput, BcPolicy};
 use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint;
 use dexdeform_core::rng::Pcg32;
-use dexdeform_core::task::{Env, EnvParams, TaskKind, HAND_LABEL};
+use dexdeform_core::task::{Env, EnvParams, HAND_LABEL};
 
+use super::task::TaskArgs;
 use crate::learn;
 
 /// A trained BC policy and the run folder it came from.
@@ -114,9 +115,8 @@ pub fn rollout_steps(
 /// Arguments of `dexdeform bc-rollout`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Task (folding, bun, …).
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Run folder with a trained bc stage.
     #[arg(long)]
     pub model: PathBuf,
@@ -142,7 +142,7 @@ pub struct Args {
 
 /// Run `dexdeform bc-rollout`: per goal, reset with `--seed`, roll out, score.
 pub fn run(a: Args) -> Result<()> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.kind();
     let policy = load(&a.model)?;
     let mut files = Vec::new();
     for g in &a.goal {
@@ -197,7 +197,7 @@ pub fn run(a: Args) -> Result<()> {
     println!("bc on {} goals: normalized improvement {mean:.3} ± {std:.3}", v.len());
     if let Some(o) = &a.output {
         let json = serde_json::json!({
-            "model": a.model, "task": a.task, "particles": a.particles, "seed": a.seed,
+            "model": a.model, "task": kind.name(), "particles": a.particles, "seed": a.seed,
             "score_points": a.score_points, "steps": a.steps,
             "normalized_improvement": { "mean": mean, "std": std }, "goals": rows,
         });

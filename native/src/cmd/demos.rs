@@ -3,24 +3,21 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use dexdeform_core::io::trajectory::{Recorder, Source};
 use dexdeform_core::metric::sinkhorn::{self, SinkhornParams};
 use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::task::demo::{self, Script};
-use dexdeform_core::task::{Env, EnvParams, TaskKind};
+use dexdeform_core::task::{Env, EnvParams};
 
+use super::task::TaskVariantArgs;
 use super::traj;
 
 /// Arguments of `dexdeform demos`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Task: folding, wrap, flip, bun, rope or dumpling.
-    #[arg(long)]
-    pub task: String,
-    /// Variant (Folding: front, back, left, right); all variants when omitted.
-    #[arg(long)]
-    pub variant: Option<String>,
+    #[command(flatten)]
+    pub task: TaskVariantArgs,
     /// Demonstrations per variant (1 to 100000).
     #[arg(long, default_value_t = 10, value_parser = super::args::u64_in::<1, 100_000>)]
     pub count: u64,
@@ -66,10 +63,9 @@ pub struct DemoSummary {
 
 /// Make the demonstrations; returns their summaries.
 pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
-    let variants: Vec<String> = match &a.variant {
-        Some(v) if kind.variants().contains(&v.as_str()) => vec![v.clone()],
-        Some(v) => bail!("task {} has no variant {v:?} (variants: {:?})", a.task, kind.variants()),
+    let kind = a.task.kind();
+    let variants: Vec<String> = match a.task.variant()? {
+        Some(v) => vec![v.to_string()],
         None => kind.variants().iter().map(|s| s.to_string()).collect(),
     };
     let end = a.first.checked_add(a.count).with_context(|| {
@@ -85,18 +81,18 @@ pub fn make(a: &Args) -> Result<Vec<DemoSummary>> {
         for index in a.first..end {
             env.reset(index)?;
             let script = Script::new(kind, variant, env.hands(), index)
-                .with_context(|| format!("no scripted demonstrator for {} / {variant} yet", a.task))?;
+                .with_context(|| format!("no scripted demonstrator for {} / {variant} yet", kind.name()))?;
             let goal = demo::goal(kind, variant, env.particles())
-                .with_context(|| format!("no intended shape for {} / {variant}", a.task))?;
+                .with_context(|| format!("no intended shape for {} / {variant}", kind.name()))?;
             let mut rec =
                 Recorder::new(&env, variant, index, Source::Scripted, script.parameters.clone(), a.stride);
             demo::run(&mut env, &script, |e, act| {
                 rec.record(e, act);
                 pb.inc(1);
             })
-            .with_context(|| format!("{} / {variant} demonstration {index}", a.task))?;
+            .with_context(|| format!("{} / {variant} demonstration {index}", kind.name()))?;
             let t = rec.finish(&env);
-            let file = a.output.join(format!("{}_{variant}_{index:02}.npz", a.task));
+            let file = a.output.join(format!("{}_{variant}_{index:02}.npz", kind.name()));
             traj::write(&file, &t)?;
             let sp = SinkhornParams::default();
             let d0 = sinkhorn::score_against(&t.frames[0], &goal, a.score_points, &sp)?;

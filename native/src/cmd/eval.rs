@@ -29,6 +29,7 @@ use dexdeform_core::skill::SkillModel;
 use dexdeform_core::task::{Env, TaskKind};
 
 use super::protocol::{self, RefineParams, Score};
+use super::task::{TaskArgs, TaskVariantArgs};
 use super::{goals, traj};
 use crate::learn;
 
@@ -112,9 +113,8 @@ pub struct Args {
     /// Method.
     #[arg(long, value_enum, default_value_t = Method::Trajopt)]
     pub method: Method,
-    /// Task.
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Folder of goals made by `dexdeform goals` (`goals.json`; made there with the defaults — 5
     /// held-out demonstrations from index 1000 — when it has none).
     #[arg(long)]
@@ -307,7 +307,7 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Evaluate and write the per-goal files, `eval_<method>_<task>.json` and `.md`; returns the JSON.
 pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.kind();
     let m = a.method;
     if matches!(m, Method::Dexdeform | Method::SkillOnly) {
         a.planner
@@ -358,8 +358,7 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
     crate::util::ensure_writable_dir(&a.output)?;
     if !a.goals.join("goals.json").exists() {
         goals::make(&goals::Args {
-            task: a.task.clone(),
-            variant: None,
+            task: TaskVariantArgs::new(kind, None),
             count: 5,
             first: goals::FIRST_HELD_OUT,
             translate: 0.0,

@@ -30,15 +30,15 @@ use dexdeform_core::task::TaskKind;
 
 use super::eval::{self, PlannerArgs, RefineArgs, SkillModels};
 use super::protocol::{self, Score};
+use super::task::TaskArgs;
 use super::{goals, train, traj};
 use crate::learn;
 
 /// Arguments of `dexdeform explore`.
 #[derive(clap::Args, Clone)]
 pub struct Args {
-    /// Task.
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Run folder trained on the demonstrations (perception, vae and skill stages); it is copied, not
     /// changed.
     #[arg(long)]
@@ -230,7 +230,7 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Run the exploration; returns the logs of every finished round.
 pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.kind();
     anyhow::ensure!(
         a.translate.is_finite() && a.translate >= 0.0,
         "--translate {}: expected a finite value ≥ 0",

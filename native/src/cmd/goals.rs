@@ -9,8 +9,10 @@ use anyhow::{Context, Result};
 use dexdeform_core::io::ply;
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::task::demo::{self, Script};
-use dexdeform_core::task::{Env, EnvParams, TaskKind};
+use dexdeform_core::task::{Env, EnvParams};
 use glam::{Quat, Vec3};
+
+use super::task::TaskVariantArgs;
 
 /// Demonstration indices from this one on are never used for training: evaluation goals come from
 /// them.
@@ -19,12 +21,8 @@ pub const FIRST_HELD_OUT: u64 = 1000;
 /// Arguments of `dexdeform goals`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Task.
-    #[arg(long)]
-    pub task: String,
-    /// Variant (default: the task's first).
-    #[arg(long)]
-    pub variant: Option<String>,
+    #[command(flatten)]
+    pub task: TaskVariantArgs,
     /// Number of goals (1 to 10000).
     #[arg(long, default_value_t = 5, value_parser = super::args::u64_in::<1, 10_000>)]
     pub count: u64,
@@ -78,14 +76,8 @@ pub fn augment(points: &[[f32; 3]], tx: f32, tz: f32, angle: f32) -> Vec<[f32; 3
 
 /// Make the goals; returns their records.
 pub fn make(a: &Args) -> Result<Vec<Goal>> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
-    let variant = a.variant.clone().unwrap_or_else(|| kind.variants()[0].to_string());
-    anyhow::ensure!(
-        kind.variants().contains(&variant.as_str()),
-        "task {} has no variant {variant:?} (variants: {:?})",
-        a.task,
-        kind.variants()
-    );
+    let kind = a.task.kind();
+    let variant = a.task.variant_or_first()?;
     anyhow::ensure!(
         a.first >= FIRST_HELD_OUT && a.first.checked_add(a.count).is_some(),
         "--first {}: held-out demonstrations start at index {FIRST_HELD_OUT} (lower ones are training \
@@ -105,20 +97,20 @@ pub fn make(a: &Args) -> Result<Vec<Goal>> {
     for k in 0..a.count {
         let index = a.first + k;
         env.reset(index)?;
-        let script = Script::new(kind, &variant, env.hands(), index).with_context(|| {
-            format!("no scripted demonstrator for {} / {variant} to make goals from", a.task)
+        let script = Script::new(kind, variant, env.hands(), index).with_context(|| {
+            format!("no scripted demonstrator for {} / {variant} to make goals from", kind.name())
         })?;
         demo::run(&mut env, &script, |_, _| {}).with_context(|| format!("held-out demonstration {index}"))?;
         let (tx, tz) = (rng.range_f32(-a.translate, a.translate), rng.range_f32(-a.translate, a.translate));
         let angle = rng.range_f32(-a.rotate, a.rotate);
         let points = augment(env.particles(), tx, tz, angle);
-        let file = a.output.join(format!("{}_{variant}_goal_{k:02}.ply", a.task));
+        let file = a.output.join(format!("{}_{variant}_goal_{k:02}.ply", kind.name()));
         let labels = env.objects().to_vec();
         crate::util::write_atomic(&file, &ply::write(&ply::PointCloud { points, labels }))?;
         out.push(Goal {
             file,
-            task: a.task.clone(),
-            variant: variant.clone(),
+            task: kind.name().to_string(),
+            variant: variant.to_string(),
             demonstration: index,
             translation: [tx, tz],
             rotation: angle,

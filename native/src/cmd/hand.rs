@@ -38,9 +38,8 @@ impl From<Capsules> for CapsuleConvention {
 /// Arguments of `dexdeform hand pose`.
 #[derive(clap::Args)]
 pub struct PoseArgs {
-    /// Task: folding, wrap, flip, bun, rope or dumpling.
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: super::task::TaskArgs,
     /// Joint angles (JSON): 24 numbers, or {"robot0:FFJ2": 0.3, …} (overrides), either for every hand,
     /// or per hand as {"right": …, "left": …}. Default: the task's initial configuration.
     #[arg(long)]
@@ -130,7 +129,7 @@ fn shape_json(s: &Shape) -> (&'static str, Value) {
 }
 
 fn pose(a: PoseArgs) -> Result<()> {
-    let task = HandTask::by_name(&a.task)?;
+    let task = HandTask::by_name(a.task.kind().name())?;
     let conv: CapsuleConvention = a.capsules.into();
     let rig = Rig::for_task(task, conv);
     let mut states = Rig::initial_states(task);

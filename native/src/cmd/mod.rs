@@ -15,6 +15,7 @@ pub mod render;
 pub mod retarget;
 pub mod sample;
 pub mod table;
+pub mod task;
 pub mod train;
 pub mod traj;
 pub mod trajopt;

@@ -16,16 +16,16 @@ use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
 use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
-use dexdeform_core::task::{Env, EnvParams, TaskKind};
+use dexdeform_core::task::{Env, EnvParams};
 
+use super::task::TaskArgs;
 use crate::learn;
 
 /// Arguments of `dexdeform plan`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Task (folding, bun, …).
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Goal: a `.ply` point cloud, or a trajectory `.npz` whose final particles are the goal.
     #[arg(long)]
     pub goal: PathBuf,
@@ -198,7 +198,7 @@ pub fn load_models(run: &Path, dev: &Device) -> Result<(ScenePerception, SceneVa
 /// Run the planner in closed loop.
 pub fn run(a: Args) -> Result<()> {
     let dev = Device::Cpu;
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.kind();
     a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps).validate().context("planner settings")?;
     let (perc, vae, skill) = load_models(&a.model, &dev)?;
     let (goal_all, goal_variant) = goal_points(&a.goal)?;
@@ -212,7 +212,7 @@ pub fn run(a: Args) -> Result<()> {
         "{}: the skill model decodes {} action values, task {} needs {}",
         a.model.display(),
         skill.config().act_dim,
-        a.task,
+        kind.name(),
         env.action_dim()
     );
     let mut rng = Pcg32::new(a.seed, 1);

@@ -18,14 +18,15 @@ use dexdeform_core::hand::{HandError, HandTask};
 use dexdeform_core::io::{npy, npz::NpzWriter};
 use serde_json::Value;
 
+use super::task::TaskArgs;
+
 /// Arguments of `dexdeform retarget`.
 #[derive(clap::Args)]
 pub struct Args {
     /// Keypoint frames, JSON lines.
     pub frames: PathBuf,
-    /// Task: folding, wrap, flip, bun, rope or dumpling.
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Output `.npz` (or `.npy` for the actions alone).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -98,7 +99,7 @@ pub fn read_frames(path: &Path) -> Result<(Vec<FrameKeypoints>, Vec<usize>)> {
 
 /// Run `dexdeform retarget`.
 pub fn run(a: Args) -> Result<()> {
-    let task = HandTask::by_name(&a.task)?;
+    let task = HandTask::by_name(a.task.kind().name())?;
     let (frames, lines) = read_frames(&a.frames)?;
     let params = RetargetParams {
         anchor: if a.absolute { Anchor::Absolute } else { Anchor::Relative },
@@ -217,7 +218,7 @@ mod tests {
         let out = std::env::temp_dir().join(format!("dexdeform-retarget-{}-out.npz", std::process::id()));
         run(Args {
             frames: temp("cli.jsonl", FRAMES),
-            task: "folding".into(),
+            task: dexdeform_core::task::TaskKind::Folding.into(),
             output: out.clone(),
             absolute: true,
             max_base_action: None,

@@ -3,8 +3,10 @@
 
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use dexdeform_core::task::{Env, EnvParams, TaskKind};
+
+use crate::cmd::task::Task;
 
 /// Arguments of `dexdeform bench env`.
 #[derive(clap::Args)]
@@ -13,8 +15,8 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// Task.
-    #[arg(long, default_value = "folding")]
-    pub task: String,
+    #[arg(long, value_enum, default_value_t = Task(TaskKind::Folding))]
+    pub task: Task,
     /// Timed environment steps per case (after 2 warm-up steps; 1 to 10^6).
     #[arg(long, default_value_t = 10, value_parser = crate::cmd::args::steps)]
     pub steps: usize,
@@ -23,7 +25,7 @@ pub struct Args {
 /// Run the benchmark: the task's full scene and a reduced one (2,000 particles per object), the
 /// hand moving down toward the dough so that contact is part of the cost.
 pub fn run(a: Args) -> Result<()> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.0;
     for (scene, per_object) in [("full", None), ("reduced", Some(2000))] {
         let mut env =
             Env::<64>::new(kind, EnvParams { particles_per_object: per_object, ..Default::default() })?;
@@ -42,7 +44,7 @@ pub fn run(a: Args) -> Result<()> {
         let ms = t0.elapsed().as_secs_f64() * 1e3 / a.steps as f64;
         let substeps = 40.0;
         let o = serde_json::json!({
-            "bench": "env", "target": "native", "task": a.task, "scene": scene,
+            "bench": "env", "target": "native", "task": kind.name(), "scene": scene,
             "particles": env.particles().len(), "threads": rayon::current_num_threads(),
             "ms_per_env_step": ms, "ms_per_substep": ms / substeps, "env_steps_per_s": 1e3 / ms,
         });
@@ -51,7 +53,7 @@ pub fn run(a: Args) -> Result<()> {
         } else {
             println!(
                 "{} {scene}: {:.1} ms per env step ({:.2} steps/s, {} threads)",
-                a.task,
+                kind.name(),
                 ms,
                 1e3 / ms,
                 rayon::current_num_threads()

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::VarMap;
 use dexdeform_core::metric::NormalizedImprovement;
@@ -18,6 +18,7 @@ use dexdeform_core::skill::{SkillConfig, SkillModel};
 use dexdeform_core::task::{demo, Env, EnvParams, TaskKind};
 
 use crate::cmd::plan::{goal_points, load_models, PlannerArgs};
+use crate::cmd::task::Task;
 use crate::learn;
 
 /// Arguments of `dexdeform bench plan`.
@@ -26,9 +27,9 @@ pub struct Args {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// Task (folding, bun, …).
-    #[arg(long, default_value = "folding")]
-    pub task: String,
+    /// Task.
+    #[arg(long, value_enum, default_value_t = Task(TaskKind::Folding))]
+    pub task: Task,
     /// Run folder with trained perception, vae and skill stages (default: the small preset's sizes
     /// with seeded random weights; the time per iteration is the same, the plan's quality is not).
     #[arg(long)]
@@ -146,7 +147,7 @@ fn iteration_split(
 /// Run the benchmark.
 pub fn run(a: Args) -> Result<()> {
     let dev = Device::Cpu;
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.0;
     let params = EnvParams { particles_per_object: Some(a.particles), ..EnvParams::default() };
     let mut env = Env::<64>::new(kind, params)?;
     env.reset(a.seed)?;
@@ -169,7 +170,7 @@ pub fn run(a: Args) -> Result<()> {
         skill.config().act_dim == env.action_dim(),
         "the skill model decodes {} action values, task {} needs {}",
         skill.config().act_dim,
-        a.task,
+        kind.name(),
         env.action_dim()
     );
     let goal_all = match &a.goal {
@@ -205,7 +206,7 @@ pub fn run(a: Args) -> Result<()> {
 
     let mut out = serde_json::json!({
         "bench": "plan",
-        "task": a.task,
+        "task": kind.name(),
         "particles": env.particles().len(),
         "model": a.model.as_ref().map_or_else(
             || "small preset, seeded random weights (same time per iteration as trained weights; \
