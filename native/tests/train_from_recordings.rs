@@ -53,7 +53,7 @@ fn training_reads_recorded_trajectories_and_reuses_its_cache() {
     record(&data, 1);
     let (d, run, run2) = (data.to_str().unwrap(), root.join("run"), root.join("run2"));
     let (r, r2) = (run.to_str().unwrap(), run2.to_str().unwrap());
-    let small = ["--validate-every", "2", "--checkpoint-every", "2", "--iters", "2", "--batch", "2"];
+    let small = ["--validate-every", "2", "--checkpoint-every", "2", "--iterations", "2", "--batch", "2"];
     let first = train(&[&["perception", "--data", d, "-o", r][..], &small].concat());
     assert!(first.contains("cached the learning frames"), "{first}");
     train(&[&["vae", "--data", d, "-o", r][..], &small].concat());

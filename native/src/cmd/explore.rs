@@ -541,7 +541,7 @@ fn finetune(run: &Path, data: &Path, steps: u64, seed: u64) -> Result<()> {
         data: data.to_path_buf(),
         output: run.to_path_buf(),
         preset: train::Preset::Small,
-        iters: Some(steps),
+        iterations: Some(steps),
         batch,
         lr: Some(lr),
         seed,

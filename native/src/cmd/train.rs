@@ -53,9 +53,9 @@ pub struct Args {
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     pub preset: Preset,
-    /// Training iterations (perception 2000, vae 2000, skill 2000, bc 2000; 1 to 10^9).
-    #[arg(long, value_parser = super::args::train_iters)]
-    pub iters: Option<u64>,
+    /// Training iterations (default: perception 2000, vae 2000, skill 2000, bc 2000; 1 to 10^9).
+    #[arg(long, alias = "iters", value_parser = super::args::train_iters)]
+    pub iterations: Option<u64>,
     /// Batch size (perception 8, vae 8, skill 16, bc 128 as the paper's BC; 1 to 4096).
     #[arg(long, value_parser = super::args::usize_in::<1, { super::args::MAX_BATCH }>)]
     pub batch: Option<usize>,
@@ -273,7 +273,7 @@ fn perception(a: Args) -> Result<()> {
     } else {
         perception_config(a.preset)
     };
-    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
+    let (iters, bs) = (a.iterations.unwrap_or(2000), a.batch.unwrap_or(8));
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let (train, val) = occupancy_sets(&a, &trajs)?;
     record(&a, "perception", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
@@ -323,7 +323,7 @@ fn point_batch(samples: &[&dexdeform_core::perception::data::OccupancySample]) -
 fn vae(a: Args) -> Result<()> {
     let dev = Device::Cpu;
     let (pcfg, perc) = load_perception(&a.output, &dev)?;
-    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(8));
+    let (iters, bs) = (a.iterations.unwrap_or(2000), a.batch.unwrap_or(8));
     let trajs = learn::trajectories(&a.data, a.synthetic, a.seed)?;
     let (train, val) = occupancy_sets(&a, &trajs)?;
     record(&a, "vae", serde_json::to_value(&pcfg.vae)?, iters, bs, a.lr.unwrap_or(LR))?;
@@ -461,7 +461,7 @@ fn skill(a: Args) -> Result<()> {
         }
     }
     let lat = latents(&a, &perc, &vae, &trajs, &dev)?;
-    let (iters, bs) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(16));
+    let (iters, bs) = (a.iterations.unwrap_or(2000), a.batch.unwrap_or(16));
     let idx: Vec<usize> = (0..trajs.len()).collect();
     let (tr, va) = learn::split(&idx, a.val_fraction);
     if !resumed {
@@ -557,7 +557,7 @@ fn bc(a: Args) -> Result<()> {
             a.data.display()
         );
     }
-    let (iters, bs, lr) = (a.iters.unwrap_or(2000), a.batch.unwrap_or(128), a.lr.unwrap_or(BC_LR));
+    let (iters, bs, lr) = (a.iterations.unwrap_or(2000), a.batch.unwrap_or(128), a.lr.unwrap_or(BC_LR));
     record(&a, "bc", serde_json::to_value(&cfg)?, iters, bs, lr)?;
     let hold: Vec<Vec<usize>> = trajs.iter().map(|(_, t)| t.frame_of_step()).collect();
     let idx: Vec<usize> = (0..trajs.len()).collect();

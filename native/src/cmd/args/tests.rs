@@ -46,7 +46,7 @@ fn ply(path: &Path, scale: f32) {
 fn zero_counts_are_refused() {
     let d = scratch("zero");
     std::fs::create_dir_all(d.join("data")).unwrap();
-    for flag in ["--checkpoint-every", "--validate-every", "--batch", "--iters"] {
+    for flag in ["--checkpoint-every", "--validate-every", "--batch", "--iterations"] {
         check(
             &d,
             &format!("train perception --data {{}}/data -o {{}}/run {flag} 0"),

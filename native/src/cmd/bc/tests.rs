@@ -32,7 +32,7 @@ fn train_args(data: &Path, run: &Path, iters: u64) -> train::Args {
         data: data.to_path_buf(),
         output: run.to_path_buf(),
         preset: Preset::Small,
-        iters: Some(iters),
+        iterations: Some(iters),
         batch: Some(8),
         lr: Some(1e-3),
         seed: 0,

@@ -41,7 +41,7 @@ fn train_args(data: &Path, run: &Path, batch: usize) -> train::Args {
         data: data.to_path_buf(),
         output: run.to_path_buf(),
         preset: Preset::Small,
-        iters: Some(2),
+        iterations: Some(2),
         batch: Some(batch),
         lr: None,
         seed: 0,
