@@ -12,16 +12,16 @@ use dexdeform_core::io::{
 use dexdeform_core::metric::sinkhorn::{self, SinkhornParams};
 use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::task::trajopt::{self, Objective, TrajOptParams};
-use dexdeform_core::task::{Env, EnvParams, TaskKind};
+use dexdeform_core::task::{Env, EnvParams};
 
+use super::task::TaskArgs;
 use super::traj;
 
 /// Arguments of `dexdeform trajopt`.
 #[derive(clap::Args, Clone)]
 pub struct Args {
-    /// Task.
-    #[arg(long)]
-    pub task: String,
+    #[command(flatten)]
+    pub task: TaskArgs,
     /// Goal shape: a `.ply` cloud or a trajectory `.npz` (its final particles).
     #[arg(long)]
     pub goal: PathBuf,
@@ -32,18 +32,17 @@ pub struct Args {
     #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
     /// Adam iterations (0 to 10^6; 0 scores the initial actions only).
-    #[arg(long, default_value_t = 50, value_parser = super::args::iterations)]
+    #[arg(long, default_value_t = TrajOptParams::default().iterations, value_parser = super::args::iterations)]
     pub iterations: usize,
-    /// Adam learning rate, finite and > 0 (PlasticineLab's default 0.1).
-    #[arg(long, default_value_t = 0.1, value_parser = super::args::positive_f32)]
+    /// Adam learning rate, finite and > 0 (PlasticineLab's).
+    #[arg(long, default_value_t = TrajOptParams::default().lr, value_parser = super::args::positive_f32)]
     pub lr: f32,
-    /// Loss on the final particles: `sinkhorn` (the score itself, on 3,000-point subsamples) or
-    /// `shape` (PlasticineLab's grid density + SDF).
-    #[arg(long, default_value = "sinkhorn", value_parser = ["sinkhorn", "shape"])]
-    pub loss: String,
-    /// Weight of the fingertip contact term (per metre of mean fingertip-to-dough gap; finite, ≥ 0;
-    /// 0 = off).
-    #[arg(long, default_value_t = 1.0, value_parser = super::args::non_negative_f64)]
+    /// Loss on the final particles.
+    #[arg(long, value_enum, default_value_t = Loss::Sinkhorn)]
+    pub loss: Loss,
+    /// Weight of the fingertip contact term (loss per metre of mean fingertip-to-dough gap; finite,
+    /// ≥ 0; 0 = off).
+    #[arg(long, default_value_t = TrajOptParams::default().contact, value_parser = super::args::non_negative_f64)]
     pub contact: f64,
     /// Particles per object (default: the task's counts; 1 to 10^7).
     #[arg(long, value_parser = super::args::particles)]
@@ -54,6 +53,16 @@ pub struct Args {
     /// Output trajectory `.npz` (a `_loss.png`, `_loss.json` and `.json` go beside it).
     #[arg(short, long)]
     pub output: PathBuf,
+}
+
+/// `trajopt --loss`: what the final particles are scored against the goal with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Loss {
+    /// The score itself: the Sinkhorn divergence on 3,000-point subsamples (its envelope gradient).
+    Sinkhorn,
+    /// PlasticineLab's grid density + SDF loss.
+    Shape,
 }
 
 /// Points per cloud of the reported Sinkhorn scores (seeded subsamples, as `dexdeform demos`).
@@ -89,14 +98,13 @@ pub struct Outcome {
 
 /// Optimise and write the outputs.
 pub fn optimise(a: &Args) -> Result<Outcome> {
-    let kind = TaskKind::from_name(&a.task).with_context(|| format!("unknown task {:?}", a.task))?;
+    let kind = a.task.kind();
     let goal = read_goal(&a.goal)?;
     let init = a.init.as_deref().map(traj::read).transpose()?;
     let seed = a.seed.or(init.as_ref().map(|t| t.meta.seed)).unwrap_or(0);
-    let objective = match a.loss.as_str() {
-        "sinkhorn" => Objective::Sinkhorn { points: SCORE_POINTS },
-        "shape" => Objective::Shape,
-        other => anyhow::bail!("--loss {other:?}: expected `sinkhorn` or `shape`"),
+    let objective = match a.loss {
+        Loss::Sinkhorn => Objective::Sinkhorn { points: SCORE_POINTS },
+        Loss::Shape => Objective::Shape,
     };
     let p = TrajOptParams {
         lr: a.lr,
@@ -114,10 +122,10 @@ pub fn optimise(a: &Args) -> Result<Outcome> {
     let mut actions = match &init {
         Some(t) => {
             anyhow::ensure!(
-                t.meta.task == a.task,
+                t.meta.task == kind.name(),
                 "init trajectory is of task {}, not {}",
                 t.meta.task,
-                a.task
+                kind.name()
             );
             t.actions.clone()
         }
