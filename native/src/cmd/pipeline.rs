@@ -11,21 +11,26 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use dexdeform_core::task::TaskKind;
+
+use super::eval::Method;
+use super::task::Task;
 
 /// Arguments of `dexdeform pipeline`. The defaults are the main job's small scale (about 20 minutes on
 /// two cores); `scripts/table1.sh` passes larger ones.
 #[derive(clap::Args, Clone)]
 pub struct Args {
     /// Output folder (a `pipeline/` folder is made inside unless `--folder` names another).
-    #[arg(long, default_value = "out")]
-    pub out: PathBuf,
-    /// Name of the folder inside `--out`.
+    #[arg(short, long, alias = "out", default_value = "out")]
+    pub output: PathBuf,
+    /// Name of the folder inside `--output`.
     #[arg(long, default_value = "pipeline")]
     pub folder: String,
     /// Task.
-    #[arg(long, default_value = "folding")]
-    pub task: String,
-    /// Variant of the demonstrations and goals (default: the task's first).
+    #[arg(long, value_enum, default_value_t = Task(TaskKind::Folding))]
+    pub task: Task,
+    /// Variant of the demonstrations and goals (folding: front, back, left or right; the other tasks:
+    /// default). Default: the task's first.
     #[arg(long)]
     pub variant: Option<String>,
     /// Scripted demonstrations to train on (indices 0.., never the held-out 1000..; 2 to 1000).
@@ -42,12 +47,12 @@ pub struct Args {
     #[arg(long, value_parser = super::args::steps)]
     pub steps: Option<usize>,
     /// Training iterations of perception and VAE (1 to 10^9).
-    #[arg(long, default_value_t = 300, value_parser = super::args::train_iters)]
-    pub train_iters: u64,
+    #[arg(long, alias = "train-iters", default_value_t = 300, value_parser = super::args::train_iters)]
+    pub train_iterations: u64,
     /// Training iterations of the skill model (cheap next to perception: about 40 per second here;
     /// 1 to 10^9).
-    #[arg(long, default_value_t = 3000, value_parser = super::args::train_iters)]
-    pub skill_iters: u64,
+    #[arg(long, alias = "skill-iters", default_value_t = 3000, value_parser = super::args::train_iters)]
+    pub skill_iterations: u64,
     /// Model sizes.
     #[arg(long, value_enum, default_value_t = super::train::Preset::Small)]
     pub preset: super::train::Preset,
@@ -58,19 +63,19 @@ pub struct Args {
     #[arg(long, value_parser = super::args::positive_usize)]
     pub goals_per_round: Option<usize>,
     /// Skill-model fine-tuning iterations after a round that accepted a trajectory (0 to 10^9).
-    #[arg(long, default_value_t = 200, value_parser = super::args::u64_in::<0, { super::args::MAX_TRAIN_ITERS }>)]
-    pub finetune_iters: u64,
-    /// Methods to evaluate, comma-separated (eval's names).
+    #[arg(long, alias = "finetune-iters", default_value_t = 200, value_parser = super::args::u64_in::<0, { super::args::MAX_TRAIN_ITERS }>)]
+    pub finetune_iterations: u64,
+    /// Methods to evaluate, comma-separated (`eval --method`'s names).
     #[arg(
         long,
+        value_enum,
         value_delimiter = ',',
-        default_value = "trajopt,skill-only,dexdeform",
-        value_parser = ["dexdeform", "skill-only", "nn-trajopt", "trajopt", "trajopt-contact", "bc"]
+        default_values_t = [Method::Trajopt, Method::SkillOnly, Method::Dexdeform]
     )]
-    pub methods: Vec<String>,
+    pub methods: Vec<Method>,
     /// BC training iterations (when `bc` is among the methods; 1 to 10^9).
-    #[arg(long, default_value_t = 1000, value_parser = super::args::train_iters)]
-    pub bc_iters: u64,
+    #[arg(long, alias = "bc-iters", default_value_t = 1000, value_parser = super::args::train_iters)]
+    pub bc_iterations: u64,
     /// Adam iterations of every refinement through the simulator (exploration, DexDeform, TrajOpt;
     /// 0 to 10^6).
     #[arg(long, default_value_t = 4, value_parser = super::args::iterations)]
@@ -115,28 +120,18 @@ fn strs(v: &[&str]) -> Vec<String> {
 
 /// Run the pipeline.
 pub fn run(a: Args) -> Result<()> {
-    let kind = dexdeform_core::task::TaskKind::from_name(&a.task)
-        .with_context(|| format!("unknown task {:?}", a.task))?;
-    let variant = a.variant.clone().unwrap_or_else(|| kind.variants()[0].to_string());
-    anyhow::ensure!(
-        kind.variants().contains(&variant.as_str()),
-        "task {} has no variant {variant:?}",
-        a.task
-    );
+    let kind = a.task.0;
+    let variant = match &a.variant {
+        Some(v) => super::task::variant_of(kind, v)?,
+        None => kind.variants()[0],
+    };
     anyhow::ensure!(
         a.demos >= 2,
         "--demos {}: the exploration's default ε needs at least 2 demonstrations",
         a.demos
     );
     anyhow::ensure!(a.goals >= 1, "--goals 0: nothing to evaluate");
-    for m in &a.methods {
-        anyhow::ensure!(
-            ["dexdeform", "skill-only", "nn-trajopt", "trajopt", "trajopt-contact", "bc"]
-                .contains(&m.as_str()),
-            "--methods: unknown method {m:?}"
-        );
-    }
-    let dir = a.out.join(&a.folder);
+    let dir = a.output.join(&a.folder);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let (data, run, goals, explore, eval) =
         (dir.join("data"), dir.join("run"), dir.join("goals"), dir.join("explore"), dir.join("eval"));
@@ -172,8 +167,16 @@ pub fn run(a: Args) -> Result<()> {
     if made {
         println!("\n== demonstrations: {} already in {}", a.demos, data.display());
     } else {
-        let mut v =
-            strs(&["demos", "--task", &a.task, "--variant", &variant, "--count", &a.demos.to_string(), "-o"]);
+        let mut v = strs(&[
+            "demos",
+            "--task",
+            kind.name(),
+            "--variant",
+            variant,
+            "--count",
+            &a.demos.to_string(),
+            "-o",
+        ]);
         v.push(p(&data));
         if a.particles > 0 {
             v.extend(strs(&["--particles", &parts]));
@@ -185,8 +188,8 @@ pub fn run(a: Args) -> Result<()> {
         let mut v = strs(&["train", stage, "--data"]);
         v.extend([p(&data), "-o".into(), p(&run)]);
         v.extend(strs(&[
-            "--iters",
-            &if stage == "skill" { a.skill_iters } else { a.train_iters }.to_string(),
+            "--iterations",
+            &if stage == "skill" { a.skill_iterations } else { a.train_iterations }.to_string(),
             "--preset",
             &preset,
             "--seed",
@@ -199,8 +202,16 @@ pub fn run(a: Args) -> Result<()> {
     if goals.join("goals.json").exists() {
         println!("\n== goals: kept {}", goals.join("goals.json").display());
     } else {
-        let mut v =
-            strs(&["goals", "--task", &a.task, "--variant", &variant, "--count", &a.goals.to_string(), "-o"]);
+        let mut v = strs(&[
+            "goals",
+            "--task",
+            kind.name(),
+            "--variant",
+            variant,
+            "--count",
+            &a.goals.to_string(),
+            "-o",
+        ]);
         v.push(p(&goals));
         if a.particles > 0 {
             v.extend(strs(&["--particles", &parts]));
@@ -208,15 +219,15 @@ pub fn run(a: Args) -> Result<()> {
         step(&mut log, "held-out goals", v)?;
     }
     // 4. Exploration (Algorithm 2), when DexDeform is evaluated.
-    let dexdeform = a.methods.iter().any(|m| m == "dexdeform");
+    let dexdeform = a.methods.contains(&Method::Dexdeform);
     if dexdeform {
-        let mut v = strs(&["explore", "--task", &a.task, "--model"]);
+        let mut v = strs(&["explore", "--task", kind.name(), "--model"]);
         v.extend([p(&run), "-o".into(), p(&explore)]);
         v.extend(strs(&[
             "--rounds",
             &a.rounds.to_string(),
             "--finetune-iterations",
-            &a.finetune_iters.to_string(),
+            &a.finetune_iterations.to_string(),
         ]));
         v.extend(strs(&["--seed", &a.seed.to_string()]));
         if let Some(g) = a.goals_per_round {
@@ -228,36 +239,42 @@ pub fn run(a: Args) -> Result<()> {
         step(&mut log, "exploration (Algorithm 2)", v)?;
     }
     // 5. BC, when asked for.
-    if a.methods.iter().any(|m| m == "bc") {
+    if a.methods.contains(&Method::Bc) {
         let mut v = strs(&["train", "bc", "--data"]);
         v.extend([p(&data), "-o".into(), p(&run)]);
-        v.extend(strs(&["--iters", &a.bc_iters.to_string(), "--seed", &a.seed.to_string(), "--resume"]));
+        v.extend(strs(&[
+            "--iterations",
+            &a.bc_iterations.to_string(),
+            "--seed",
+            &a.seed.to_string(),
+            "--resume",
+        ]));
         step(&mut log, "train bc", v)?;
     }
     // 6. Evaluation.
-    for m in &a.methods {
-        let mut v = strs(&["eval", "--method", m, "--task", &a.task, "--goals"]);
+    for &m in &a.methods {
+        let mut v = strs(&["eval", "--method", m.name(), "--task", kind.name(), "--goals"]);
         v.extend([p(&goals), "-o".into(), p(&eval), "--seed".into(), a.seed.to_string()]);
-        match m.as_str() {
-            "dexdeform" => v.extend(["--model".into(), p(&explore.join("model"))]),
-            "skill-only" | "bc" => v.extend(["--model".into(), p(&run)]),
-            "nn-trajopt" => v.extend(["--demos".into(), p(&data)]),
-            _ => {}
+        match m {
+            Method::Dexdeform => v.extend(["--model".into(), p(&explore.join("model"))]),
+            Method::SkillOnly | Method::Bc => v.extend(["--model".into(), p(&run)]),
+            Method::NnTrajopt => v.extend(["--demos".into(), p(&data)]),
+            Method::Trajopt | Method::TrajoptContact => {}
         }
         scene(&mut v);
         refine(&mut v);
-        if ["dexdeform", "skill-only"].contains(&m.as_str()) {
+        if matches!(m, Method::Dexdeform | Method::SkillOnly) {
             planned(&mut v);
         }
-        step(&mut log, &format!("eval {m}"), v)?;
+        step(&mut log, &format!("eval {}", m.name()), v)?;
     }
     // 7. The table.
     let results = super::table::collect(std::slice::from_ref(&eval))?;
     let md = super::table::write(&results, &dir)?;
     let summary = serde_json::json!({
-        "task": a.task, "variant": variant, "demonstrations": a.demos, "goals": a.goals,
-        "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iters,
-        "skill_iters": a.skill_iters, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
+        "task": kind.name(), "variant": variant, "demonstrations": a.demos, "goals": a.goals,
+        "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iterations,
+        "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
         "replan_iterations": a.replan_iterations,
         "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
