@@ -50,13 +50,13 @@ pub struct PoseArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Also write this many seeded points on each hand's collider surfaces to `--ply` (label = hand
-    /// index in the task, 0 first; 1 to 10^7).
+    /// Also write this many seeded points on each hand's collider surfaces to `--output` (label =
+    /// hand index in the task, 0 first; 1 to 10^7).
     #[arg(long, default_value_t = 2000, value_parser = super::args::points)]
     pub points: usize,
     /// PLY file for the surface points (none written without it).
-    #[arg(long)]
-    pub ply: Option<PathBuf>,
+    #[arg(short, long, alias = "ply")]
+    pub output: Option<PathBuf>,
     /// Seed of the surface points.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -139,7 +139,7 @@ fn pose(a: PoseArgs) -> Result<()> {
     }
     let poses = rig.colliders(&states);
     let shapes = rig.shapes();
-    if let Some(path) = &a.ply {
+    if let Some(path) = &a.output {
         let labels: Vec<u8> = (0..rig.hands.len() as u8).collect();
         let (pts, lab) =
             dexdeform_core::hand::observe::hand_points(&shapes, &poses, a.points, &labels, a.seed);

@@ -17,9 +17,9 @@ pub struct Args {
     /// Environment steps timed per scene (each `substeps` substeps; 1 to 10^6).
     #[arg(long, default_value_t = 3, value_parser = crate::cmd::args::steps)]
     pub steps: usize,
-    /// Scenes to run (`folding`, `rope`).
-    #[arg(long, value_delimiter = ',', default_values_t = ["folding".to_string(), "rope".to_string()])]
-    pub scenes: Vec<String>,
+    /// Scenes to run, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [BenchScene::Folding, BenchScene::Rope])]
+    pub scenes: Vec<BenchScene>,
     /// Substeps per environment step (default: the scene's, 40; 1 to 10000).
     #[arg(long, value_parser = crate::cmd::args::usize_in::<1, 10_000>)]
     pub substeps: Option<usize>,
@@ -33,6 +33,15 @@ pub struct Args {
     /// `dexdeform_core::mpm::grid::on_team`). For comparing the two schedules in one binary.
     #[arg(long)]
     pub in_pool: bool,
+}
+
+/// `bench mpm --scenes`: the benchmark scenes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchScene {
+    /// Folding's initial state: 10k particles, one hand of 19 colliders.
+    Folding,
+    /// A Rope-sized scene: 20k particles, two hands of 19 colliders each.
+    Rope,
 }
 
 /// CPU time this process has used, in seconds (Linux `/proc/self/stat`; `None` elsewhere). Reported
@@ -205,11 +214,10 @@ fn run_scene(scene: &Scene, a: &Args) -> Result<serde_json::Value> {
 
 /// Run the benchmark.
 pub fn run(a: Args) -> Result<()> {
-    for name in &a.scenes {
-        let scene = match name.as_str() {
-            "folding" => scenes::folding(2023),
-            "rope" => scenes::rope(2023),
-            other => anyhow::bail!("unknown scene {other:?} (folding, rope)"),
+    for &name in &a.scenes {
+        let scene = match name {
+            BenchScene::Folding => scenes::folding(2023),
+            BenchScene::Rope => scenes::rope(2023),
         };
         // From the main thread, as the CLI's commands run the simulator: each environment step
         // (forward or backward) then runs on a team of the pool's threads (`mpm::grid::on_team`).
