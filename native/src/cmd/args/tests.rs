@@ -275,3 +275,163 @@ fn help_shows_the_ranges() {
     let help = cmd.find_subcommand_mut("trajopt").unwrap().render_long_help().to_string();
     assert!(help.contains("1 to 10^7") && help.contains("0 to 10^6"), "{help}");
 }
+
+/// The command `line` parses to (panics, naming the line, when it does not parse).
+fn parsed(line: &str) -> crate::Command {
+    use clap::Parser;
+    let args = std::iter::once("dexdeform").chain(line.split_whitespace());
+    crate::Cli::try_parse_from(args).unwrap_or_else(|e| panic!("dexdeform {line}: {e}")).command
+}
+
+#[test]
+fn old_spellings_parse_as_the_new_ones_and_closed_sets_list_their_values() {
+    use crate::cmd::eval::Method;
+    use crate::cmd::train::Stage;
+    use crate::Command;
+    use dexdeform_core::task::TaskKind;
+
+    // (a) Every old spelling is a hidden alias of the new one, with the same value.
+    let train = |l: &str| match parsed(&format!("train skill --data d -o r {l}")) {
+        Command::Train(Stage::Skill(a)) => a.iterations,
+        _ => unreachable!(),
+    };
+    assert_eq!(train("--iters 5"), Some(5));
+    assert_eq!(train("--iters 5"), train("--iterations 5"));
+    let pipeline = |l: &str| match parsed(&format!("pipeline {l}")) {
+        Command::Pipeline(a) => a,
+        _ => unreachable!(),
+    };
+    for (old, new) in [("--out", "-o"), ("--out", "--output")] {
+        assert_eq!(pipeline(&format!("{old} x/y")).output, pipeline(&format!("{new} x/y")).output);
+    }
+    assert_eq!(pipeline("--out x/y").output, PathBuf::from("x/y"));
+    assert_eq!(pipeline("").output, PathBuf::from("out"), "the default is kept");
+    let (old, new) = (
+        pipeline("--train-iters 7 --skill-iters 8 --finetune-iters 9 --bc-iters 10"),
+        pipeline("--train-iterations 7 --skill-iterations 8 --finetune-iterations 9 --bc-iterations 10"),
+    );
+    let iterations = |a: &crate::cmd::pipeline::Args| {
+        [a.train_iterations, a.skill_iterations, a.finetune_iterations, a.bc_iterations]
+    };
+    assert_eq!(iterations(&old), [7, 8, 9, 10]);
+    assert_eq!(iterations(&old), iterations(&new));
+    let hand = |l: &str| match parsed(&format!("hand pose --task folding {l}")) {
+        Command::Hand(crate::cmd::hand::Hand::Pose(a)) => a.output,
+        _ => unreachable!(),
+    };
+    assert_eq!(hand("--ply h.ply"), Some(PathBuf::from("h.ply")));
+    assert_eq!(hand("--ply h.ply"), hand("-o h.ply"));
+
+    // The closed sets keep their kebab-case spellings.
+    assert_eq!(pipeline("").methods, [Method::Trajopt, Method::SkillOnly, Method::Dexdeform]);
+    assert_eq!(
+        pipeline("--methods dexdeform,skill-only,nn-trajopt,trajopt,trajopt-contact,bc").methods,
+        [
+            Method::Dexdeform,
+            Method::SkillOnly,
+            Method::NnTrajopt,
+            Method::Trajopt,
+            Method::TrajoptContact,
+            Method::Bc
+        ]
+    );
+    for m in ["dexdeform", "skill-only", "nn-trajopt", "trajopt", "trajopt-contact", "bc"] {
+        match parsed(&format!("eval --method {m} --task folding --goals g -o e")) {
+            Command::Eval(a) => assert_eq!(a.method.name(), m),
+            _ => unreachable!(),
+        }
+    }
+    let trajopt = |l: &str| match parsed(&format!("trajopt --goal g.ply -o t.npz {l}")) {
+        Command::Trajopt(a) => a,
+        _ => unreachable!(),
+    };
+    assert_eq!(trajopt("--task rope").loss, crate::cmd::trajopt::Loss::Sinkhorn);
+    assert_eq!(trajopt("--task rope --loss shape").loss, crate::cmd::trajopt::Loss::Shape);
+    let d = dexdeform_core::task::trajopt::TrajOptParams::default();
+    let t = trajopt("--task rope");
+    assert_eq!((t.iterations, t.lr, t.contact), (d.iterations, d.lr, d.contact));
+    match parsed("bench mpm --scenes rope") {
+        Command::Bench(crate::cmd::bench::Bench::Mpm(a)) => {
+            assert_eq!(a.scenes, [crate::cmd::bench::mpm::BenchScene::Rope])
+        }
+        _ => unreachable!(),
+    }
+    // Every task name parses, to its kind, in every command that takes --task.
+    for kind in TaskKind::ALL {
+        let n = kind.name();
+        let kinds = [
+            match parsed(&format!("goals --task {n} -o g")) {
+                Command::Goals(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("demos --task {n} -o d")) {
+                Command::Demos(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("eval --task {n} --goals g -o e")) {
+                Command::Eval(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("explore --task {n} --model m -o x")) {
+                Command::Explore(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("plan --task {n} --goal g.ply --model m -o p.npz")) {
+                Command::Plan(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("bc-rollout --task {n} --model m --goal g.ply")) {
+                Command::BcRollout(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("retarget f.jsonl --task {n} -o a.npz")) {
+                Command::Retarget(a) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            match parsed(&format!("hand pose --task {n}")) {
+                Command::Hand(crate::cmd::hand::Hand::Pose(a)) => a.task.kind(),
+                _ => unreachable!(),
+            },
+            pipeline(&format!("--task {n}")).task.0,
+            trajopt(&format!("--task {n}")).task.kind(),
+        ];
+        assert!(kinds.iter().all(|k| *k == kind), "{n}: {kinds:?}");
+    }
+
+    // (b) An unknown task or method is refused, with the valid values listed.
+    let d = scratch("grammar");
+    let tasks = "folding, rope, bun, dumpling, wrap, flip";
+    for line in [
+        "goals --task pizza -o {}/g",
+        "eval --task pizza --goals g -o {}/g",
+        "trajopt --task Folding --goal g.ply -o {}/g",
+        "pipeline -o {}/g --task pizza",
+        "bench env --task pizza",
+    ] {
+        let e = refused(&d, line);
+        assert!(e.contains("--task") && e.contains(tasks), "dexdeform {line}: {e}");
+        assert!(!d.join("g").exists());
+    }
+    let methods = "dexdeform, skill-only, nn-trajopt, trajopt, trajopt-contact, bc";
+    for line in
+        ["eval --method magic --task folding --goals g -o {}/g", "pipeline -o {}/g --methods trajopt,magic"]
+    {
+        let e = refused(&d, line);
+        assert!(e.contains("magic") && e.contains(methods), "dexdeform {line}: {e}");
+        assert!(!d.join("g").exists());
+    }
+    let e = refused(&d, "trajopt --task folding --goal g.ply -o {}/g --loss l2");
+    assert!(e.contains("l2") && e.contains("sinkhorn") && e.contains("shape"), "{e}");
+
+    // (c) A variant the task does not have is refused, naming the task's variants; nothing is made.
+    for (line, valid) in [
+        ("goals --task folding --variant up -o {}/g", "front, back, left, right"),
+        ("demos --task folding --variant up -o {}/g", "front, back, left, right"),
+        ("goals --task rope --variant front -o {}/g", "default"),
+        ("pipeline -o {}/g --variant up", "front, back, left, right"),
+    ] {
+        let e = refused(&d, line);
+        assert!(e.contains("--variant") && e.contains(valid), "dexdeform {line}: {e}");
+        assert!(!d.join("g").exists(), "dexdeform {line}: made its output");
+    }
+}
