@@ -11,7 +11,7 @@ mkdir -p "$OUT"
 bash scripts/setup.sh
 cargo build --release -p dexdeform
 bin=target/release/dexdeform
-"$bin" pipeline --out "$OUT"
+"$bin" pipeline -o "$OUT"
 bash scripts/build-web.sh
 # The page's replay example: DexDeform's episode on the first held-out goal.
 cp -f "$OUT"/pipeline/eval/dexdeform_folding_00.npz www/examples/example.npz 2>/dev/null || true
