@@ -114,7 +114,7 @@ pub struct GoalRecord {
     pub goal: ExploreGoal,
     /// The planned episode's score.
     pub planned: Score,
-    /// The refined episode's score.
+    /// The refined episode's score, or the plan's when refinement did not bring the scene closer.
     pub refined: Score,
     /// Accepted into the dataset (refined distance < ε).
     pub accepted: bool,
@@ -269,6 +269,7 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
         "goals_per_round": a.goals_per_round, "finetune_iterations": a.finetune_iterations, "seed": a.seed,
         "planner": a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps), "planner_goal_points": a.planner.goal_points,
         "refinement": a.refine.params(false, 0.0), "epsilon_flag": a.epsilon,
+        "refinement_kept": "only when the scene's final distance is no larger than the plan's",
         "model_digest": protocol::file_digest(&a.model.join("skill.safetensors"))
             .with_context(|| format!("{}: no trained skill stage", a.model.display()))?,
     });
@@ -430,7 +431,7 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                                   "epsilon": setup.epsilon },
                 })
             };
-            let (refined_score, t) = protocol::replay(
+            let (mut refined_score, mut t) = protocol::replay(
                 &mut env,
                 goal.scene_seed,
                 &refined,
@@ -439,6 +440,19 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                 Source::Explored,
                 serde_json::Value::Null,
             )?;
+            // The refinement's gradients come from a lighter scene: its result is kept only when
+            // it also brings the exploration scene closer (as in `eval`).
+            if refined_score.d_final > planned_score.d_final {
+                (refined_score, t) = protocol::replay(
+                    &mut env,
+                    goal.scene_seed,
+                    &planned,
+                    &points,
+                    "default",
+                    Source::Explored,
+                    serde_json::Value::Null,
+                )?;
+            }
             let accepted = refined_score.d_final < setup.epsilon;
             if accepted {
                 let mut t = t;

@@ -362,6 +362,16 @@ fn every_eval_method_scores_a_held_out_goal_on_all_particles_and_resumes() {
         if let Some([first, best]) = o.refinement_loss {
             assert!(best <= first, "{}: refinement loss {first} → {best}", m.name());
         }
+        // A refinement is kept only when it brings the evaluation scene closer.
+        if let Some(b) = &o.before_refinement {
+            assert!(
+                o.score.d_final <= b.d_final,
+                "{}: {} after, {} before",
+                m.name(),
+                o.score.d_final,
+                b.d_final
+            );
+        }
         assert_eq!(o.nearest.is_some(), m == Method::NnTrajopt);
         assert_eq!(j["settings"]["refinement"].is_null(), !refines);
         assert!(out.join(format!("eval_{}_folding.md", m.name())).is_file());
