@@ -975,15 +975,20 @@ mod tests {
         (enc, vae, occ, skill)
     }
 
+    /// The Folding scene at 200 particles, a goal line of 32 points and small observations.
+    fn closed_loop_scene() -> (crate::task::EnvParams, Vec<[f32; 3]>, OccupancyConfig) {
+        let params = crate::task::EnvParams { particles_per_object: Some(200), ..Default::default() };
+        let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
+        (params, goal, OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() })
+    }
+
     #[test]
     fn closed_loop_replans_from_the_simulated_scene_until_the_step_budget() {
-        use crate::task::{Env, EnvParams, TaskKind};
+        use crate::task::{Env, TaskKind};
         let vm = VarMap::new();
         let (enc, vae, occ, skill) = closed_loop_models(&vm);
         let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
-        let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
-        let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
-        let oc = OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() };
+        let (params, goal, oc) = closed_loop_scene();
         let cfg = ClosedLoopConfig {
             plan: PlanConfig {
                 candidates: 2,
@@ -1045,13 +1050,11 @@ mod tests {
         // Three candidates, each simulated for one skill with the scene re-encoded every 5 steps;
         // the executed one is the nearest to the goal, and executing it reproduces its simulated
         // outcome bit for bit (the same state, skills and observation seeds).
-        use crate::task::{Env, EnvParams, TaskKind};
+        use crate::task::{Env, TaskKind};
         let vm = VarMap::new();
         let (enc, vae, occ, skill) = closed_loop_models(&vm);
         let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
-        let params = EnvParams { particles_per_object: Some(200), ..Default::default() };
-        let goal: Vec<[f32; 3]> = (0..32).map(|i| [0.4 + 0.005 * i as f32, 0.05, 0.6]).collect();
-        let oc = OccupancyConfig { object_points: 64, hand_points: 32, ..Default::default() };
+        let (params, goal, oc) = closed_loop_scene();
         let cfg = ClosedLoopConfig {
             plan: PlanConfig { candidates: 3, skills: 2, iterations: 2, seed: 9, ..PlanConfig::released() },
             execute: 1,
@@ -1064,7 +1067,7 @@ mod tests {
         };
         // One recorded episode of two skills: it starts candidate 0 of the first round.
         let lib = SkillLibrary { episodes: alloc::vec![alloc::vec![alloc::vec![0.3f32; 8]; 2]] };
-        let mut env = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
         let mut acts = Vec::new();
         let rounds =
             closed_loop(&mut env, &enc, &planner, &goal, &oc, &cfg, &lib, &mut |_, a| acts.push(a.to_vec()))
@@ -1090,11 +1093,7 @@ mod tests {
         // same candidate): the first 5 steps decode at the same latent, the next 5 do not.
         let run = |observe_every: usize| {
             let c = ClosedLoopConfig { select_skills: 0, observe_every, ..cfg };
-            let mut env = Env::<64>::new(
-                TaskKind::Folding,
-                EnvParams { particles_per_object: Some(200), ..Default::default() },
-            )
-            .unwrap();
+            let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
             let mut acts = Vec::new();
             closed_loop(&mut env, &enc, &planner, &goal, &oc, &c, &SkillLibrary::default(), &mut |_, a| {
                 acts.push(a.to_vec())
