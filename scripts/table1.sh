@@ -18,8 +18,8 @@ OUT=${OUT:-out}
 TASKS=("$@")
 [ ${#TASKS[@]} -gt 0 ] || TASKS=(folding rope bun dumpling wrap flip)
 DEMOS=${DEMOS:-10}
-TRAIN_ITERS=${TRAIN_ITERS:-1000}
-SKILL_ITERS=${SKILL_ITERS:-5000}
+TRAIN_ITERS=${TRAIN_ITERS:-1500}
+SKILL_ITERS=${SKILL_ITERS:-10000}
 ROUNDS=${ROUNDS:-2}
 REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
 REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
@@ -30,14 +30,16 @@ cargo build --release -p dexdeform
 bin=target/release/dexdeform
 for task in "${TASKS[@]}"; do
   echo "==== $task ($(date -u +%H:%M) UTC)"
-  "$bin" pipeline --out "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
-    --particles "$PARTICLES" --train-iters "$TRAIN_ITERS" --skill-iters "$SKILL_ITERS" --rounds "$ROUNDS" \
+  "$bin" pipeline --output "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
+    --particles "$PARTICLES" --train-iterations "$TRAIN_ITERS" --skill-iterations "$SKILL_ITERS" --rounds "$ROUNDS" \
     --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS"
   # The task's models, for the browser and for planning without training.
   mkdir -p "models/$task"
   src="$OUT/table1/$task/explore/model"
   [ -d "$src" ] || src="$OUT/table1/$task/run"
   for f in "$src"/*.safetensors "$src"/config.json "$src"/*-history.json; do
+    # Not the latents cache (a training by-product, rebuilt from the data when missing).
+    case "$(basename "$f")" in latents-*) continue ;; esac
     [ -e "$f" ] && cp -f "$f" "models/$task/"
   done
   du -sh "models/$task"

@@ -138,29 +138,10 @@ pub fn actions_of(t: &Trajectory, kind: TaskKind, what: &Path) -> Result<Vec<f32
     Ok(t.actions.clone())
 }
 
-/// The commit of the working tree the command runs in (`git rev-parse HEAD`, `-dirty` when it has
-/// uncommitted changes to tracked files), or `unknown`.
+/// The commit the binary was built from (`-dirty` when tracked files had uncommitted changes then;
+/// `unknown` outside a git checkout), embedded by `build.rs`.
 pub fn git_commit() -> String {
-    let run = |args: &[&str]| {
-        std::process::Command::new("git")
-            .args(args)
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-    };
-    match run(&["rev-parse", "HEAD"]) {
-        Some(h) if !h.is_empty() => {
-            let dirty =
-                run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
-            if dirty {
-                format!("{h}-dirty")
-            } else {
-                h
-            }
-        }
-        _ => "unknown".into(),
-    }
+    env!("DEXDEFORM_BUILD_COMMIT").to_string()
 }
 
 /// FNV-1a digest (16 hex digits) of a file's bytes: results are keyed by content, not by name.
