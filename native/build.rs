@@ -27,7 +27,9 @@ fn main() {
     let mut watch = vec!["HEAD".to_string(), "packed-refs".to_string()];
     watch.extend(git(&["symbolic-ref", "-q", "HEAD"]));
     for name in watch {
-        if let Some(p) = git(&["rev-parse", "--git-path", &name]) {
+        // Only files that exist: a missing one (often `packed-refs`) would rebuild every time.
+        if let Some(p) = git(&["rev-parse", "--git-path", &name]).filter(|p| std::path::Path::new(p).exists())
+        {
             println!("cargo:rerun-if-changed={p}");
         }
     }
