@@ -10,16 +10,15 @@ use candle_core::Tensor;
 use dexdeform_core::perception::data::{synthetic_trajectory, SyntheticConfig, Trajectory};
 use dexdeform_core::rng::Pcg32;
 
-/// Write named tensors as `.safetensors` atomically (temporary file in the same folder, then rename).
+/// Write named tensors as `.safetensors` atomically (`util::write_atomic`: a synced temporary file
+/// in the same folder, then a rename; candle's own writer left the file owner-only, mode 0600).
 pub fn save_tensors(path: &Path, map: &HashMap<String, Tensor>) -> Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = path.file_name().with_context(|| format!("{} has no file name", path.display()))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    candle_core::safetensors::save(map, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    let bytes = dexdeform_core::perception::checkpoint::to_bytes(
+        &candle_nn::VarMap::new(),
+        map,
+        &path.display().to_string(),
+    )?;
+    crate::util::write_atomic(path, &bytes)
 }
 
 /// Read named tensors from a `.safetensors` file.
