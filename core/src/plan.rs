@@ -185,18 +185,7 @@ impl Planner<'_> {
         if starts.len() > cfg.candidates {
             candle_core::bail!("plan: {} start sequences for {} candidates", starts.len(), cfg.candidates);
         }
-        for (j, start) in starts.iter().enumerate() {
-            for (i, s) in start.iter().take(cfg.skills).enumerate() {
-                if s.len() != zdim {
-                    candle_core::bail!(
-                        "plan: skill {i} of start sequence {j} has {} values, latent is {zdim}",
-                        s.len()
-                    );
-                }
-                let at = (j * cfg.skills + i) * zdim;
-                init[at..at + zdim].copy_from_slice(s);
-            }
-        }
+        place_starts(&mut init, starts, cfg.skills, zdim)?;
         let start: Vec<Vec<Vec<f32>>> = init
             .chunks(cfg.skills.max(1) * zdim.max(1))
             .map(|c| c.chunks(zdim.max(1)).map(<[f32]>::to_vec).collect())
@@ -243,6 +232,25 @@ impl Planner<'_> {
         }
         Ok(out)
     }
+}
+
+/// Write start sequences into `init` (`[J·M·Z]`, candidate-major): sequence j's skills become the
+/// first skills of candidate j (at most `skills` of them); a skill whose width is not `zdim` is an
+/// error (a library or warm start from another model).
+fn place_starts(init: &mut [f32], starts: &[Vec<Vec<f32>>], skills: usize, zdim: usize) -> Result<()> {
+    for (j, start) in starts.iter().enumerate() {
+        for (i, s) in start.iter().take(skills).enumerate() {
+            if s.len() != zdim {
+                candle_core::bail!(
+                    "plan: skill {i} of start sequence {j} has {} values, latent is {zdim}",
+                    s.len()
+                );
+            }
+            let at = (j * skills + i) * zdim;
+            init[at..at + zdim].copy_from_slice(s);
+        }
+    }
+    Ok(())
 }
 
 /// Whether the mean objectives `history` (one per iteration so far) have stopped improving: the last
@@ -628,12 +636,8 @@ pub fn closed_loop<const N: usize>(
                 // Keep the sequences with the lowest objective (missing skills: the prior mean).
                 let zdim = planner.skill.config().latent_dim;
                 let mut flat = alloc::vec![0.0f32; seeds.len() * pc.skills * zdim];
-                for (j, (_, seq)) in seeds.iter().enumerate() {
-                    for (i, z) in seq.iter().enumerate() {
-                        let at = (j * pc.skills + i) * zdim;
-                        flat[at..at + zdim].copy_from_slice(z);
-                    }
-                }
+                let seqs: Vec<Vec<Vec<f32>>> = seeds.iter().map(|(_, q)| q.clone()).collect();
+                place_starts(&mut flat, &seqs, pc.skills, zdim).map_err(model)?;
                 let goal_d = PlanGoal::new(planner, goal, seeds.len(), &Device::Cpu).map_err(model)?;
                 let z =
                     Tensor::from_vec(flat, (seeds.len(), pc.skills, zdim), &Device::Cpu).map_err(model)?;
