@@ -21,6 +21,7 @@ DEMOS=${DEMOS:-10}
 TRAIN_ITERS=${TRAIN_ITERS:-1500}
 SKILL_ITERS=${SKILL_ITERS:-10000}
 ROUNDS=${ROUNDS:-2}
+GOALS_PER_ROUND=${GOALS_PER_ROUND:-}  # empty: one goal per demonstration per round (the paper's practice)
 REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
 REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
 PARTICLES=${PARTICLES:-0}
@@ -32,7 +33,8 @@ for task in "${TASKS[@]}"; do
   echo "==== $task ($(date -u +%H:%M) UTC)"
   "$bin" pipeline --output "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
     --particles "$PARTICLES" --train-iterations "$TRAIN_ITERS" --skill-iterations "$SKILL_ITERS" --rounds "$ROUNDS" \
-    --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS"
+    --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS" \
+    ${GOALS_PER_ROUND:+--goals-per-round "$GOALS_PER_ROUND"}
   # The task's models, for the browser and for planning without training.
   mkdir -p "models/$task"
   src="$OUT/table1/$task/explore/model"

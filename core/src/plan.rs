@@ -226,7 +226,7 @@ impl Planner<'_> {
         for i in 0..skills.dim(0)? {
             let z = skills.narrow(0, i, 1)?;
             let st = s.unsqueeze(1)?.broadcast_as((1, k, s.dim(1)?))?.contiguous()?;
-            let a = self.skill.decode_actions(&z, &st)?.squeeze(0)?;
+            let a = self.skill.decode_actions(&z, &st, None)?.squeeze(0)?;
             out.extend(a.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()?);
             s = self.skill.dynamics.forward(&s, &z)?;
         }
@@ -574,7 +574,13 @@ fn execute_skills<const N: usize>(
                 s = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, seed).map_err(model)?;
             }
             let z = Tensor::from_slice(&zs[i / k], (1, zs[i / k].len()), dev).map_err(model)?;
-            let a = planner.skill.decoder.forward(&s, &z).map_err(model)?;
+            let p = if planner.skill.decoder.takes_proprio() {
+                let p = crate::skill::proprioception(env.hands());
+                Some(Tensor::from_vec(p.clone(), (1, p.len()), dev).map_err(model)?)
+            } else {
+                None
+            };
+            let a = planner.skill.decoder.forward(&s, &z, &[i % k], p.as_ref()).map_err(model)?;
             a.squeeze(0).and_then(|a| a.to_vec1::<f32>()).map_err(model)?
         };
         if a.iter().any(|x| !x.is_finite()) {
@@ -589,6 +595,29 @@ fn execute_skills<const N: usize>(
         on_step(env, &a);
     }
     Ok(())
+}
+
+/// Execute the whole skill sequence `zs` `[M][Z]` from the environment's current state, decoded
+/// as [`closed_loop`] decodes a chosen candidate (`cfg.observe_every`, actions within [−1, 1]),
+/// without planning. With a training episode's library sequence this measures how closely the
+/// skill model reproduces that demonstration: the ceiling of every plan made of recorded skills.
+#[allow(clippy::too_many_arguments)]
+pub fn execute_sequence<const N: usize>(
+    env: &mut crate::task::Env<N>,
+    encoder: &SceneEncoder,
+    planner: &Planner<'_>,
+    zs: &[Vec<f32>],
+    oc: &OccupancyConfig,
+    cfg: &ClosedLoopConfig,
+    on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
+) -> core::result::Result<(), PlanError> {
+    cfg.validate()?;
+    let step = env.step_index();
+    let s0 = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, cfg.plan.seed)
+        .map_err(|source| PlanError::Model { step, source })?;
+    let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
+    let n = (zs.len() * planner.skill.config().horizon).min(end.saturating_sub(step));
+    execute_skills(env, encoder, planner, &s0, zs, n, oc, cfg, on_step)
 }
 
 /// Algorithm 1: until `cfg.steps` (or the horizon), encode the scene, plan toward `goal`, decode the
@@ -975,6 +1004,10 @@ mod tests {
         sc.latent_dim = 8;
         sc.dynamics_hidden = alloc::vec![16];
         sc.decoder_hidden = alloc::vec![16];
+        // The decoder without the step input: with these seeded weights its candidates reach the
+        // wrapper within the tests' 10 steps (with the one-hot step all four left it untouched and
+        // the selection had nothing to choose between). The phase path is tested in skill::tests.
+        sc.phase = false;
         let skill = SkillModel::new(sc, vb.pp("skill26")).unwrap();
         (enc, vae, occ, skill)
     }

@@ -74,6 +74,7 @@ fn build(vb: candle_nn::VarBuilder) -> Models {
     sc.head = 16;
     sc.dynamics_hidden = vec![32, 32];
     sc.decoder_hidden = vec![32, 32];
+    sc.phase = false; // the fixture's decoder: π(a | z, s), as the original
     let skill = SkillModel::new(sc, vb.pp("skill")).expect("skill model");
     Models { vae, occupancy, skill }
 }
@@ -136,7 +137,7 @@ fn run() -> Outputs {
     let st = Tensor::from_vec(st, (2, 10, 16), &dev).expect("states");
     let decoded: Vec<f32> = m
         .skill
-        .decode_actions(&z, &st)
+        .decode_actions(&z, &st, None)
         .and_then(|a| a.flatten_all())
         .and_then(|a| a.to_vec1())
         .expect("decoding actions");

@@ -67,6 +67,9 @@ pub struct Trajectory {
     pub frame_steps: Vec<usize>,
     /// Actions per environment step, `[T][A]`.
     pub actions: Vec<Vec<f32>>,
+    /// The hands' proprioception ([`crate::skill::proprioception`]) before every step and after the
+    /// last, `[T + 1][P]`; empty when the source does not record hand states.
+    pub proprio: Vec<Vec<f32>>,
 }
 
 fn points3(t: &Tensor, what: &str, key: &'static str) -> Result<Vec<Vec<[f32; 3]>>, DataError> {
@@ -171,7 +174,29 @@ impl Trajectory {
                 problem: "has non-finite values".into(),
             });
         }
-        Ok(Self { particles, objects, hand_points, frame_steps, actions })
+        let proprio: Vec<Vec<f32>> = match map.get("proprio") {
+            Some(t) => t.to_dtype(DType::F32).and_then(|t| t.to_vec2()).map_err(cand)?,
+            None => Vec::new(),
+        };
+        if !proprio.is_empty() && proprio.len() != actions.len() + 1 {
+            return Err(DataError::Invalid {
+                what: what.to_string(),
+                key: "proprio",
+                problem: alloc::format!(
+                    "has {} rows for {} actions (expected actions + 1)",
+                    proprio.len(),
+                    actions.len()
+                ),
+            });
+        }
+        if proprio.iter().flatten().any(|a| !a.is_finite()) {
+            return Err(DataError::Invalid {
+                what: what.to_string(),
+                key: "proprio",
+                problem: "has non-finite values".into(),
+            });
+        }
+        Ok(Self { particles, objects, hand_points, frame_steps, actions, proprio })
     }
 
     /// Learning data of a recorded trajectory (the project's format): the stored particle frames, and
@@ -232,12 +257,18 @@ impl Trajectory {
         let a = rec.action_dim.max(1);
         let actions: Vec<Vec<f32>> = rec.actions.chunks_exact(a).map(<[f32]>::to_vec).collect();
         check_frame_steps(&rec.frame_steps, rec.frames.len(), t, what)?;
+        let proprio = if rec.hands.len() == t + 1 {
+            rec.hands.iter().map(|h| crate::skill::proprioception(h)).collect()
+        } else {
+            Vec::new()
+        };
         Ok(Self {
             particles: rec.frames.clone(),
             objects: rec.objects.clone(),
             hand_points,
             frame_steps: rec.frame_steps.clone(),
             actions,
+            proprio,
         })
     }
 
@@ -281,7 +312,10 @@ impl Trajectory {
         })?;
         let dev = Device::Cpu;
         let mut map = HashMap::new();
-        for (key, rank) in [("particles", 3usize), ("hand_points", 3), ("actions", 2)] {
+        for (key, rank) in [("particles", 3usize), ("hand_points", 3), ("actions", 2), ("proprio", 2)] {
+            if key == "proprio" && !npz.arrays.contains_key(key) {
+                continue;
+            }
             let (v, shape) = npz.f32(key, &alloc::vec![None; rank]).map_err(|e| DataError::Invalid {
                 what: what.to_string(),
                 key,
@@ -333,6 +367,11 @@ impl Trajectory {
             .f32("actions", &[self.actions.len(), a], &acts);
         let steps: Vec<i64> = self.frame_steps.iter().map(|&s| s as i64).collect();
         w.add("frame_steps", &crate::io::npy::Array::from_i64(&[steps.len()], &steps));
+        if !self.proprio.is_empty() {
+            let p = self.proprio[0].len();
+            let v: Vec<f32> = self.proprio.iter().flatten().copied().collect();
+            w.f32("proprio", &[self.proprio.len(), p], &v);
+        }
         w.finish()
     }
 
@@ -354,6 +393,11 @@ impl Trajectory {
         out.insert("actions".to_string(), Tensor::from_vec(acts, (self.actions.len(), a), &dev)?);
         let steps: Vec<i64> = self.frame_steps.iter().map(|&s| s as i64).collect();
         out.insert("frame_steps".to_string(), Tensor::from_vec(steps, f, &dev)?);
+        if !self.proprio.is_empty() {
+            let p = self.proprio[0].len();
+            let v: Vec<f32> = self.proprio.iter().flatten().copied().collect();
+            out.insert("proprio".to_string(), Tensor::from_vec(v, (self.proprio.len(), p), &dev)?);
+        }
         Ok(out)
     }
 
@@ -458,7 +502,14 @@ pub fn synthetic_trajectory(cfg: &SyntheticConfig, rng: &mut Pcg32) -> Trajector
         }
     }
     let frame_steps = (0..particles.len()).collect();
-    Trajectory { particles, objects: alloc::vec![0; cfg.particles], hand_points, frame_steps, actions }
+    Trajectory {
+        particles,
+        objects: alloc::vec![0; cfg.particles],
+        hand_points,
+        frame_steps,
+        actions,
+        proprio: Vec::new(),
+    }
 }
 
 /// How occupancy samples are drawn from a frame.
@@ -757,7 +808,17 @@ mod tests {
             assert!(d.abs() < 1e-4, "hand point {p:?} is {d} off the hand");
         }
         assert_ne!(t.hand_points[0], t.hand_points[3]);
+        // Proprioception before every step and after the last: the final row is the env's hands.
+        assert_eq!(t.proprio.len(), 13);
+        assert_eq!(t.proprio[12], crate::skill::proprioception(env.hands()));
+        assert_eq!(t.proprio[0].len(), crate::skill::PROPRIO_PER_HAND);
+        assert_ne!(t.proprio[0], t.proprio[12]);
         assert_eq!(Trajectory::from_npz(&t.to_npz(), "t.npz").unwrap(), t);
+        assert_eq!(Trajectory::from_tensors(&t.to_tensors().unwrap(), "t").unwrap(), t);
+        let mut short = t.clone();
+        short.proprio.pop();
+        let e = Trajectory::from_npz(&short.to_npz(), "short.npz").unwrap_err().to_string();
+        assert!(e.contains("proprio") && e.contains("short.npz"), "{e}");
         // A file whose collider poses disagree with its joint angles is refused, naming the array.
         let mut bad = rec.clone();
         bad.collider_poses[5][0][0] += 0.01;

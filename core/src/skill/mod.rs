@@ -70,6 +70,57 @@ pub struct SkillConfig {
     /// Per-dimension standard deviation of the training latents (see `state_mean`).
     #[serde(default)]
     pub state_std: Vec<f32>,
+    /// The action decoder also sees the step within its skill (one-hot of K): π(a | z, s, k).
+    /// A deviation from the original, whose scene is observed every step: our demonstrations
+    /// store a frame every 5th step, so the latent is held over 5 steps and without k the decoder
+    /// gets the same input for 5 different actions and can only learn their mean (teacher-forced
+    /// action RMS error 0.073 on a Folding training episode; docs/notes/skill-training.md).
+    /// `false` for models trained before it.
+    #[serde(default)]
+    pub phase: bool,
+    /// Training only: Gaussian noise of this many `state_std` added to every scene latent of a
+    /// training sample. Re-encoding a scene from another particle draw moves its latent by 0.07–0.24
+    /// standardised RMS (measured on Folding); a decoder fitted to the exact training latents
+    /// turned that into 0.04 RMS action changes, which the velocity-controlled base integrates.
+    /// 0 for models trained before it.
+    #[serde(default)]
+    pub state_noise: f32,
+    /// Values of proprioception the action decoder sees per step (0: none):
+    /// [`proprioception`] of the hands, standardised with `proprio_mean` / `proprio_std`. The
+    /// velocity-controlled base drifted 6–12 cm from a demonstration's path when its skills were
+    /// replayed from the scene latent alone, which does not locate the base that precisely
+    /// (docs/notes/skill-training.md); with the hand's pose as input a drift is visible to the
+    /// decoder. A deviation from the original's π(a | z, s). `dexdeform train skill` sets it when
+    /// every trajectory records its hand states.
+    #[serde(default)]
+    pub proprio_dim: usize,
+    /// Per-value mean of the training proprioception.
+    #[serde(default)]
+    pub proprio_mean: Vec<f32>,
+    /// Per-value standard deviation of the training proprioception (at least [`PROPRIO_STD_FLOOR`]).
+    #[serde(default)]
+    pub proprio_std: Vec<f32>,
+}
+
+/// Smallest proprioception standard deviation used to standardise: a value the demonstrations never
+/// move (a joint held still, the base's rotation) would otherwise turn a small deviation into a huge
+/// input. 0.05 (sim units and radians): 5 cm, 3°.
+pub const PROPRIO_STD_FLOOR: f32 = 0.05;
+
+/// Values of proprioception per hand: base position (3), base rotation quaternion (x, y, z, w) and
+/// the joint angles.
+pub const PROPRIO_PER_HAND: usize = 7 + crate::hand::NUM_JOINTS;
+
+/// The proprioception of `hands`, hand after hand: base position, base rotation (x, y, z, w), joint
+/// angles ([`PROPRIO_PER_HAND`] values per hand).
+pub fn proprioception(hands: &[crate::hand::HandState]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(hands.len() * PROPRIO_PER_HAND);
+    for h in hands {
+        out.extend(h.base.position.to_array());
+        out.extend(h.base.rotation.to_array());
+        out.extend(h.qpos);
+    }
+    out
 }
 
 impl SkillConfig {
@@ -90,6 +141,11 @@ impl SkillConfig {
             kl_weight: 1e-4,
             state_mean: Vec::new(),
             state_std: Vec::new(),
+            phase: true,
+            state_noise: 0.2,
+            proprio_dim: 0,
+            proprio_mean: Vec::new(),
+            proprio_std: Vec::new(),
         }
     }
 
@@ -111,6 +167,11 @@ impl SkillConfig {
             kl_weight: 1e-4,
             state_mean: Vec::new(),
             state_std: Vec::new(),
+            phase: true,
+            state_noise: 0.2,
+            proprio_dim: 0,
+            proprio_mean: Vec::new(),
+            proprio_std: Vec::new(),
         }
     }
 }
@@ -336,31 +397,107 @@ impl SkillDynamics {
     }
 }
 
-/// π(a | z, s): one action of skill z in scene latent s.
+/// π(a | z, s[, k][, p]): one action of skill z in scene latent s (at step k of the skill when the
+/// config's `phase` is set; with proprioception p when `proprio_dim` > 0).
 #[derive(Clone, Debug)]
 pub struct ActionDecoder {
     mlp: Mlp,
     norm: Option<StateNorm>,
+    /// K when the decoder sees the step within the skill.
+    phase: Option<usize>,
+    /// The proprioception's standardisation when the decoder sees it.
+    proprio: Option<StateNorm>,
 }
 
 impl ActionDecoder {
     /// Build under `vb`.
     pub fn new(cfg: &SkillConfig, vb: VarBuilder) -> Result<Self> {
-        let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim];
+        let phase = cfg.phase.then_some(cfg.horizon);
+        let proprio = if cfg.proprio_dim == 0 {
+            None
+        } else {
+            let p = cfg.proprio_dim;
+            if cfg.proprio_mean.len() != p || cfg.proprio_std.len() != p {
+                candle_core::bail!(
+                    "skill config: proprio_dim {p} with {} means and {} deviations",
+                    cfg.proprio_mean.len(),
+                    cfg.proprio_std.len()
+                );
+            }
+            if let Some((i, v)) =
+                cfg.proprio_std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0))
+            {
+                candle_core::bail!("skill config: proprio_std[{i}] = {v} (must be finite and positive)");
+            }
+            Some(StateNorm {
+                mean: Tensor::from_slice(&cfg.proprio_mean, (1, p), vb.device())?,
+                std: Tensor::from_slice(&cfg.proprio_std, (1, p), vb.device())?,
+            })
+        };
+        let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim + phase.unwrap_or(0) + cfg.proprio_dim];
         sizes.extend(&cfg.decoder_hidden);
         sizes.push(cfg.act_dim);
         let norm = StateNorm::from_config(cfg, vb.device())?;
-        Ok(Self { mlp: Mlp::new(&sizes, vb)?, norm })
+        Ok(Self { mlp: Mlp::new(&sizes, vb)?, norm, phase, proprio })
     }
 
     /// The same decoder with detached weights (no weight gradients in backward).
     pub fn detached(&self) -> Self {
-        Self { mlp: self.mlp.detached(), norm: self.norm.clone() }
+        Self {
+            mlp: self.mlp.detached(),
+            norm: self.norm.clone(),
+            phase: self.phase,
+            proprio: self.proprio.clone(),
+        }
     }
 
-    /// `[M, S]`, `[M, Z]` → `[M, A]`.
-    pub fn forward(&self, state: &Tensor, z: &Tensor) -> Result<Tensor> {
-        self.mlp.forward(&Tensor::cat(&[&norm(&self.norm, state)?, z], 1)?)
+    /// Whether the decoder takes proprioception.
+    pub fn takes_proprio(&self) -> bool {
+        self.proprio.is_some()
+    }
+
+    /// `[M, S]`, `[M, Z]` → `[M, A]`: the actions at step `steps[m]` of each row's skill (`steps`
+    /// is ignored by a decoder without the phase input; otherwise one entry per row, each < K),
+    /// with proprioception `proprio` `[M, P]` (ignored by a decoder without it; `None` for one
+    /// with it: the training mean, for open-loop previews where no hand state is known).
+    pub fn forward(
+        &self,
+        state: &Tensor,
+        z: &Tensor,
+        steps: &[usize],
+        proprio: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let s = norm(&self.norm, state)?;
+        let m = s.dim(0)?;
+        let mut parts = alloc::vec![s.clone(), z.clone()];
+        if let Some(k) = self.phase {
+            if steps.len() != m || steps.iter().any(|&i| i >= k) {
+                candle_core::bail!(
+                    "ActionDecoder::forward: {m} rows need {m} steps below K = {k}, got {steps:?}"
+                );
+            }
+            let mut onehot = alloc::vec![0.0f32; m * k];
+            for (r, &i) in steps.iter().enumerate() {
+                onehot[r * k + i] = 1.0;
+            }
+            parts.push(Tensor::from_vec(onehot, (m, k), s.device())?.to_dtype(s.dtype())?);
+        }
+        if let Some(n) = &self.proprio {
+            let p = n.mean.dim(1)?;
+            parts.push(match proprio {
+                Some(x) => {
+                    if x.dims() != [m, p] {
+                        candle_core::bail!(
+                            "ActionDecoder::forward: proprioception {:?}, expected [{m}, {p}]",
+                            x.dims()
+                        );
+                    }
+                    n.forward(x)?
+                }
+                None => Tensor::zeros((m, p), s.dtype(), s.device())?,
+            });
+        }
+        self.mlp.forward(&Tensor::cat(&parts, 1)?)
     }
 }
 
@@ -371,6 +508,8 @@ pub struct SkillBatch {
     pub actions: Tensor,
     /// `[B, N·K + 1, S]`.
     pub states: Tensor,
+    /// `[B, N·K, P]`: the proprioception before each action (for decoders that take it).
+    pub proprio: Option<Tensor>,
 }
 
 impl SkillBatch {
@@ -391,7 +530,20 @@ impl SkillBatch {
         Ok(Self {
             actions: Tensor::from_vec(av, (b, t, a), dev)?,
             states: Tensor::from_vec(sv, (b, t + 1, s), dev)?,
+            proprio: None,
         })
+    }
+
+    /// The batch with per sample `proprio` `[N·K][P]` (the hand state before each action).
+    pub fn with_proprio(mut self, proprio: &[&[Vec<f32>]]) -> Result<Self> {
+        let (b, t, _) = self.actions.dims3()?;
+        let p = proprio.first().and_then(|x| x.first()).map_or(0, Vec::len);
+        if proprio.len() != b || proprio.iter().any(|x| x.len() != t || x.iter().any(|r| r.len() != p)) {
+            candle_core::bail!("SkillBatch::with_proprio: every sample needs {t} rows of {p} values");
+        }
+        let v: Vec<f32> = proprio.iter().flat_map(|x| x.iter().flatten().copied()).collect();
+        self.proprio = Some(Tensor::from_vec(v, (b, t, p), self.actions.device())?);
+        Ok(self)
     }
 }
 
@@ -447,11 +599,17 @@ impl SkillModel {
         &self.cfg
     }
 
-    /// Actions `[B, K, A]` of skill z `[B, Z]` at states `[B, K, S]`.
-    pub fn decode_actions(&self, z: &Tensor, states: &Tensor) -> Result<Tensor> {
+    /// Actions `[B, K, A]` of skill z `[B, Z]` at states `[B, K, S]` (and proprioception
+    /// `[B, K, P]` for a decoder that takes it; see [`ActionDecoder::forward`] for `None`).
+    pub fn decode_actions(&self, z: &Tensor, states: &Tensor, proprio: Option<&Tensor>) -> Result<Tensor> {
         let (b, k, s) = states.dims3()?;
         let zz = z.unsqueeze(1)?.broadcast_as((b, k, z.dim(1)?))?.reshape((b * k, ()))?;
-        self.decoder.forward(&states.reshape((b * k, s))?, &zz)?.reshape((b, k, ()))
+        let steps: Vec<usize> = (0..b * k).map(|r| r % k).collect();
+        let p = match proprio {
+            Some(p) => Some(p.reshape((b * k, ()))?),
+            None => None,
+        };
+        self.decoder.forward(&states.reshape((b * k, s))?, &zz, &steps, p.as_ref())?.reshape((b, k, ()))
     }
 
     /// Posterior means `[B, N, Z]` of every skill of a batch.
@@ -493,7 +651,11 @@ impl SkillModel {
                 Some(r) => (&mu + (logvar.affine(0.5, 0.0)?.exp()? * normal_like(&mu, r)?)?)?,
                 None => mu.clone(),
             };
-            act.push((self.decode_actions(&z, &st)? - &a)?.sqr()?.sum_all()?);
+            let p = match &batch.proprio {
+                Some(p) => Some(p.narrow(1, i * k, k)?),
+                None => None,
+            };
+            act.push((self.decode_actions(&z, &st, p.as_ref())? - &a)?.sqr()?.sum_all()?);
             kl.push(kl_normal(&mu, &logvar)?);
             s = self.dynamics.forward(&s, &z)?;
             let target = batch.states.narrow(1, (i + 1) * k, 1)?.squeeze(1)?;

@@ -44,6 +44,11 @@ pub(crate) fn tiny(encoder: SkillEncoderKind) -> SkillConfig {
         kl_weight: 1e-4,
         state_mean: Vec::new(),
         state_std: Vec::new(),
+        phase: true,
+        state_noise: 0.0,
+        proprio_dim: 0,
+        proprio_mean: Vec::new(),
+        proprio_std: Vec::new(),
     }
 }
 
@@ -101,7 +106,7 @@ fn decoding_a_trajectorys_own_skill_embeddings_reproduces_its_actions() {
     let mut count = 0usize;
     for i in 0..5 {
         let st = b.states.narrow(1, i * k, k).unwrap();
-        let pred = model.decode_actions(&z.narrow(1, i, 1).unwrap().squeeze(1).unwrap(), &st).unwrap();
+        let pred = model.decode_actions(&z.narrow(1, i, 1).unwrap().squeeze(1).unwrap(), &st, None).unwrap();
         let want = b.actions.narrow(1, i * k, k).unwrap();
         let p: Vec<f32> = pred.flatten_all().unwrap().to_vec1().unwrap();
         let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
@@ -117,11 +122,123 @@ fn decoding_a_trajectorys_own_skill_embeddings_reproduces_its_actions() {
     assert!(rmse < 0.1 && rbase > 0.4, "rmse {rmse}, baseline {rbase}");
 }
 
+/// The teacher-forced action RMS error of decoding every skill's posterior mean at the batch's states.
+fn reconstruction_rmse(model: &SkillModel, b: &SkillBatch) -> f64 {
+    let z = model.embed(b).unwrap();
+    let k = model.config().horizon;
+    let n = b.actions.dim(1).unwrap() / k;
+    let (mut se, mut count) = (0f64, 0usize);
+    for i in 0..n {
+        let st = b.states.narrow(1, i * k, k).unwrap();
+        let p = b.proprio.as_ref().map(|p| p.narrow(1, i * k, k).unwrap());
+        let pred =
+            model.decode_actions(&z.narrow(1, i, 1).unwrap().squeeze(1).unwrap(), &st, p.as_ref()).unwrap();
+        let want = b.actions.narrow(1, i * k, k).unwrap();
+        let d = (pred - want).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        se += d.iter().map(|x| f64::from(x * x)).sum::<f64>();
+        count += d.len();
+    }
+    (se / count as f64).sqrt()
+}
+
+#[test]
+fn with_latents_held_over_several_steps_only_the_phase_input_reproduces_each_action() {
+    // The demonstrations store a frame every 5th step, so the scene latent is held over 5 steps:
+    // a decoder without the step within its skill gets one input for 5 different actions and can
+    // fit only their mean. With the one-hot step it reproduces the actions.
+    let (mut acts, states) = data(8, 1);
+    // A sawtooth within every 5-step hold (RMS 0.21): what only the step index can tell apart.
+    for t in &mut acts {
+        for (i, a) in t.iter_mut().enumerate() {
+            let saw = 0.3 * ((i % 5) as f32 - 2.0) / 2.0;
+            a.iter_mut().for_each(|x| *x = (*x + saw).clamp(-1.0, 1.0));
+        }
+    }
+    let held: Rows = states.iter().map(|t| (0..t.len()).map(|f| t[f / 5 * 5].clone()).collect()).collect();
+    let b = batch_of(&acts, &held);
+    let with = reconstruction_rmse(&train(tiny(SkillEncoderKind::Mlp), &b, 500).0, &b);
+    let without = reconstruction_rmse(
+        &train(SkillConfig { phase: false, ..tiny(SkillEncoderKind::Mlp) }, &b, 500).0,
+        &b,
+    );
+    std::println!("held latents: action RMS error {with} with the phase input, {without} without");
+    assert!(with < 0.1 && with < 0.6 * without, "with {with}, without {without}");
+}
+
+#[test]
+fn with_proprioception_the_decoder_follows_the_hand_state_the_latent_does_not_show() {
+    // Actions that answer the hand's state (a = −0.5·p, p a random walk the scene latents do not
+    // carry): a decoder with the proprioception input reproduces them, one without cannot.
+    let (acts, states) = data(8, 4);
+    let mut rng = Pcg32::new(9, 0);
+    let proprio: Vec<Vec<Vec<f32>>> = acts
+        .iter()
+        .map(|t| {
+            let mut p = [0.0f32; 3];
+            (0..t.len())
+                .map(|_| {
+                    p.iter_mut().for_each(|x| *x = (*x + 0.3 * rng.normal_f32()).clamp(-1.5, 1.5));
+                    p.to_vec()
+                })
+                .collect()
+        })
+        .collect();
+    let acts: Rows =
+        proprio.iter().map(|t| t.iter().map(|p| p.iter().map(|x| -0.5 * x).collect()).collect()).collect();
+    let rows: Vec<&[Vec<f32>]> = proprio.iter().map(Vec::as_slice).collect();
+    let b = batch_of(&acts, &states).with_proprio(&rows).unwrap();
+    let flat: Vec<&[f32]> = proprio.iter().flatten().map(Vec::as_slice).collect();
+    let (mean, std) = StateNorm::statistics(&flat);
+    let cfg =
+        SkillConfig { proprio_dim: 3, proprio_mean: mean, proprio_std: std, ..tiny(SkillEncoderKind::Mlp) };
+    let with = reconstruction_rmse(&train(cfg, &b, 500).0, &b);
+    let without = reconstruction_rmse(&train(tiny(SkillEncoderKind::Mlp), &b, 500).0, &b);
+    std::println!("hand-state actions: RMS error {with} with proprioception, {without} without");
+    assert!(with < 0.1 && with < 0.5 * without, "with {with}, without {without}");
+    // A proprioception of the wrong width is refused; none at all decodes at the training mean.
+    let vm = VarMap::new();
+    let cfg = SkillConfig {
+        proprio_dim: 3,
+        proprio_mean: alloc::vec![0.0; 3],
+        proprio_std: alloc::vec![1.0; 3],
+        ..tiny(SkillEncoderKind::Mlp)
+    };
+    let model =
+        SkillModel::new(cfg, checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu)).unwrap();
+    let s = Tensor::zeros((1, 7), DType::F32, &Device::Cpu).unwrap();
+    let z = Tensor::zeros((1, 8), DType::F32, &Device::Cpu).unwrap();
+    let p = Tensor::zeros((1, 3), DType::F32, &Device::Cpu).unwrap();
+    let wide = Tensor::zeros((1, 4), DType::F32, &Device::Cpu).unwrap();
+    assert!(model.decoder.forward(&s, &z, &[0], Some(&wide)).is_err());
+    let at_mean = model.decoder.forward(&s, &z, &[0], Some(&p)).unwrap().flatten_all().unwrap();
+    let unknown = model.decoder.forward(&s, &z, &[0], None).unwrap().flatten_all().unwrap();
+    assert_eq!(at_mean.to_vec1::<f32>().unwrap(), unknown.to_vec1::<f32>().unwrap());
+    // Statistics that do not fit proprio_dim are refused.
+    let bad =
+        SkillConfig { proprio_dim: 3, proprio_mean: alloc::vec![0.0; 2], ..tiny(SkillEncoderKind::Mlp) };
+    assert!(SkillModel::new(bad, checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu)).is_err());
+}
+
+#[test]
+fn the_phase_input_is_checked() {
+    let vm = VarMap::new();
+    let model = SkillModel::new(
+        tiny(SkillEncoderKind::Mlp),
+        checkpoint::seeded_var_builder(&vm, 4, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let s = Tensor::zeros((2, 7), DType::F32, &Device::Cpu).unwrap();
+    let z = Tensor::zeros((2, 8), DType::F32, &Device::Cpu).unwrap();
+    assert!(model.decoder.forward(&s, &z, &[0, 9], None).is_ok());
+    assert!(model.decoder.forward(&s, &z, &[0], None).is_err(), "one step for two rows");
+    assert!(model.decoder.forward(&s, &z, &[0, 10], None).is_err(), "step K");
+}
+
 #[test]
 fn lstm_skill_encoder_trains_and_dynamics_loss_falls() {
     let (acts, states) = data(4, 2);
     let b = batch_of(&acts, &states);
-    let (model, curve) = train(tiny(SkillEncoderKind::Lstm), &b, 150);
+    let (model, curve) = train(tiny(SkillEncoderKind::Lstm), &b, 300);
     let first = curve[0];
     let last = *curve.last().unwrap();
     assert!(last < 0.3 * first, "loss {first} → {last}");
@@ -182,8 +299,8 @@ fn standardised_latents_make_the_model_blind_to_the_latents_scale_and_offset() {
     let z = plain.embed(&b).unwrap().narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
     let st = |x: &SkillBatch| x.states.narrow(1, 0, 10).unwrap();
     close(
-        &normed.decode_actions(&z, &st(&bs)).unwrap(),
-        &plain.decode_actions(&z, &st(&b)).unwrap(),
+        &normed.decode_actions(&z, &st(&bs), None).unwrap(),
+        &plain.decode_actions(&z, &st(&b), None).unwrap(),
         "actions",
     );
     let s0 = |x: &SkillBatch| x.states.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();

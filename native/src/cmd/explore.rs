@@ -162,32 +162,37 @@ fn originals_of(dir: &Path, kind: TaskKind) -> Result<Vec<PathBuf>> {
     Ok(eval::demonstrations(dir, kind)?.into_iter().map(|d| d.0).collect())
 }
 
-/// The default ε: the median nearest-other-demonstration distance between final shapes (same
-/// variant; 2,000-point subsamples).
-fn default_epsilon(files: &[PathBuf]) -> Result<f64> {
-    let t: Vec<_> = files.iter().map(|f| traj::read(f)).collect::<Result<_>>()?;
+/// How the default ε is measured (the text `explore.json` records beside the value).
+const EPSILON_BASIS: &str =
+    "median Sinkhorn distance between a demonstration's final shape and an augmented copy \
+     of it (translation and rotation drawn as the goals are; 2,000-point subsamples): an accepted trajectory \
+     reaches its augmented goal closer than the typical demonstration is to it";
+
+/// The default ε: the median, over the demonstrations, of the Sinkhorn distance between a final
+/// shape and a copy of it moved as an exploration goal is (uniform translation in ±`translate`
+/// on x and z, rotation in ±`rotate` about y; seeded). A trajectory accepted under it reaches an
+/// augmented goal closer than a demonstration left as it is would: it adds to the dataset what the
+/// demonstrations do not already hold. (The median nearest-other-demonstration distance, 0.0072 on
+/// Folding, was the first choice: below what any plan toward a moved goal reached — 0.04–0.06
+/// measured — it accepted nothing.)
+fn default_epsilon(files: &[PathBuf], translate: f32, rotate: f32, seed: u64) -> Result<f64> {
     let sp = dexdeform_core::metric::sinkhorn::SinkhornParams::default();
-    let mut nn = Vec::new();
-    for (i, a) in t.iter().enumerate() {
-        let mut best = f64::INFINITY;
-        for (j, b) in t.iter().enumerate() {
-            if i != j && a.meta.variant == b.meta.variant {
-                let d = dexdeform_core::metric::sinkhorn::score_against(
-                    &a.final_state.x,
-                    &b.final_state.x,
-                    2000,
-                    &sp,
-                )?;
-                best = best.min(d);
-            }
-        }
-        if best.is_finite() {
-            nn.push(best);
-        }
+    let mut rng = Pcg32::new(seed, 0xe5);
+    let mut d = Vec::new();
+    for f in files {
+        let t = traj::read(f)?;
+        let (tx, tz) = (rng.range_f32(-translate, translate), rng.range_f32(-translate, translate));
+        let angle = rng.range_f32(-rotate, rotate);
+        let moved = goals::augment(&t.final_state.x, tx, tz, angle);
+        d.push(dexdeform_core::metric::sinkhorn::score_against(&t.final_state.x, &moved, 2000, &sp)?);
     }
-    anyhow::ensure!(!nn.is_empty(), "the default ε needs two demonstrations of one variant; pass --epsilon");
-    nn.sort_by(f64::total_cmp);
-    Ok(nn[nn.len() / 2])
+    anyhow::ensure!(!d.is_empty(), "the default ε needs a demonstration; pass --epsilon");
+    anyhow::ensure!(
+        d.iter().any(|&x| x > 0.0),
+        "the default ε is 0 (--translate and --rotate are 0: goals are the demonstrations' own shapes); pass --epsilon"
+    );
+    d.sort_by(f64::total_cmp);
+    Ok(d[d.len() / 2])
 }
 
 fn skill_steps(run: &Path) -> Result<u64> {
@@ -303,12 +308,7 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
         let files = originals_of(&src, kind)?;
         let (epsilon, basis) = match a.epsilon {
             Some(e) => (e, "--epsilon".to_string()),
-            None => (
-                default_epsilon(&files)?,
-                "median nearest-other-demonstration Sinkhorn distance between final shapes (same variant, \
-                 2,000-point subsamples)"
-                    .to_string(),
-            ),
+            None => (default_epsilon(&files, a.translate, a.rotate, a.seed)?, EPSILON_BASIS.to_string()),
         };
         copy_run(&a.model, &model_dir)?;
         let mut originals = Vec::new();

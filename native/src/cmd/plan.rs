@@ -13,7 +13,9 @@ use dexdeform_core::io::trajectory::{Recorder, Source};
 use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint;
 use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
-use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary};
+use dexdeform_core::plan::{
+    closed_loop, execute_sequence, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary,
+};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
 use dexdeform_core::task::{Env, EnvParams};
@@ -53,6 +55,11 @@ pub struct Args {
     /// Output trajectory `.npz`.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Diagnostic: instead of planning, execute training episode N's recorded skills from the run's
+    /// library (decoded as the planner decodes a chosen candidate): how closely the skill model
+    /// reproduces that demonstration, the ceiling of plans made of recorded skills.
+    #[arg(long, value_name = "N")]
+    pub replay_library: Option<usize>,
 }
 
 /// The planner's settings, shared by `dexdeform plan` and `dexdeform bench plan`. The defaults are
@@ -218,8 +225,10 @@ pub fn run(a: Args) -> Result<()> {
     let mut rng = Pcg32::new(a.seed, 1);
     let goal: Vec<[f32; 3]> =
         (0..a.planner.goal_points).map(|_| goal_all[rng.below(goal_all.len() as u32) as usize]).collect();
-    env.set_goal(Some(goal_all))?;
+    env.set_goal(Some(goal_all.clone()))?;
     let d0 = env.score()?;
+    // Scored at the end only: with a goal set, every step would pay a full Sinkhorn score.
+    env.set_goal(None)?;
     let cfg = a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, a.steps);
     let planner = Planner { vae: &vae, occupancy: &perc.decoder, skill: &skill };
     let oc = crate::cmd::train::occupancy_config();
@@ -230,11 +239,25 @@ pub fn run(a: Args) -> Result<()> {
     let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let pb = crate::util::progress(total as u64, "plan");
     let library = load_library(&a.model)?;
-    let rounds =
-        closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut |e, act| {
-            rec.record(e, act);
-            pb.inc(1);
-        })?;
+    let mut on_step = |e: &Env<64>, act: &[f32]| {
+        rec.record(e, act);
+        pb.inc(1);
+    };
+    let rounds = match a.replay_library {
+        Some(n) => {
+            let zs = library.episodes.get(n).with_context(|| {
+                format!(
+                    "--replay-library {n}: {} holds {} episodes",
+                    a.model.join(LIBRARY_FILE).display(),
+                    library.episodes.len()
+                )
+            })?;
+            replay_diagnostics(&a, n, zs, &env, &perc, &planner, &oc, &cfg)?;
+            execute_sequence(&mut env, &perc.encoder, &planner, zs, &oc, &cfg, &mut on_step)?;
+            Vec::new()
+        }
+        None => closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut on_step)?,
+    };
     pb.finish_and_clear();
     let mut t = rec.finish(&env);
     t.meta.parameters = serde_json::json!({
@@ -242,8 +265,10 @@ pub fn run(a: Args) -> Result<()> {
         "goal": a.goal.display().to_string(),
         "closed_loop": cfg,
         "rounds": rounds,
+        "replay_library": a.replay_library,
     });
     crate::cmd::traj::write(&a.output, &t)?;
+    env.set_goal(Some(goal_all))?;
     let dt = env.score()?;
     println!(
         "plan: {} rounds, {} steps; score d0 {d0:.4} → dT {dt:.4}, normalized improvement {:.3}; \
@@ -252,6 +277,96 @@ pub fn run(a: Args) -> Result<()> {
         env.step_index(),
         NormalizedImprovement::new(d0, dt).value(),
         a.output.display()
+    );
+    Ok(())
+}
+
+/// Before a `--replay-library N` rollout: the decoder's teacher-forced action error on episode
+/// `n` (its recorded skills decoded at the training latents of its frames, when the run's latents
+/// cache is present and `--goal` is that episode's trajectory) and the planner's view of the first
+/// scene against the cached one (standardised latent distance; action change of skill 0).
+#[allow(clippy::too_many_arguments)]
+fn replay_diagnostics(
+    a: &Args,
+    n: usize,
+    zs: &[Vec<f32>],
+    env: &Env<64>,
+    perc: &ScenePerception,
+    planner: &Planner<'_>,
+    oc: &dexdeform_core::perception::data::OccupancyConfig,
+    cfg: &ClosedLoopConfig,
+) -> Result<()> {
+    use candle_core::Tensor;
+    let dev = Device::Cpu;
+    let cache = std::fs::read_dir(&a.model)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.file_name().is_some_and(|f| f.to_string_lossy().starts_with("latents-")));
+    let Some(cache) = cache else {
+        eprintln!("replay: no latents cache in {}: teacher-forced error skipped", a.model.display());
+        return Ok(());
+    };
+    let lat = learn::load_tensors(&cache)?;
+    let Some(lat) = lat.get(&format!("traj{n}")) else { return Ok(()) };
+    let lat = lat.to_vec2::<f32>()?;
+    let t = learn::read_trajectory(&a.goal, None, 0)?;
+    let hold = t.frame_of_step();
+    let sc = planner.skill.config();
+    let (k, sd) = (sc.horizon, sc.state_dim);
+    let std = if sc.state_std.is_empty() { vec![1.0; sd] } else { sc.state_std.clone() };
+    let (mut se, mut cnt) = (0.0f64, 0usize);
+    for (i, z) in zs.iter().enumerate() {
+        if (i + 1) * k > t.actions.len() {
+            break;
+        }
+        let sts: Vec<f32> = (i * k..(i + 1) * k).flat_map(|s| lat[hold[s]].iter().copied()).collect();
+        let st = Tensor::from_vec(sts, (1, k, sd), &dev)?;
+        let zt = Tensor::from_slice(z, (1, z.len()), &dev)?;
+        let p = if planner.skill.decoder.takes_proprio() && t.proprio.len() > (i + 1) * k {
+            let v: Vec<f32> = t.proprio[i * k..(i + 1) * k].iter().flatten().copied().collect();
+            Some(Tensor::from_vec(v, (1, k, sc.proprio_dim), &dev)?)
+        } else {
+            None
+        };
+        let acts = planner.skill.decode_actions(&zt, &st, p.as_ref())?.squeeze(0)?.to_vec2::<f32>()?;
+        for (s, row) in acts.iter().enumerate() {
+            for (x, y) in row.iter().zip(&t.actions[i * k + s]) {
+                se += f64::from(x - y).powi(2);
+                cnt += 1;
+            }
+        }
+    }
+    let s_obs = dexdeform_core::plan::scene_latent(
+        env,
+        &perc.encoder,
+        planner.vae,
+        oc,
+        cfg.hand_points,
+        cfg.plan.seed,
+    )?;
+    let s_obs_v = s_obs.squeeze(0)?.to_vec1::<f32>()?;
+    let dist: f64 =
+        s_obs_v.iter().zip(&lat[0]).zip(&std).map(|((x, y), s)| f64::from((x - y) / s).powi(2)).sum::<f64>()
+            / sd as f64;
+    let z0 = Tensor::from_slice(&zs[0], (1, zs[0].len()), &dev)?;
+    let s_cached = Tensor::from_slice(&lat[0], (1, sd), &dev)?;
+    let p0 = dexdeform_core::skill::proprioception(env.hands());
+    let p0 = planner.skill.decoder.takes_proprio().then(|| Tensor::from_vec(p0.clone(), (1, p0.len()), &dev));
+    let p0 = p0.transpose()?;
+    let a_obs =
+        planner.skill.decoder.forward(&s_obs, &z0, &[0], p0.as_ref())?.squeeze(0)?.to_vec1::<f32>()?;
+    let a_cached =
+        planner.skill.decoder.forward(&s_cached, &z0, &[0], p0.as_ref())?.squeeze(0)?.to_vec1::<f32>()?;
+    let da: f64 =
+        a_obs.iter().zip(&a_cached).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>() / a_obs.len() as f64;
+    let ra: f64 = t.actions[0].iter().map(|x| f64::from(*x).powi(2)).sum::<f64>() / a_obs.len() as f64;
+    eprintln!(
+        "replay {n}: teacher-forced action rms error {:.4} over {cnt} values; first scene: \
+         standardised latent rms distance {:.3} from the cached one, skill-0 action change rms {:.4} \
+         (recorded first action rms {:.4})",
+        (se / cnt.max(1) as f64).sqrt(),
+        dist.sqrt(),
+        da.sqrt(),
+        ra.sqrt()
     );
     Ok(())
 }

@@ -469,6 +469,27 @@ fn skill(a: Args) -> Result<()> {
         // fine-tuning: the stage config stores them).
         let rows: Vec<&[f32]> = tr.iter().flat_map(|&t| lat[t].iter().map(Vec::as_slice)).collect();
         (cfg.state_mean, cfg.state_std) = dexdeform_core::skill::StateNorm::statistics(&rows);
+        // Proprioception when every trajectory records its hand states (see `proprio_dim`).
+        if trajs.iter().all(|(_, t)| !t.proprio.is_empty()) {
+            let rows: Vec<&[f32]> =
+                tr.iter().flat_map(|&t| trajs[t].1.proprio.iter().map(Vec::as_slice)).collect();
+            let (mean, std) = dexdeform_core::skill::StateNorm::statistics(&rows);
+            cfg.proprio_dim = mean.len();
+            cfg.proprio_mean = mean;
+            cfg.proprio_std = std.iter().map(|s| s.max(dexdeform_core::skill::PROPRIO_STD_FLOOR)).collect();
+        }
+    }
+    if cfg.proprio_dim > 0 {
+        if let Some((p, t)) =
+            trajs.iter().find(|(_, t)| t.proprio.first().map_or(0, Vec::len) != cfg.proprio_dim)
+        {
+            bail!(
+                "{}: {} proprioception values per step, the skill model takes {}",
+                p.display(),
+                t.proprio.first().map_or(0, Vec::len),
+                cfg.proprio_dim
+            );
+        }
     }
     record(&a, "skill", serde_json::to_value(&cfg)?, iters, bs, a.lr.unwrap_or(LR))?;
     let vm = VarMap::new();
@@ -480,7 +501,12 @@ fn skill(a: Args) -> Result<()> {
             .map(|&(t, s)| (s..=s + window).map(|k| lat[t][hold[t][k]].clone()).collect())
             .collect();
         let sts: Vec<&[Vec<f32>]> = sts.iter().map(Vec::as_slice).collect();
-        Ok(SkillBatch::new(&acts, &sts, &dev)?)
+        let b = SkillBatch::new(&acts, &sts, &dev)?;
+        if model.config().proprio_dim == 0 {
+            return Ok(b);
+        }
+        let p: Vec<&[Vec<f32>]> = ids.iter().map(|&(t, s)| &trajs[t].1.proprio[s..s + window]).collect();
+        Ok(b.with_proprio(&p)?)
     };
     let mut step_fn = |opt: &mut Adam, step: u64| -> Result<f32> {
         let mut rng = Pcg32::new(a.seed, 100 + step);
@@ -490,7 +516,16 @@ fn skill(a: Args) -> Result<()> {
                 (t, starts[t][rng.below(starts[t].len() as u32) as usize])
             })
             .collect();
-        let l = model.loss(&sample(&ids)?, Some(&mut rng))?;
+        let mut batch = sample(&ids)?;
+        let noise = model.config().state_noise;
+        if noise > 0.0 && !model.config().state_std.is_empty() {
+            // The observation noise the planner's re-encoded scenes carry (see `state_noise`).
+            let (b, t, sd) = batch.states.dims3()?;
+            let std = &model.config().state_std;
+            let n: Vec<f32> = (0..b * t * sd).map(|i| noise * std[i % sd] * rng.normal_f32()).collect();
+            batch.states = (&batch.states + Tensor::from_vec(n, (b, t, sd), &dev)?)?;
+        }
+        let l = model.loss(&batch, Some(&mut rng))?;
         opt.step(&l.total.backward()?)?;
         Ok(l.total.to_scalar()?)
     };

@@ -31,7 +31,7 @@ pub fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
 pub const HAND_POINTS_PER_HAND: usize = 512;
 
 /// Bump when the conversion of recorded trajectories changes (invalidates the caches).
-const CONVERSION_VERSION: u32 = 1;
+const CONVERSION_VERSION: u32 = 2; // 2: with the hands' proprioception
 
 /// Read one trajectory file as learning data. The project's recorded trajectories (`.npz` with a
 /// `meta` array, what `dexdeform demos` writes) are converted with forward kinematics

@@ -130,6 +130,7 @@ pub fn run(a: Args) -> Result<()> {
         let batch = SkillBatch {
             actions: Tensor::from_vec(acts, (b, nk, a.act_dim), &dev)?,
             states: Tensor::from_vec(sts, (b, nk + 1, sc.state_dim), &dev)?,
+            proprio: None,
         };
         let shapes = serde_json::json!({"actions": batch.actions.dims(), "states": batch.states.dims(),
             "latent": sc.latent_dim, "encoder": kind, "lstm": sc.lstm, "step_mlp": sc.step_mlp,

@@ -256,23 +256,29 @@ fn exploration_accepts_below_epsilon_grows_the_dataset_by_exactly_those_and_resu
 }
 
 #[test]
-fn the_default_epsilon_is_the_median_nearest_demonstration_distance() {
+fn the_default_epsilon_is_the_median_distance_of_a_demonstration_to_its_moved_copy() {
     let f = fixture();
-    let mut v: Vec<PathBuf> = (0..3).map(|i| f.data.join(format!("folding_front_{i:04}.npz"))).collect();
-    let eps = default_epsilon(&v).unwrap();
+    let v: Vec<PathBuf> = (0..3).map(|i| f.data.join(format!("folding_front_{i:04}.npz"))).collect();
+    let eps = default_epsilon(&v, 0.03, 0.3, 5).unwrap();
     assert!(eps.is_finite() && eps > 0.0, "{eps}");
-    // The median of three nearest-neighbour distances is one of them.
-    let t: Vec<_> = v.iter().map(|p| traj::read(p).unwrap()).collect();
+    // The median of the three distances, each between a final shape and its copy moved by the
+    // seeded draws (in the order the function draws them).
     let sp = dexdeform_core::metric::sinkhorn::SinkhornParams::default();
-    let d = |i: usize, j: usize| {
-        dexdeform_core::metric::sinkhorn::score_against(&t[i].final_state.x, &t[j].final_state.x, 2000, &sp)
-            .unwrap()
-    };
-    let nn: Vec<f64> =
-        (0..3).map(|i| (0..3).filter(|&j| j != i).map(|j| d(i, j)).fold(f64::INFINITY, f64::min)).collect();
-    assert!(nn.contains(&eps), "{eps} not among {nn:?}");
-    v.truncate(1);
-    let e = default_epsilon(&v).unwrap_err().to_string();
+    let mut rng = Pcg32::new(5, 0xe5);
+    let mut d: Vec<f64> = v
+        .iter()
+        .map(|p| {
+            let x = traj::read(p).unwrap().final_state.x;
+            let (tx, tz) = (rng.range_f32(-0.03, 0.03), rng.range_f32(-0.03, 0.03));
+            let moved = goals::augment(&x, tx, tz, rng.range_f32(-0.3, 0.3));
+            dexdeform_core::metric::sinkhorn::score_against(&x, &moved, 2000, &sp).unwrap()
+        })
+        .collect();
+    d.sort_by(f64::total_cmp);
+    assert_eq!(eps, d[1]);
+    // Larger moves, a larger ε; none at all is refused (the goals would be the shapes themselves).
+    assert!(default_epsilon(&v, 0.1, 1.0, 5).unwrap() > eps);
+    let e = default_epsilon(&v, 0.0, 0.0, 5).unwrap_err().to_string();
     assert!(e.contains("--epsilon"), "{e}");
 }
 
