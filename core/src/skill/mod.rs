@@ -193,24 +193,26 @@ impl StateNorm {
         if cfg.state_mean.is_empty() && cfg.state_std.is_empty() {
             return Ok(None);
         }
-        let s = cfg.state_dim;
-        if cfg.state_mean.len() != s || cfg.state_std.len() != s {
+        Self::checked(&cfg.state_mean, &cfg.state_std, cfg.state_dim, "state", dev).map(Some)
+    }
+
+    /// `mean` and `std` of `n` values each (the config fields `{what}_mean` / `{what}_std`):
+    /// finite, deviations positive.
+    fn checked(mean: &[f32], std: &[f32], n: usize, what: &str, dev: &candle_core::Device) -> Result<Self> {
+        if mean.len() != n || std.len() != n {
             candle_core::bail!(
-                "skill config: state_mean has {} and state_std {} values, the latent {s}",
-                cfg.state_mean.len(),
-                cfg.state_std.len()
+                "skill config: {what}_mean has {} and {what}_std {} values, expected {n}",
+                mean.len(),
+                std.len()
             );
         }
-        if let Some((i, v)) = cfg.state_std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
-            candle_core::bail!("skill config: state_std[{i}] = {v} (must be finite and positive)");
+        if let Some((i, v)) = std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
+            candle_core::bail!("skill config: {what}_std[{i}] = {v} (must be finite and positive)");
         }
-        if let Some((i, v)) = cfg.state_mean.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            candle_core::bail!("skill config: state_mean[{i}] = {v} (must be finite)");
+        if let Some((i, v)) = mean.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            candle_core::bail!("skill config: {what}_mean[{i}] = {v} (must be finite)");
         }
-        Ok(Some(Self {
-            mean: Tensor::from_slice(&cfg.state_mean, (1, s), dev)?,
-            std: Tensor::from_slice(&cfg.state_std, (1, s), dev)?,
-        }))
+        Ok(Self { mean: Tensor::from_slice(mean, (1, n), dev)?, std: Tensor::from_slice(std, (1, n), dev)? })
     }
 
     /// The mean and standard deviation of `rows` `[F][S]` per dimension (a floor of 1e-3 on the
@@ -413,26 +415,9 @@ impl ActionDecoder {
     /// Build under `vb`.
     pub fn new(cfg: &SkillConfig, vb: VarBuilder) -> Result<Self> {
         let phase = cfg.phase.then_some(cfg.horizon);
-        let proprio = if cfg.proprio_dim == 0 {
-            None
-        } else {
-            let p = cfg.proprio_dim;
-            if cfg.proprio_mean.len() != p || cfg.proprio_std.len() != p {
-                candle_core::bail!(
-                    "skill config: proprio_dim {p} with {} means and {} deviations",
-                    cfg.proprio_mean.len(),
-                    cfg.proprio_std.len()
-                );
-            }
-            if let Some((i, v)) =
-                cfg.proprio_std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0))
-            {
-                candle_core::bail!("skill config: proprio_std[{i}] = {v} (must be finite and positive)");
-            }
-            Some(StateNorm {
-                mean: Tensor::from_slice(&cfg.proprio_mean, (1, p), vb.device())?,
-                std: Tensor::from_slice(&cfg.proprio_std, (1, p), vb.device())?,
-            })
+        let proprio = match cfg.proprio_dim {
+            0 => None,
+            p => Some(StateNorm::checked(&cfg.proprio_mean, &cfg.proprio_std, p, "proprio", vb.device())?),
         };
         let mut sizes = alloc::vec![cfg.state_dim + cfg.latent_dim + phase.unwrap_or(0) + cfg.proprio_dim];
         sizes.extend(&cfg.decoder_hidden);

@@ -308,7 +308,10 @@ fn replay_diagnostics(
     let lat = learn::load_tensors(&cache)?;
     let Some(lat) = lat.get(&format!("traj{n}")) else { return Ok(()) };
     let lat = lat.to_vec2::<f32>()?;
-    let t = learn::read_trajectory(&a.goal, None, 0)?;
+    let Ok(t) = learn::read_trajectory(&a.goal, None, 0) else {
+        eprintln!("replay: --goal {} is not a trajectory: teacher-forced error skipped", a.goal.display());
+        return Ok(());
+    };
     let hold = t.frame_of_step();
     let sc = planner.skill.config();
     let (k, sd) = (sc.horizon, sc.state_dim);
