@@ -576,7 +576,8 @@ fn execute_skills<const N: usize>(
             let z = Tensor::from_slice(&zs[i / k], (1, zs[i / k].len()), dev).map_err(model)?;
             let p = if planner.skill.decoder.takes_proprio() {
                 let p = crate::skill::proprioception(env.hands());
-                Some(Tensor::from_vec(p.clone(), (1, p.len()), dev).map_err(model)?)
+                let n = p.len();
+                Some(Tensor::from_vec(p, (1, n), dev).map_err(model)?)
             } else {
                 None
             };

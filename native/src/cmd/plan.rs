@@ -352,9 +352,14 @@ fn replay_diagnostics(
             / sd as f64;
     let z0 = Tensor::from_slice(&zs[0], (1, zs[0].len()), &dev)?;
     let s_cached = Tensor::from_slice(&lat[0], (1, sd), &dev)?;
-    let p0 = dexdeform_core::skill::proprioception(env.hands());
-    let p0 = planner.skill.decoder.takes_proprio().then(|| Tensor::from_vec(p0.clone(), (1, p0.len()), &dev));
-    let p0 = p0.transpose()?;
+    let p0 = match planner.skill.decoder.takes_proprio() {
+        true => Some(Tensor::from_vec(
+            dexdeform_core::skill::proprioception(env.hands()),
+            (1, sc.proprio_dim),
+            &dev,
+        )?),
+        false => None,
+    };
     let a_obs =
         planner.skill.decoder.forward(&s_obs, &z0, &[0], p0.as_ref())?.squeeze(0)?.to_vec1::<f32>()?;
     let a_cached =
