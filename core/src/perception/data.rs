@@ -96,6 +96,18 @@ fn points3(t: &Tensor, what: &str, key: &'static str) -> Result<Vec<Vec<[f32; 3]
     Ok(out)
 }
 
+/// Every value of `rows` (array `key` of `what`) is finite.
+fn all_finite(rows: &[Vec<f32>], key: &'static str, what: &str) -> Result<(), DataError> {
+    if rows.iter().flatten().any(|a| !a.is_finite()) {
+        return Err(DataError::Invalid {
+            what: what.to_string(),
+            key,
+            problem: "has non-finite values".into(),
+        });
+    }
+    Ok(())
+}
+
 fn check_frame_steps(steps: &[usize], frames: usize, t: usize, what: &str) -> Result<(), DataError> {
     let bad = |problem: String| DataError::Invalid { what: what.to_string(), key: "frame_steps", problem };
     if steps.len() != frames {
@@ -167,13 +179,7 @@ impl Trajectory {
             }
         };
         check_frame_steps(&frame_steps, particles.len(), actions.len(), what)?;
-        if actions.iter().flatten().any(|a| !a.is_finite()) {
-            return Err(DataError::Invalid {
-                what: what.to_string(),
-                key: "actions",
-                problem: "has non-finite values".into(),
-            });
-        }
+        all_finite(&actions, "actions", what)?;
         let proprio: Vec<Vec<f32>> = match map.get("proprio") {
             Some(t) => t.to_dtype(DType::F32).and_then(|t| t.to_vec2()).map_err(cand)?,
             None => Vec::new(),
@@ -189,13 +195,7 @@ impl Trajectory {
                 ),
             });
         }
-        if proprio.iter().flatten().any(|a| !a.is_finite()) {
-            return Err(DataError::Invalid {
-                what: what.to_string(),
-                key: "proprio",
-                problem: "has non-finite values".into(),
-            });
-        }
+        all_finite(&proprio, "proprio", what)?;
         Ok(Self { particles, objects, hand_points, frame_steps, actions, proprio })
     }
 
@@ -819,6 +819,14 @@ mod tests {
         short.proprio.pop();
         let e = Trajectory::from_npz(&short.to_npz(), "short.npz").unwrap_err().to_string();
         assert!(e.contains("proprio") && e.contains("short.npz"), "{e}");
+        let mut nan = t.clone();
+        nan.proprio[4][2] = f32::NAN;
+        let e = Trajectory::from_npz(&nan.to_npz(), "nan.npz").unwrap_err().to_string();
+        assert!(e.contains("proprio") && e.contains("non-finite"), "{e}");
+        let mut nan = t.clone();
+        nan.actions[3][0] = f32::INFINITY;
+        let e = Trajectory::from_npz(&nan.to_npz(), "nan.npz").unwrap_err().to_string();
+        assert!(e.contains("actions") && e.contains("non-finite"), "{e}");
         // A file whose collider poses disagree with its joint angles is refused, naming the array.
         let mut bad = rec.clone();
         bad.collider_poses[5][0][0] += 0.01;
