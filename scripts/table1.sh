@@ -26,6 +26,17 @@ REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
 REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
 PARTICLES=${PARTICLES:-0}
 METHODS=${METHODS:-trajopt,bc,nn-trajopt,skill-only,dexdeform}
+# The planner of Skill-Only, DexDeform and the exploration: one plan per episode over the whole
+# horizon, each of the J candidates (recorded skill sequences of the library, one N(0, I) draw)
+# simulated to the end and the nearest to the goal executed, as the released planner chooses among
+# its candidates by simulating them; PLAN_ITERATIONS Adam iterations on the latent objective first
+# (0: the latent objective only ranks the library, since Adam on it moves the skills where the
+# decoder no longer reproduces recorded motion; docs/results.md). WHOLE_HORIZON=0: re-plan every
+# `--execute` skills as before.
+WHOLE_HORIZON=${WHOLE_HORIZON:-1}
+PLAN_ITERATIONS=${PLAN_ITERATIONS:-0}
+planner=(--plan-iterations "$PLAN_ITERATIONS")
+[ "$WHOLE_HORIZON" = 1 ] && planner+=(--whole-horizon)
 
 cargo build --release -p dexdeform
 bin=target/release/dexdeform
@@ -33,7 +44,7 @@ for task in "${TASKS[@]}"; do
   echo "==== $task ($(date -u +%H:%M) UTC)"
   "$bin" pipeline --output "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
     --particles "$PARTICLES" --train-iterations "$TRAIN_ITERS" --skill-iterations "$SKILL_ITERS" --rounds "$ROUNDS" \
-    --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS" \
+    --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS" "${planner[@]}" \
     ${GOALS_PER_ROUND:+--goals-per-round "$GOALS_PER_ROUND"}
   # The task's models, for the browser and for planning without training.
   mkdir -p "models/$task"

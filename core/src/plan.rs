@@ -387,6 +387,14 @@ pub struct ClosedLoopConfig {
     /// candidate from N(0, I)); default true.
     #[serde(default)]
     pub library: bool,
+    /// Plan the whole episode at once: one plan, at the first step, of as many skills as fill the
+    /// steps left (⌈steps / K⌉, replacing `plan.skills` and `execute`), all executed; with
+    /// `select_skills` > 0 every candidate is simulated over all of them and the one ending nearest
+    /// the goal is executed. Cheaper than re-planning after every skill (J episodes simulated per
+    /// plan instead of J per skill); the scene is still re-encoded every `observe_every` steps while
+    /// the skills run. Default false.
+    #[serde(default)]
+    pub whole_horizon: bool,
 }
 
 /// Points per cloud when scoring candidates' simulated outcomes (a selection, not the reported score).
@@ -406,6 +414,7 @@ impl ClosedLoopConfig {
             select_skills: PlanConfig::released().skills,
             observe_every: 1,
             library: false,
+            whole_horizon: false,
         }
     }
 }
@@ -469,7 +478,8 @@ pub struct Round {
     /// Adam iterations the plan ran.
     pub iterations: usize,
     /// The executed sequence's index in the pool: the J optimised candidates, then the
-    /// library-started candidates as drawn (in `library` order).
+    /// library-started candidates as drawn (in `library` order) that optimisation changed; an
+    /// unchanged one (0 iterations) is in the pool once.
     #[serde(default)]
     pub chosen: usize,
     /// Simulated Sinkhorn distance to the goal of every pool entry (empty: chosen by the objective).
@@ -638,7 +648,6 @@ pub fn closed_loop<const N: usize>(
     cfg.validate()?;
     let end = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let k = planner.skill.config().horizon;
-    let execute = cfg.execute.clamp(1, cfg.plan.skills.max(1));
     let frozen = planner.frozen();
     let fast = frozen.planner();
     let prepared = PlanGoal::new(planner, goal, cfg.plan.candidates, &Device::Cpu)
@@ -651,6 +660,12 @@ pub fn closed_loop<const N: usize>(
         let seed = cfg.plan.seed.wrapping_add(rounds.len() as u64);
         let s0 = scene_latent(env, encoder, planner.vae, oc, cfg.hand_points, seed).map_err(model)?;
         let mut pc = PlanConfig { seed, ..cfg.plan };
+        let (execute, select) = if cfg.whole_horizon {
+            pc.skills = (end - step).div_ceil(k.max(1)).clamp(1, MAX_PLAN_COUNT);
+            (pc.skills, if cfg.select_skills > 0 { pc.skills } else { 0 })
+        } else {
+            (cfg.execute.clamp(1, pc.skills.max(1)), cfg.select_skills.min(pc.skills))
+        };
         if !warm.is_empty() {
             pc.iterations = cfg.replan_iterations.unwrap_or(cfg.plan.iterations);
         }
@@ -698,16 +713,21 @@ pub fn closed_loop<const N: usize>(
             .map(|(c, (&i, &l))| (c.as_slice(), i, l))
             .collect();
         for j in first_library..starts.len() {
+            // A start the optimiser left unchanged (0 iterations, or a converged candidate) is
+            // already in the pool: simulating it twice would choose the same sequence at twice the cost.
+            if pool.iter().any(|p| p.0 == plan.start[j].as_slice()) {
+                continue;
+            }
             pool.push((plan.start[j].as_slice(), plan.initial[j], plan.initial[j]));
         }
         let mut selection = Vec::new();
-        let chosen = if cfg.select_skills > 0 && pool.len() > 1 {
+        let chosen = if select > 0 && pool.len() > 1 {
             // The env's own goal (if any) is set aside: its per-step reward would cost a Sinkhorn
             // score on every simulated step.
             let own_goal = env.goal().map(<[_]>::to_vec);
             env.set_goal(None)?;
             let saved = env.get_state();
-            let n = (cfg.select_skills.min(pc.skills) * k).min(end - step);
+            let n = (select * k).min(end - step);
             for (zs, _, _) in &pool {
                 env.set_state(&saved)?;
                 execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, &mut |_, _| {})?;
@@ -1127,6 +1147,11 @@ mod tests {
         .unwrap();
         assert_eq!(now, min, "executing the chosen candidate reproduces its simulated outcome");
         assert_eq!(acts.len(), 10);
+        // Without optimisation the library start is already candidate 0: simulated once, not twice.
+        let c0 = ClosedLoopConfig { plan: PlanConfig { iterations: 0, ..cfg.plan }, ..cfg };
+        let mut env0 = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+        let r0 = closed_loop(&mut env0, &enc, &planner, &goal, &oc, &c0, &lib, &mut |_, _| {}).unwrap();
+        assert_eq!(r0[0].selection.len(), 3, "{:?}", r0[0].selection);
         // Re-encoding mid-skill changes the decoded actions (chosen by the objective in both, so the
         // same candidate): the first 5 steps decode at the same latent, the next 5 do not.
         let run = |observe_every: usize| {
@@ -1142,6 +1167,57 @@ mod tests {
         let (observed, open) = (run(5), run(0));
         assert_eq!(observed[..5], open[..5]);
         assert_ne!(observed[5..], open[5..]);
+    }
+
+    #[test]
+    fn a_whole_horizon_plan_is_one_plan_of_the_skills_that_fill_the_steps_left() {
+        // 15 steps of 10-step skills: one round of 2 skills, 15 steps executed, every candidate
+        // simulated over both; the same bits as asking for 2 skills, 2 executed, 2 simulated.
+        use crate::task::{Env, TaskKind};
+        let vm = VarMap::new();
+        let (enc, vae, occ, skill) = closed_loop_models(&vm);
+        assert_eq!(skill.config().horizon, 10);
+        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
+        let (params, goal, oc) = closed_loop_scene();
+        let lib = SkillLibrary { episodes: alloc::vec![alloc::vec![alloc::vec![0.3f32; 8]; 2]] };
+        let whole = ClosedLoopConfig {
+            plan: PlanConfig { candidates: 3, skills: 7, iterations: 0, seed: 4, ..PlanConfig::released() },
+            execute: 1,
+            hand_points: 64,
+            steps: Some(15),
+            select_skills: 1,
+            observe_every: 5,
+            library: true,
+            whole_horizon: true,
+            ..ClosedLoopConfig::released()
+        };
+        let explicit = ClosedLoopConfig {
+            plan: PlanConfig { skills: 2, ..whole.plan },
+            execute: 2,
+            select_skills: 2,
+            whole_horizon: false,
+            ..whole
+        };
+        let run = |c: &ClosedLoopConfig| {
+            let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+            let mut acts = Vec::new();
+            let r = closed_loop(&mut env, &enc, &planner, &goal, &oc, c, &lib, &mut |_, a| acts.push(a.to_vec()))
+                .unwrap();
+            (r, acts, env.particles().to_vec())
+        };
+        let (r, acts, x) = run(&whole);
+        assert_eq!(r.len(), 1);
+        assert_eq!((r[0].executed, acts.len()), (15, 15));
+        assert_eq!(r[0].selection.len(), 3, "3 candidates, the library start among them once");
+        let now = crate::metric::sinkhorn::score_against(
+            &x,
+            &goal,
+            SELECT_POINTS,
+            &crate::metric::SinkhornParams::default(),
+        )
+        .unwrap();
+        assert_eq!(now, r[0].selection[r[0].chosen]);
+        assert_eq!(run(&explicit), (r, acts, x));
     }
 
     #[test]

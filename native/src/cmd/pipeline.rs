@@ -92,6 +92,11 @@ pub struct Args {
     /// Most Adam iterations of a warm-started re-plan (the planner's own default: 40; 0 to 10^6).
     #[arg(long, default_value_t = 20, value_parser = super::args::iterations)]
     pub replan_iterations: usize,
+    /// Plan every episode of the exploration and the evaluation once, over the whole horizon,
+    /// choosing among the candidates by simulating each (`plan --whole-horizon`); `--execute` and
+    /// `--replan-iterations` are then unused.
+    #[arg(long)]
+    pub whole_horizon: bool,
     /// Seed of everything that draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -158,8 +163,12 @@ pub fn run(a: Args) -> Result<()> {
         v.extend(["--iterations".to_string(), a.plan_iterations.to_string()]);
     };
     let planned = |v: &mut Vec<String>| {
-        v.extend(["--execute".to_string(), a.execute.to_string()]);
-        v.extend(["--replan-iterations".to_string(), a.replan_iterations.to_string()]);
+        if a.whole_horizon {
+            v.push("--whole-horizon".to_string());
+        } else {
+            v.extend(["--execute".to_string(), a.execute.to_string()]);
+            v.extend(["--replan-iterations".to_string(), a.replan_iterations.to_string()]);
+        }
     };
 
     // 1. Demonstrations (kept when all are there).
@@ -275,7 +284,7 @@ pub fn run(a: Args) -> Result<()> {
         "task": kind.name(), "variant": variant, "demonstrations": a.demos, "goals": a.goals,
         "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iterations,
         "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
-        "replan_iterations": a.replan_iterations,
+        "replan_iterations": a.replan_iterations, "whole_horizon": a.whole_horizon,
         "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
         "outputs": {

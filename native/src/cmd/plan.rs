@@ -112,6 +112,11 @@ pub struct PlannerArgs {
     /// run's skill library (the training episodes' skills at the step planned from).
     #[arg(long)]
     pub no_library: bool,
+    /// Plan the whole episode once: as many skills as fill the horizon, all executed, the candidate
+    /// chosen by simulating each over all of them (unless `--select-skills 0`); `--skills` and
+    /// `--execute` are then unused. J simulated episodes per plan instead of J per executed skill.
+    #[arg(long)]
+    pub whole_horizon: bool,
 }
 
 impl PlannerArgs {
@@ -135,6 +140,7 @@ impl PlannerArgs {
             select_skills: self.select_skills,
             observe_every: self.observe_every,
             library: !self.no_library,
+            whole_horizon: self.whole_horizon,
         }
     }
 }
