@@ -1201,8 +1201,9 @@ mod tests {
         let run = |c: &ClosedLoopConfig| {
             let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
             let mut acts = Vec::new();
-            let r = closed_loop(&mut env, &enc, &planner, &goal, &oc, c, &lib, &mut |_, a| acts.push(a.to_vec()))
-                .unwrap();
+            let r =
+                closed_loop(&mut env, &enc, &planner, &goal, &oc, c, &lib, &mut |_, a| acts.push(a.to_vec()))
+                    .unwrap();
             (r, acts, env.particles().to_vec())
         };
         let (r, acts, x) = run(&whole);

@@ -156,6 +156,14 @@ pub struct GoalOutcome {
     pub refinement_loss: Option<[f64; 2]>,
     /// The demonstration the nearest-neighbour method started from.
     pub nearest: Option<PathBuf>,
+    /// For refining methods: whether the refined actions were kept (false: the refinement did not
+    /// bring the evaluation scene closer, and `score` is `before_refinement`).
+    #[serde(default)]
+    pub refined_kept: Option<bool>,
+    /// For the planning methods: the planner's rounds (step, objective, the pool's simulated
+    /// distances, the chosen candidate, the library episodes that started candidates).
+    #[serde(default)]
+    pub planner_rounds: Option<Vec<dexdeform_core::plan::Round>>,
     /// Seconds this goal took.
     pub wall_s: f64,
     /// The executed trajectory.
@@ -201,7 +209,8 @@ impl SkillModels {
 }
 
 /// Plan toward `goal` in closed loop (Algorithm 1) from `env`'s current state; returns the executed
-/// actions, flattened. The planner scores a seeded subsample of `goal_points` goal points.
+/// actions, flattened, and the planner's rounds. The planner scores a seeded subsample of
+/// `goal_points` goal points.
 pub fn plan_episode(
     env: &mut Env<64>,
     models: &SkillModels,
@@ -209,7 +218,7 @@ pub fn plan_episode(
     goal_points: usize,
     cfg: &ClosedLoopConfig,
     seed: u64,
-) -> Result<Vec<f32>> {
+) -> Result<(Vec<f32>, Vec<dexdeform_core::plan::Round>)> {
     let mut rng = Pcg32::new(seed, 1);
     let sub: Vec<[f32; 3]> = (0..goal_points).map(|_| goal[rng.below(goal.len() as u32) as usize]).collect();
     let planner = Planner { vae: &models.vae, occupancy: &models.perception.decoder, skill: &models.skill };
@@ -217,12 +226,21 @@ pub fn plan_episode(
     let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let pb = crate::util::progress(total as u64, "plan");
     let mut actions = Vec::with_capacity(total * env.action_dim());
-    closed_loop(env, &models.perception.encoder, &planner, &sub, &oc, cfg, &models.library, &mut |_, a| {
-        actions.extend_from_slice(a);
-        pb.inc(1);
-    })?;
+    let rounds = closed_loop(
+        env,
+        &models.perception.encoder,
+        &planner,
+        &sub,
+        &oc,
+        cfg,
+        &models.library,
+        &mut |_, a| {
+            actions.extend_from_slice(a);
+            pb.inc(1);
+        },
+    )?;
     pb.finish_and_clear();
-    Ok(actions)
+    Ok((actions, rounds))
 }
 
 /// The recorded demonstrations of `kind` in `dir` (its `*.npz` trajectory files), with their final
@@ -430,12 +448,16 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                     Method::Trajopt | Method::TrajoptContact => Source::Trajopt,
                 };
                 // The actions before refinement.
+                let mut planner_rounds = None;
                 let (init, nearest_file) = match m {
                     Method::Dexdeform | Method::SkillOnly => {
                         env.reset(protocol::SCENE_SEED)?;
                         let cfg = a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, Some(steps));
                         let models = models.as_ref().expect("loaded");
-                        (plan_episode(&mut env, models, &goal, a.planner.goal_points, &cfg, a.seed)?, None)
+                        let (acts, rounds) =
+                            plan_episode(&mut env, models, &goal, a.planner.goal_points, &cfg, a.seed)?;
+                        planner_rounds = Some(rounds);
+                        (acts, None)
                     }
                     Method::Bc => {
                         env.reset(protocol::SCENE_SEED)?;
@@ -468,36 +490,31 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                     source,
                     params.clone(),
                 )?;
-                let (score, loss, t) = if m.refines() {
+                let (score, loss, t, refined_kept) = if m.refines() {
                     let pb = crate::util::progress(rp.iterations as u64, "refine");
-                    let (acts, hist) =
-                        protocol::refine(kind, protocol::SCENE_SEED, &goal, &init, &rp, |it| {
-                            pb.set_message(format!("loss {:.4}", it.loss));
-                            pb.inc(1);
-                        })?;
-                    pb.finish_and_clear();
-                    let (s, t) = protocol::replay(
+                    let kept = protocol::refine_kept(
+                        kind,
                         &mut env,
                         protocol::SCENE_SEED,
-                        &acts,
                         &goal,
+                        &init,
+                        &before,
+                        &rp,
                         &g.variant,
                         source,
                         params,
+                        |it| {
+                            pb.set_message(format!("loss {:.4}", it.loss));
+                            pb.inc(1);
+                        },
                     )?;
-                    let best = hist.iter().map(|h| h.shape_loss).fold(f64::INFINITY, f64::min);
-                    let loss = hist.first().map(|h| [h.shape_loss, best]);
-                    // The refinement's gradients come from a lighter scene (`--refine-particles`);
-                    // its result is kept only when it also brings the evaluation scene closer
-                    // (NN-TrajOpt on the Table 1 run: 0.925 before, 0.856 after, without this check).
-                    if s.d_final <= before.d_final {
-                        (s, loss, t)
-                    } else {
-                        (before.clone(), loss, before_traj)
-                    }
+                    pb.finish_and_clear();
+                    let best = kept.history.iter().map(|h| h.shape_loss).fold(f64::INFINITY, f64::min);
+                    let loss = kept.history.first().map(|h| [h.shape_loss, best]);
+                    (kept.score, loss, kept.trajectory, Some(kept.refined))
                 } else {
                     // Nothing refined: the episode is the one just replayed.
-                    (before.clone(), None, before_traj)
+                    (before.clone(), None, before_traj, None)
                 };
                 traj::write(&traj_path, &t)?;
                 let o = GoalOutcome {
@@ -505,6 +522,8 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                     before_refinement: m.refines().then_some(before),
                     refinement_loss: loss,
                     nearest: nearest_file,
+                    refined_kept,
+                    planner_rounds,
                     wall_s: t0.elapsed().as_secs_f64(),
                     trajectory: traj_path,
                 };

@@ -116,6 +116,13 @@ pub struct GoalRecord {
     pub planned: Score,
     /// The refined episode's score, or the plan's when refinement did not bring the scene closer.
     pub refined: Score,
+    /// Whether the refined actions were kept (false: the plan's were nearer the goal).
+    #[serde(default)]
+    pub refined_kept: bool,
+    /// The planner's rounds (the pool's simulated distances, the chosen candidate, the library
+    /// episodes that started candidates).
+    #[serde(default)]
+    pub planner_rounds: Vec<dexdeform_core::plan::Round>,
     /// Accepted into the dataset (refined distance < ε).
     pub accepted: bool,
     /// The trajectory added to the dataset, when accepted (relative to the output folder).
@@ -411,7 +418,7 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                 learn::HAND_POINTS_PER_HAND,
                 Some(steps),
             );
-            let planned =
+            let (planned, planner_rounds) =
                 eval::plan_episode(&mut env, &models, &points, a.planner.goal_points, &cfg, cfg.plan.seed)?;
             let planned_score = Score::new(d0, protocol::distance(env.particles(), &points)?);
             eprintln!(
@@ -419,11 +426,24 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                 planned_score.d_final, planned_score.normalized_improvement
             );
             let pb = crate::util::progress(rp.iterations as u64, "refine");
-            let (refined, _) = protocol::refine(kind, goal.scene_seed, &points, &planned, &rp, |it| {
-                pb.set_message(format!("loss {:.4}", it.loss));
-                pb.inc(1);
-            })?;
+            let kept = protocol::refine_kept(
+                kind,
+                &mut env,
+                goal.scene_seed,
+                &points,
+                &planned,
+                &planned_score,
+                &rp,
+                "default",
+                Source::Explored,
+                serde_json::Value::Null,
+                |it| {
+                    pb.set_message(format!("loss {:.4}", it.loss));
+                    pb.inc(1);
+                },
+            )?;
             pb.finish_and_clear();
+            let (refined_score, t, refined_kept) = (kept.score, kept.trajectory, kept.refined);
             let mut score_rec = None;
             let params = |s: &Score| {
                 serde_json::json!({
@@ -431,28 +451,6 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                                   "epsilon": setup.epsilon },
                 })
             };
-            let (mut refined_score, mut t) = protocol::replay(
-                &mut env,
-                goal.scene_seed,
-                &refined,
-                &points,
-                "default",
-                Source::Explored,
-                serde_json::Value::Null,
-            )?;
-            // The refinement's gradients come from a lighter scene: its result is kept only when
-            // it also brings the exploration scene closer (as in `eval`).
-            if refined_score.d_final > planned_score.d_final {
-                (refined_score, t) = protocol::replay(
-                    &mut env,
-                    goal.scene_seed,
-                    &planned,
-                    &points,
-                    "default",
-                    Source::Explored,
-                    serde_json::Value::Null,
-                )?;
-            }
             let accepted = refined_score.d_final < setup.epsilon;
             if accepted {
                 let mut t = t;
@@ -467,6 +465,8 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                 goal: goal.clone(),
                 planned: planned_score,
                 refined: refined_score,
+                refined_kept,
+                planner_rounds,
                 accepted,
                 trajectory: score_rec,
                 wall_s: t0.elapsed().as_secs_f64(),

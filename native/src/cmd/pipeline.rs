@@ -80,6 +80,9 @@ pub struct Args {
     /// 0 to 10^6).
     #[arg(long, default_value_t = 4, value_parser = super::args::iterations)]
     pub refine_iterations: usize,
+    /// Adam learning rate of every refinement (default: `eval`'s; finite, > 0).
+    #[arg(long, value_parser = super::args::positive_f32)]
+    pub refine_lr: Option<f32>,
     /// Particles per object of the refinement's gradients (0: as `--particles`; at most 10^7).
     #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
     pub refine_particles: usize,
@@ -160,6 +163,9 @@ pub fn run(a: Args) -> Result<()> {
             "--refine-particles",
             &refine_particles,
         ]));
+        if let Some(lr) = a.refine_lr {
+            v.extend(["--refine-lr".to_string(), lr.to_string()]);
+        }
         v.extend(["--iterations".to_string(), a.plan_iterations.to_string()]);
     };
     let planned = |v: &mut Vec<String>| {
@@ -285,7 +291,7 @@ pub fn run(a: Args) -> Result<()> {
         "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iterations,
         "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
         "replan_iterations": a.replan_iterations, "whole_horizon": a.whole_horizon,
-        "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles,
+        "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles, "refine_lr": a.refine_lr,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
         "outputs": {
             "demonstrations": data, "models": run, "goals": goals, "exploration": explore, "evaluations": eval,

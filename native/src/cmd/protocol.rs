@@ -117,6 +117,46 @@ pub fn refine(
     Ok((r.actions, r.history))
 }
 
+/// An episode after [`refine_kept`].
+pub struct Kept {
+    /// The kept episode's score in the scene it was replayed in.
+    pub score: Score,
+    /// The kept episode.
+    pub trajectory: Trajectory,
+    /// Whether the refined actions were kept (false: the initial ones were better).
+    pub refined: bool,
+    /// The refinement's iterations.
+    pub history: Vec<Iteration>,
+}
+
+/// Refine `init` ([`refine`] in `kind`'s scene), replay the result in `env` (of `kind`) from `seed` and keep it only when its final
+/// shape is at least as near `goal` as `before` (the score of `init` replayed in `env`); otherwise
+/// replay and keep `init`. The refinement's gradients may come from a lighter scene
+/// (`p.particles`), so its result must also pay off in the scene that is scored (NN-TrajOpt on the
+/// first Table 1 run: 0.925 before, 0.856 after, without this check). `eval` and `explore` share it.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_kept(
+    kind: TaskKind,
+    env: &mut Env<64>,
+    seed: u64,
+    goal: &[[f32; 3]],
+    init: &[f32],
+    before: &Score,
+    p: &RefineParams,
+    variant: &str,
+    source: Source,
+    parameters: serde_json::Value,
+    progress: impl FnMut(&Iteration),
+) -> Result<Kept> {
+    let (acts, history) = refine(kind, seed, goal, init, p, progress)?;
+    let (score, trajectory) = replay(env, seed, &acts, goal, variant, source, parameters.clone())?;
+    if score.d_final <= before.d_final {
+        return Ok(Kept { score, trajectory, refined: true, history });
+    }
+    let (score, trajectory) = replay(env, seed, init, goal, variant, source, parameters)?;
+    Ok(Kept { score, trajectory, refined: false, history })
+}
+
 /// The flat `steps × action_dim` actions of a recorded trajectory, checked against `kind`'s action
 /// size (`what` names the file in the error).
 pub fn actions_of(t: &Trajectory, kind: TaskKind, what: &Path) -> Result<Vec<f32>> {

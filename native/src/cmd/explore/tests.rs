@@ -379,6 +379,16 @@ fn every_eval_method_scores_a_held_out_goal_on_all_particles_and_resumes() {
             );
         }
         assert_eq!(o.nearest.is_some(), m == Method::NnTrajopt);
+        assert_eq!(o.refined_kept.is_some(), refines, "{}", m.name());
+        if o.refined_kept == Some(false) {
+            assert_eq!(Some(&o.score), o.before_refinement.as_ref(), "{}", m.name());
+        }
+        // The planning methods record their planner's rounds, covering the 20 steps.
+        let plans = matches!(m, Method::SkillOnly | Method::Dexdeform);
+        assert_eq!(o.planner_rounds.is_some(), plans, "{}", m.name());
+        if let Some(r) = &o.planner_rounds {
+            assert_eq!(r.iter().map(|r| r.executed).sum::<usize>(), 20, "{}", m.name());
+        }
         assert_eq!(j["settings"]["refinement"].is_null(), !refines);
         assert!(out.join(format!("eval_{}_folding.md", m.name())).is_file());
         // Run again: the stored outcome is reused as it is.
@@ -388,6 +398,15 @@ fn every_eval_method_scores_a_held_out_goal_on_all_particles_and_resumes() {
     // Skill-only and TrajOpt from zero actions differ (one plans, the other does not).
     let t = |m: &str| traj::read(&f.root.join(format!("eval-{m}/{m}_folding_00.npz"))).unwrap().actions;
     assert_ne!(t("skill-only"), t("trajopt"));
+    // The whole-horizon planner: one round over the 20 steps, every candidate simulated once.
+    let mut a = eval_args("skill-only", &f.root.join("eval-whole-horizon"));
+    a.planner.whole_horizon = true;
+    let j = eval::evaluate(&a).unwrap();
+    let o: eval::GoalOutcome = serde_json::from_value(j["outcomes"][0].clone()).unwrap();
+    let r = o.planner_rounds.unwrap();
+    assert_eq!((r.len(), r[0].executed), (1, 20));
+    assert!(!r[0].selection.is_empty());
+    assert_eq!(r[0].selection[r[0].chosen], r[0].selection.iter().copied().fold(f64::INFINITY, f64::min));
 }
 
 #[test]
