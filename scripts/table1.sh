@@ -24,6 +24,7 @@ ROUNDS=${ROUNDS:-2}
 GOALS_PER_ROUND=${GOALS_PER_ROUND:-}  # empty: one goal per demonstration per round (the paper's practice)
 REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
 REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
+REFINE_LR=${REFINE_LR:-}  # empty: eval's default (0.01 from planned or demonstrated actions)
 PARTICLES=${PARTICLES:-0}
 METHODS=${METHODS:-trajopt,bc,nn-trajopt,skill-only,dexdeform}
 # The planner of Skill-Only, DexDeform and the exploration: one plan per episode over the whole
@@ -45,6 +46,7 @@ for task in "${TASKS[@]}"; do
   "$bin" pipeline --output "$OUT" --folder "table1/$task" --task "$task" --demos "$DEMOS" --goals 5 \
     --particles "$PARTICLES" --train-iterations "$TRAIN_ITERS" --skill-iterations "$SKILL_ITERS" --rounds "$ROUNDS" \
     --refine-iterations "$REFINE_ITERATIONS" --refine-particles "$REFINE_PARTICLES" --methods "$METHODS" "${planner[@]}" \
+    ${REFINE_LR:+--refine-lr "$REFINE_LR"} \
     ${GOALS_PER_ROUND:+--goals-per-round "$GOALS_PER_ROUND"}
   # The task's models, for the browser and for planning without training.
   mkdir -p "models/$task"

@@ -13,3 +13,7 @@ macro_rules! portable_test {
         fn $name() $body
     };
 }
+
+/// The mutation fuzzer of the file readers (native only: it times inputs and catches panics).
+#[cfg(not(target_family = "wasm"))]
+pub mod fuzz;

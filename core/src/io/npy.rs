@@ -180,8 +180,11 @@ pub fn read(bytes: &[u8]) -> Result<Array, FormatError> {
     for d in inner.split(',').map(str::trim).filter(|d| !d.is_empty()) {
         shape.push(d.parse::<usize>().map_err(|_| malformed(format!("bad shape entry '{d}'")))?);
     }
-    let n: usize = shape.iter().product();
-    let need = n.checked_mul(dtype.size()).ok_or_else(|| malformed("shape too large"))?;
+    // Checked: a shape whose product wraps would describe an array that the data does not hold.
+    let need = shape
+        .iter()
+        .try_fold(dtype.size(), |n, &d| n.checked_mul(d))
+        .ok_or_else(|| malformed(format!("shape {shape:?} is too large")))?;
     let data = &bytes[end..];
     if data.len() < need {
         return Err(FormatError::Truncated {

@@ -58,6 +58,13 @@ impl NpzWriter {
         self
     }
 
+    /// Add member `name.npy` with `bytes` as they are (not checked: for tools and tests that write
+    /// a member the way another program might have).
+    pub fn add_raw(&mut self, name: &str, bytes: Vec<u8>) -> &mut Self {
+        self.members.push((format!("{name}.npy"), bytes));
+        self
+    }
+
     /// Add an f32 array.
     pub fn f32(&mut self, name: &str, shape: &[usize], v: &[f32]) -> &mut Self {
         self.add(name, &Array::from_f32(shape, v))
