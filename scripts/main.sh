@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-out}
 mkdir -p "$OUT"
-bash scripts/setup.sh
+SKIP_PYTHON=1 bash scripts/setup.sh # the main job does not use the Python package
 cargo build --release -p dexdeform
 bin=target/release/dexdeform
 "$bin" pipeline -o "$OUT"

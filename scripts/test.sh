@@ -10,12 +10,15 @@ bash scripts/setup.sh
 
 step "cargo fmt --check"
 cargo fmt --all -- --check
+cargo fmt --manifest-path python/Cargo.toml -- --check
 
 step "cargo clippy (workspace, all targets, -D warnings)"
 cargo clippy --workspace --all-targets -- -D warnings
 cargo clippy -p dexdeform-web --target wasm32-unknown-unknown -- -D warnings
 # the planner/action-decoder parity test is behind dexdeform-tests' `learn` feature
 cargo clippy -p dexdeform-tests --features learn --all-targets -- -D warnings
+# the Python extension, its own workspace (python/Cargo.toml)
+cargo clippy --manifest-path python/Cargo.toml --all-targets -- -D warnings
 
 step "native tests"
 cargo test --workspace
@@ -39,4 +42,7 @@ cargo build -p dexdeform
 cp target/page-example/folding_front_00.npz www/examples/example.npz
 bash scripts/build-web.sh
 node --test www/tests/
+
+step "Python package: pytest (the venv of scripts/setup.sh; the CLI tests use target/debug/dexdeform)"
+.venv/bin/python -m pytest python/tests -q
 step "all tests passed"
