@@ -43,6 +43,6 @@ cp target/page-example/folding_front_00.npz www/examples/example.npz
 bash scripts/build-web.sh
 node --test www/tests/
 
-step "Python package: pytest (the venv of scripts/setup.sh; the CLI tests use target/debug/dexdeform)"
-.venv/bin/python -m pytest python/tests -q
+step "Python package: pytest (the venv of scripts/setup.sh; the CLI built above for the parity tests)"
+DEXDEFORM_CLI="$PWD/target/debug/dexdeform" .venv/bin/python -m pytest python/tests -q
 step "all tests passed"

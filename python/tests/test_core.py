@@ -144,6 +144,9 @@ def test_observations_and_renders():
     assert hand == {dd.HAND_LABEL, dd.HAND_LABEL + 1}
     again, _ = e.observe(hand_points=20, seed=1)
     assert np.array_equal(pts, again)
+    seen, seen_labels = e.observe_partial(16)
+    assert seen.shape[1] == 3 and len(seen) == len(seen_labels) > 0
+    assert set(seen_labels.tolist()) <= {0, dd.HAND_LABEL, dd.HAND_LABEL + 1}
     img = e.render(40, 30)
     assert img.shape == (30, 40, 3) and img.dtype == np.uint8 and img.max() > 0
     with pytest.raises(ValueError, match="render: width 0"):
@@ -162,3 +165,20 @@ def test_ply_round_trip_and_trajectory_errors(tmp_path):
         dd.load_trajectory(tmp_path / "bad.npz")
     with pytest.raises(FileNotFoundError):
         dd.load_trajectory(tmp_path / "missing.npz")
+
+
+def test_environments_step_in_threads_as_they_do_alone():
+    """Stepping releases the GIL: two threads step two environments at once, to the serial bits."""
+    import threading
+
+    acts = random_actions(26, 6, seed=9)
+    alone = dd.Env("folding", particles_per_object=48, seed=1)
+    alone.step_many(acts)
+    envs = [dd.Env("folding", particles_per_object=48, seed=1) for _ in range(2)]
+    threads = [threading.Thread(target=lambda e=e: [e.step(a) for a in acts]) for e in envs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for e in envs:
+        assert np.array_equal(bits(e.particles()), bits(alone.particles()))
