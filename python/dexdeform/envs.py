@@ -124,6 +124,7 @@ class DexDeformEnv(gym.Env):
         self.render_size = (int(render_size[0]), int(render_size[1]))
         self.object_points, self.hand_points, self.goal_points = object_points, hand_points, goal_points
         self._fixed_goal = None if goal is None else load_goal(goal)
+        self._goal: Optional[np.ndarray] = self._fixed_goal
         self._objects = self.core.objects()
         hands = self.core.hand_count
         n = object_points + hand_points * hands + goal_points
@@ -182,8 +183,8 @@ class DexDeformEnv(gym.Env):
     # -- helpers -------------------------------------------------------------------------------
 
     @property
-    def goal(self) -> np.ndarray:
-        """The current episode's goal, ``(m, 3)`` float32."""
+    def goal(self) -> Optional[np.ndarray]:
+        """The current episode's goal, ``(m, 3)`` float32 (before the first reset: the fixed goal or ``None``)."""
         return self._goal
 
     def _info(self) -> dict:
