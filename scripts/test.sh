@@ -22,7 +22,7 @@ cargo clippy --manifest-path python/Cargo.toml --all-targets -- -D warnings
 
 step "native tests"
 cargo test --workspace
-cargo test -p dexdeform-tests --features learn --test learn_parity
+cargo test -p dexdeform-tests --features learn --test learn_parity --test fuzz
 
 step "no_std builds of core"
 cargo build -p dexdeform-core --no-default-features --target thumbv7em-none-eabihf
