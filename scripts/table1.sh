@@ -24,20 +24,20 @@ ROUNDS=${ROUNDS:-2}
 GOALS_PER_ROUND=${GOALS_PER_ROUND:-}  # empty: one goal per demonstration per round (the paper's practice)
 REFINE_ITERATIONS=${REFINE_ITERATIONS:-10}
 REFINE_PARTICLES=${REFINE_PARTICLES:-1000}
-REFINE_LR=${REFINE_LR:-}  # empty: eval's default (0.01 from planned or demonstrated actions)
+REFINE_LR=${REFINE_LR:-}  # empty: eval's default (1e-4 from planned or demonstrated actions)
 PARTICLES=${PARTICLES:-0}
 METHODS=${METHODS:-trajopt,bc,nn-trajopt,skill-only,dexdeform}
-# The planner of Skill-Only, DexDeform and the exploration: one plan per episode over the whole
-# horizon, each of the J candidates (recorded skill sequences of the library, one N(0, I) draw)
-# simulated to the end and the nearest to the goal executed, as the released planner chooses among
-# its candidates by simulating them; PLAN_ITERATIONS Adam iterations on the latent objective first
-# (0: the latent objective only ranks the library, since Adam on it moves the skills where the
-# decoder no longer reproduces recorded motion; docs/results.md). WHOLE_HORIZON=0: re-plan every
-# `--execute` skills as before.
-WHOLE_HORIZON=${WHOLE_HORIZON:-1}
-PLAN_ITERATIONS=${PLAN_ITERATIONS:-0}
-planner=(--plan-iterations "$PLAN_ITERATIONS")
-[ "$WHOLE_HORIZON" = 1 ] && planner+=(--whole-horizon)
+# The planner of Skill-Only, DexDeform and the exploration (`pipeline --planner`): whole-horizon,
+# one plan per episode, each of the J candidates (recorded skill sequences of the library, one
+# N(0, I) draw) simulated to the end and the nearest to the goal executed, as the released planner
+# chooses among its candidates by simulating them; PLAN_ITERATIONS Adam iterations on the latent
+# objective first (default 0: the objective only ranks the library, since Adam on it moves the skills
+# where the decoder no longer reproduces recorded motion; docs/results.md). PLANNER=receding
+# re-plans every 2 skills as before.
+PLANNER=${PLANNER:-whole-horizon}
+PLAN_ITERATIONS=${PLAN_ITERATIONS:-}
+planner=(--planner "$PLANNER")
+[ -n "$PLAN_ITERATIONS" ] && planner+=(--plan-iterations "$PLAN_ITERATIONS")
 
 cargo build --release -p dexdeform
 bin=target/release/dexdeform

@@ -82,7 +82,10 @@ pub struct RefineArgs {
     #[arg(long, default_value_t = 10, value_parser = super::args::iterations)]
     pub refine_iterations: usize,
     /// Adam learning rate of the refinement (default: 0.1 from zero actions, as PlasticineLab's
-    /// TrajOpt; 0.01 from planned or demonstrated actions, which a large step would undo; finite, > 0).
+    /// TrajOpt; 1e-4 from planned or demonstrated actions: from a Folding plan at 10,000 particles
+    /// Adam's first step raised the loss at 0.01 (0.0084 → 0.051) and 0.001 (→ 0.028) and lowered
+    /// it at 1e-4 (→ 0.0082, then 0.0076), since every one of the 250 × 26 velocity actions moves by
+    /// about the rate and the base integrates them; finite, > 0).
     #[arg(long, value_parser = super::args::positive_f32)]
     pub refine_lr: Option<f32>,
     /// Particles per object of the scene the refinement's gradients are taken in (0: the task's;
@@ -99,7 +102,7 @@ impl RefineArgs {
     pub fn params(&self, from_zero: bool, contact: f64) -> RefineParams {
         RefineParams {
             iterations: self.refine_iterations,
-            lr: self.refine_lr.unwrap_or(if from_zero { 0.1 } else { 0.01 }),
+            lr: self.refine_lr.unwrap_or(if from_zero { 0.1 } else { 1e-4 }),
             particles: (self.refine_particles > 0).then_some(self.refine_particles),
             loss_points: self.loss_points,
             contact,

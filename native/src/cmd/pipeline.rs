@@ -86,23 +86,45 @@ pub struct Args {
     /// Particles per object of the refinement's gradients (0: as `--particles`; at most 10^7).
     #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
     pub refine_particles: usize,
-    /// Most Adam iterations of a cold plan (the planner's own default: 300, stopping early; 0 to 10^6).
-    #[arg(long, default_value_t = 100, value_parser = super::args::iterations)]
-    pub plan_iterations: usize,
-    /// Skills executed between re-plans (M; the released code: 1; 1 to 1024).
+    /// How Skill-Only, DexDeform and the exploration plan an episode.
+    #[arg(long, value_enum, default_value_t = PlannerMode::WholeHorizon)]
+    pub planner: PlannerMode,
+    /// Most Adam iterations of a cold plan on the latent objective (default: 0 for
+    /// `whole-horizon`, where the objective only ranks the library's sequences; 100 for
+    /// `receding`; 0 to 10^6).
+    #[arg(long, value_parser = super::args::iterations)]
+    pub plan_iterations: Option<usize>,
+    /// `receding`: skills executed between re-plans (M; the released code: 1; 1 to 1024).
     #[arg(long, default_value_t = 2, value_parser = super::args::plan_count)]
     pub execute: usize,
-    /// Most Adam iterations of a warm-started re-plan (the planner's own default: 40; 0 to 10^6).
+    /// `receding`: most Adam iterations of a warm-started re-plan (0 to 10^6).
     #[arg(long, default_value_t = 20, value_parser = super::args::iterations)]
     pub replan_iterations: usize,
-    /// Plan every episode of the exploration and the evaluation once, over the whole horizon,
-    /// choosing among the candidates by simulating each (`plan --whole-horizon`); `--execute` and
-    /// `--replan-iterations` are then unused.
-    #[arg(long)]
-    pub whole_horizon: bool,
     /// Seed of everything that draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+}
+
+/// How the pipeline's planning methods plan an episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlannerMode {
+    /// One plan over the whole horizon; every candidate (the library's recorded skill sequences
+    /// and a fresh draw) is simulated to the end and the one ending nearest the goal is executed
+    /// (`plan --whole-horizon`). On the Folding goals: Skill-Only 0.905 against 0.101 for
+    /// `receding` (docs/results.md).
+    WholeHorizon,
+    /// Re-plan every `--execute` skills, choosing by simulating the first 2 skills of each candidate.
+    Receding,
+}
+
+impl Args {
+    fn plan_iterations(&self) -> usize {
+        self.plan_iterations.unwrap_or(match self.planner {
+            PlannerMode::WholeHorizon => 0,
+            PlannerMode::Receding => 100,
+        })
+    }
 }
 
 /// One printed, then executed, `dexdeform` command line.
@@ -166,10 +188,10 @@ pub fn run(a: Args) -> Result<()> {
         if let Some(lr) = a.refine_lr {
             v.extend(["--refine-lr".to_string(), lr.to_string()]);
         }
-        v.extend(["--iterations".to_string(), a.plan_iterations.to_string()]);
+        v.extend(["--iterations".to_string(), a.plan_iterations().to_string()]);
     };
     let planned = |v: &mut Vec<String>| {
-        if a.whole_horizon {
+        if a.planner == PlannerMode::WholeHorizon {
             v.push("--whole-horizon".to_string());
         } else {
             v.extend(["--execute".to_string(), a.execute.to_string()]);
@@ -289,8 +311,8 @@ pub fn run(a: Args) -> Result<()> {
     let summary = serde_json::json!({
         "task": kind.name(), "variant": variant, "demonstrations": a.demos, "goals": a.goals,
         "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iterations,
-        "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations,
-        "replan_iterations": a.replan_iterations, "whole_horizon": a.whole_horizon,
+        "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations(),
+        "replan_iterations": a.replan_iterations, "planner": a.planner,
         "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles, "refine_lr": a.refine_lr,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
         "outputs": {
