@@ -226,9 +226,8 @@ fn edit(rng: &mut Pcg32, v: &mut Vec<u8>, other: &[u8]) {
             let x = INTERESTING[below(rng, INTERESTING.len())];
             let i = below(rng, n);
             let bytes = x.to_le_bytes();
-            for k in 0..w.min(n - i) {
-                v[i + k] = bytes[k];
-            }
+            let k = w.min(n - i);
+            v[i..i + k].copy_from_slice(&bytes[..k]);
         }
         3 => {
             // Replace a decimal number of a text header.
