@@ -489,9 +489,6 @@ pub struct Round {
     /// warm candidate (if any).
     #[serde(default)]
     pub library: Vec<usize>,
-    /// Whether `selection` was simulated in a proxy scene ([`closed_loop_with_proxy`]).
-    #[serde(default)]
-    pub in_proxy: bool,
 }
 
 /// Skill sequences of recorded episodes: per episode, the skill encoder's posterior means of its
@@ -638,29 +635,8 @@ pub fn execute_sequence<const N: usize>(
 /// first `cfg.execute` skills into actions and execute them in `env`; `on_step` sees every executed
 /// step. With `cfg.library`, candidates start from `library`'s sequences at each round's step.
 /// Returns the rounds.
-#[allow(clippy::too_many_arguments)]
 pub fn closed_loop<const N: usize>(
     env: &mut crate::task::Env<N>,
-    encoder: &SceneEncoder,
-    planner: &Planner<'_>,
-    goal: &[[f32; 3]],
-    oc: &OccupancyConfig,
-    cfg: &ClosedLoopConfig,
-    library: &SkillLibrary,
-    on_step: &mut dyn FnMut(&crate::task::Env<N>, &[f32]),
-) -> core::result::Result<Vec<Round>, PlanError> {
-    closed_loop_with_proxy(env, None, encoder, planner, goal, oc, cfg, library, on_step)
-}
-
-/// [`closed_loop`], with the candidates' simulated selection run in `proxy` instead of `env`: a
-/// lighter copy of the scene (the same task and initial state at fewer particles), so that choosing
-/// among J candidates costs J light episodes instead of J full ones. The executed actions are
-/// replayed in the proxy too, so that it follows `env`; the proxy is used while it is at the step
-/// being planned from (else the selection runs in `env`).
-#[allow(clippy::too_many_arguments)]
-pub fn closed_loop_with_proxy<const N: usize>(
-    env: &mut crate::task::Env<N>,
-    mut proxy: Option<&mut crate::task::Env<N>>,
     encoder: &SceneEncoder,
     planner: &Planner<'_>,
     goal: &[[f32; 3]],
@@ -745,23 +721,18 @@ pub fn closed_loop_with_proxy<const N: usize>(
             pool.push((plan.start[j].as_slice(), plan.initial[j], plan.initial[j]));
         }
         let mut selection = Vec::new();
-        let in_proxy = proxy.as_ref().is_some_and(|p| p.step_index() == step);
         let chosen = if select > 0 && pool.len() > 1 {
-            let sim: &mut crate::task::Env<N> = match proxy.as_deref_mut() {
-                Some(p) if in_proxy => p,
-                _ => &mut *env,
-            };
-            // The scene's own goal (if any) is set aside: its per-step reward would cost a Sinkhorn
+            // The env's own goal (if any) is set aside: its per-step reward would cost a Sinkhorn
             // score on every simulated step.
-            let own_goal = sim.goal().map(<[_]>::to_vec);
-            sim.set_goal(None)?;
-            let saved = sim.get_state();
+            let own_goal = env.goal().map(<[_]>::to_vec);
+            env.set_goal(None)?;
+            let saved = env.get_state();
             let n = (select * k).min(end - step);
             for (zs, _, _) in &pool {
-                sim.set_state(&saved)?;
-                execute_skills(sim, encoder, &fast, &s0, zs, n, oc, cfg, &mut |_, _| {})?;
+                env.set_state(&saved)?;
+                execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, &mut |_, _| {})?;
                 let d = crate::metric::sinkhorn::score_against(
-                    sim.particles(),
+                    env.particles(),
                     goal,
                     SELECT_POINTS,
                     &crate::metric::SinkhornParams::default(),
@@ -769,26 +740,16 @@ pub fn closed_loop_with_proxy<const N: usize>(
                 .map_err(|source| PlanError::Score { step, source })?;
                 selection.push(d);
             }
-            sim.set_state(&saved)?;
-            sim.set_goal(own_goal)?;
+            env.set_state(&saved)?;
+            env.set_goal(own_goal)?;
             selection.iter().enumerate().fold(0, |b, (i, &d)| if d < selection[b] { i } else { b })
         } else {
             pool.iter().enumerate().fold(0, |b, (i, p)| if p.2 < pool[b].2 { i } else { b })
         };
         let (zs, objective0, objective1) = (pool[chosen].0.to_vec(), pool[chosen].1, pool[chosen].2);
-        let pool_len = pool.len();
         let zs = &zs;
         let n = (execute * k).min(end - step).min(zs.len() * k);
-        let mut executed: Vec<Vec<f32>> = Vec::new();
-        execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, &mut |e, a| {
-            executed.push(a.to_vec());
-            on_step(e, a)
-        })?;
-        if let Some(p) = proxy.as_deref_mut().filter(|_| in_proxy) {
-            for a in &executed {
-                p.step(a)?;
-            }
-        }
+        execute_skills(env, encoder, &fast, &s0, zs, n, oc, cfg, on_step)?;
         rounds.push(Round {
             step,
             objective: (objective0, objective1),
@@ -797,7 +758,6 @@ pub fn closed_loop_with_proxy<const N: usize>(
             chosen,
             selection,
             library: from_library,
-            in_proxy: in_proxy && select > 0 && pool_len > 1,
         });
         if n == 0 {
             break;
@@ -1259,62 +1219,6 @@ mod tests {
         .unwrap();
         assert_eq!(now, r[0].selection[r[0].chosen]);
         assert_eq!(run(&explicit), (r, acts, x));
-    }
-
-    #[test]
-    fn a_proxy_scene_chooses_for_the_full_one_and_follows_it() {
-        // A proxy identical to the scene chooses exactly as the scene itself would (same rounds,
-        // actions and final state) and ends at the scene's state; a lighter proxy (fewer particles)
-        // simulates the selection in its own scene and still follows the executed actions.
-        use crate::task::{Env, TaskKind};
-        let vm = VarMap::new();
-        let (enc, vae, occ, skill) = closed_loop_models(&vm);
-        let planner = Planner { vae: &vae, occupancy: &occ, skill: &skill };
-        let (params, goal, oc) = closed_loop_scene();
-        let lib = SkillLibrary { episodes: alloc::vec![alloc::vec![alloc::vec![0.3f32; 8]; 2]] };
-        let cfg = ClosedLoopConfig {
-            plan: PlanConfig { candidates: 3, skills: 1, iterations: 1, seed: 5, ..PlanConfig::released() },
-            execute: 1,
-            hand_points: 64,
-            steps: Some(20),
-            select_skills: 1,
-            observe_every: 5,
-            library: true,
-            ..ClosedLoopConfig::released()
-        };
-        let run = |proxy_params: Option<&crate::task::EnvParams>| {
-            let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
-            let mut proxy = proxy_params.map(|p| Env::<64>::new(TaskKind::Folding, p.clone()).unwrap());
-            let mut acts = Vec::new();
-            let r = closed_loop_with_proxy(
-                &mut env,
-                proxy.as_mut(),
-                &enc,
-                &planner,
-                &goal,
-                &oc,
-                &cfg,
-                &lib,
-                &mut |_, a| acts.push(a.to_vec()),
-            )
-            .unwrap();
-            (r, acts, env.particles().to_vec(), proxy.map(|p| (p.step_index(), p.particles().to_vec())))
-        };
-        let (r0, a0, x0, _) = run(None);
-        let (r1, a1, x1, p1) = run(Some(&params));
-        assert_eq!(r0.len(), 2);
-        assert!(r1.iter().all(|r| r.in_proxy) && !r0.iter().any(|r| r.in_proxy));
-        let strip =
-            |r: &[Round]| r.iter().map(|r| Round { in_proxy: false, ..r.clone() }).collect::<Vec<_>>();
-        assert_eq!((strip(&r1), &a1, &x1), (strip(&r0), &a0, &x0));
-        assert_eq!(p1, Some((20, x0.clone())));
-        let light = crate::task::EnvParams { particles_per_object: Some(60), ..params.clone() };
-        let (r2, a2, _, p2) = run(Some(&light));
-        assert!(r2.iter().all(|r| r.in_proxy));
-        assert_ne!(r2[0].selection, r0[0].selection, "the selection ran in the lighter scene");
-        assert_eq!(a2.len(), 20);
-        let (step, x) = p2.unwrap();
-        assert_eq!((step, x.len()), (20, 60));
     }
 
     #[test]

@@ -23,7 +23,7 @@ use candle_core::Device;
 use dexdeform_core::io::trajectory::Source;
 use dexdeform_core::perception::ScenePerception;
 use dexdeform_core::perception::SceneVae;
-use dexdeform_core::plan::{closed_loop_with_proxy, ClosedLoopConfig, Planner};
+use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, Planner};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::SkillModel;
 use dexdeform_core::task::{Env, TaskKind};
@@ -211,13 +211,11 @@ impl SkillModels {
     }
 }
 
-/// Plan toward `goal` in closed loop (Algorithm 1) from `env`'s current state, the candidates'
-/// selection simulated in `proxy` when given (see `closed_loop_with_proxy`); returns the executed
+/// Plan toward `goal` in closed loop (Algorithm 1) from `env`'s current state; returns the executed
 /// actions, flattened, and the planner's rounds. The planner scores a seeded subsample of
 /// `goal_points` goal points.
 pub fn plan_episode(
     env: &mut Env<64>,
-    proxy: Option<&mut Env<64>>,
     models: &SkillModels,
     goal: &[[f32; 3]],
     goal_points: usize,
@@ -231,9 +229,8 @@ pub fn plan_episode(
     let total = cfg.steps.unwrap_or(env.horizon()).min(env.horizon());
     let pb = crate::util::progress(total as u64, "plan");
     let mut actions = Vec::with_capacity(total * env.action_dim());
-    let rounds = closed_loop_with_proxy(
+    let rounds = closed_loop(
         env,
-        proxy,
         &models.perception.encoder,
         &planner,
         &sub,
@@ -460,16 +457,8 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
                         env.reset(protocol::SCENE_SEED)?;
                         let cfg = a.planner.config(a.seed, learn::HAND_POINTS_PER_HAND, Some(steps));
                         let models = models.as_ref().expect("loaded");
-                        let mut proxy = a.planner.proxy(kind, protocol::SCENE_SEED)?;
-                        let (acts, rounds) = plan_episode(
-                            &mut env,
-                            proxy.as_mut(),
-                            models,
-                            &goal,
-                            a.planner.goal_points,
-                            &cfg,
-                            a.seed,
-                        )?;
+                        let (acts, rounds) =
+                            plan_episode(&mut env, models, &goal, a.planner.goal_points, &cfg, a.seed)?;
                         planner_rounds = Some(rounds);
                         (acts, None)
                     }

@@ -418,16 +418,8 @@ pub fn explore(a: &Args) -> Result<Vec<RoundLog>> {
                 learn::HAND_POINTS_PER_HAND,
                 Some(steps),
             );
-            let mut proxy = a.planner.proxy(kind, goal.scene_seed)?;
-            let (planned, planner_rounds) = eval::plan_episode(
-                &mut env,
-                proxy.as_mut(),
-                &models,
-                &points,
-                a.planner.goal_points,
-                &cfg,
-                cfg.plan.seed,
-            )?;
+            let (planned, planner_rounds) =
+                eval::plan_episode(&mut env, &models, &points, a.planner.goal_points, &cfg, cfg.plan.seed)?;
             let planned_score = Score::new(d0, protocol::distance(env.particles(), &points)?);
             eprintln!(
                 "round {round}, goal {g}: planned, distance {:.5} (normalized improvement {:.3}); refining",

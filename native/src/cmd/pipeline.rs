@@ -94,10 +94,6 @@ pub struct Args {
     /// `receding`; 0 to 10^6).
     #[arg(long, value_parser = super::args::iterations)]
     pub plan_iterations: Option<usize>,
-    /// Particles per object of the lighter scene the candidates' selection is simulated in (`plan
-    /// --select-particles`; 0: the scene itself; at most 10^7).
-    #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
-    pub select_particles: usize,
     /// `receding`: skills executed between re-plans (M; the released code: 1; 1 to 1024).
     #[arg(long, default_value_t = 2, value_parser = super::args::plan_count)]
     pub execute: usize,
@@ -195,9 +191,6 @@ pub fn run(a: Args) -> Result<()> {
         v.extend(["--iterations".to_string(), a.plan_iterations().to_string()]);
     };
     let planned = |v: &mut Vec<String>| {
-        if a.select_particles > 0 {
-            v.extend(["--select-particles".to_string(), a.select_particles.to_string()]);
-        }
         if a.planner == PlannerMode::WholeHorizon {
             v.push("--whole-horizon".to_string());
         } else {
@@ -319,7 +312,7 @@ pub fn run(a: Args) -> Result<()> {
         "task": kind.name(), "variant": variant, "demonstrations": a.demos, "goals": a.goals,
         "particles_per_object": a.particles, "steps": a.steps, "train_iters": a.train_iterations,
         "skill_iters": a.skill_iterations, "preset": a.preset, "execute": a.execute, "plan_iterations": a.plan_iterations(),
-        "replan_iterations": a.replan_iterations, "planner": a.planner, "select_particles": a.select_particles,
+        "replan_iterations": a.replan_iterations, "planner": a.planner,
         "rounds": a.rounds, "refine_iterations": a.refine_iterations, "refine_particles": refine_particles, "refine_lr": a.refine_lr,
         "steps_run": log, "wall_s_this_run": start.elapsed().as_secs_f64(),
         "outputs": {

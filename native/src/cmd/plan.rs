@@ -14,7 +14,7 @@ use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint;
 use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
 use dexdeform_core::plan::{
-    closed_loop_with_proxy, execute_sequence, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary,
+    closed_loop, execute_sequence, ClosedLoopConfig, PlanConfig, Planner, SkillLibrary,
 };
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
@@ -117,26 +117,9 @@ pub struct PlannerArgs {
     /// `--execute` are then unused. J simulated episodes per plan instead of J per executed skill.
     #[arg(long)]
     pub whole_horizon: bool,
-    /// Simulate the candidates for the selection in a lighter copy of the scene, with this many
-    /// particles per object (the same task, seed and initial state; the executed actions are
-    /// replayed in it so that it follows the scene); 0: in the scene itself (at most 10^7).
-    #[arg(long, default_value_t = 0, value_parser = super::args::usize_in::<0, { super::args::MAX_PARTICLES }>)]
-    pub select_particles: usize,
 }
 
 impl PlannerArgs {
-    /// The selection's proxy scene (`--select-particles`): `kind` at that count, reset with `seed`
-    /// (the planned scene's seed, so that both start from the same shape); `None` for 0.
-    pub fn proxy(&self, kind: dexdeform_core::task::TaskKind, seed: u64) -> Result<Option<Env<64>>> {
-        if self.select_particles == 0 {
-            return Ok(None);
-        }
-        let params = EnvParams { particles_per_object: Some(self.select_particles), ..EnvParams::default() };
-        let mut env = Env::<64>::new(kind, params)?;
-        env.reset(seed)?;
-        Ok(Some(env))
-    }
-
     /// The closed-loop configuration these flags ask for.
     pub fn config(&self, seed: u64, hand_points: usize, steps: Option<usize>) -> ClosedLoopConfig {
         ClosedLoopConfig {
@@ -279,20 +262,7 @@ pub fn run(a: Args) -> Result<()> {
             execute_sequence(&mut env, &perc.encoder, &planner, zs, &oc, &cfg, &mut on_step)?;
             Vec::new()
         }
-        None => {
-            let mut proxy = a.planner.proxy(kind, a.seed)?;
-            closed_loop_with_proxy(
-                &mut env,
-                proxy.as_mut(),
-                &perc.encoder,
-                &planner,
-                &goal,
-                &oc,
-                &cfg,
-                &library,
-                &mut on_step,
-            )?
-        }
+        None => closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut on_step)?,
     };
     pb.finish_and_clear();
     let mut t = rec.finish(&env);

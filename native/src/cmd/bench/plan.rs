@@ -12,7 +12,7 @@ use dexdeform_core::metric::NormalizedImprovement;
 use dexdeform_core::perception::checkpoint::{self, Adam};
 use dexdeform_core::perception::decoder::{Queries, OBJECT};
 use dexdeform_core::perception::{PerceptionConfig, ScenePerception, SceneVae};
-use dexdeform_core::plan::{closed_loop_with_proxy, ClosedLoopConfig, Planner};
+use dexdeform_core::plan::{closed_loop, ClosedLoopConfig, Planner};
 use dexdeform_core::rng::Pcg32;
 use dexdeform_core::skill::{SkillConfig, SkillModel};
 use dexdeform_core::task::{demo, Env, EnvParams, TaskKind};
@@ -218,29 +218,16 @@ pub fn run(a: Args) -> Result<()> {
         "iteration_split": split,
     });
     if !a.parts_only {
-        env.set_goal(Some(goal_all.clone()))?;
+        env.set_goal(Some(goal_all))?;
         let d0 = env.score()?;
-        // Scored at the ends only: with a goal set, every executed step would pay a Sinkhorn score.
-        env.set_goal(None)?;
+        let t = Instant::now();
         let library = match &a.model {
             Some(m) => crate::cmd::plan::load_library(m)?,
             None => Default::default(),
         };
-        let mut proxy = a.planner.proxy(kind, a.seed)?;
-        let t = Instant::now();
-        let rounds = closed_loop_with_proxy(
-            &mut env,
-            proxy.as_mut(),
-            &perc.encoder,
-            &planner,
-            &goal,
-            &oc,
-            &cfg,
-            &library,
-            &mut |_, _| {},
-        )?;
+        let rounds =
+            closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut |_, _| {})?;
         let wall = t.elapsed().as_secs_f64();
-        env.set_goal(Some(goal_all))?;
         let dt = env.score()?;
         let iterations: usize = rounds.iter().map(|r| r.iterations).sum();
         out["threads"] = serde_json::json!(rayon::current_num_threads());
