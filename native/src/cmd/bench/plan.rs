@@ -218,8 +218,10 @@ pub fn run(a: Args) -> Result<()> {
         "iteration_split": split,
     });
     if !a.parts_only {
-        env.set_goal(Some(goal_all))?;
+        env.set_goal(Some(goal_all.clone()))?;
         let d0 = env.score()?;
+        // Scored at the ends only: with a goal set, every executed step would pay a Sinkhorn score.
+        env.set_goal(None)?;
         let t = Instant::now();
         let library = match &a.model {
             Some(m) => crate::cmd::plan::load_library(m)?,
@@ -228,6 +230,7 @@ pub fn run(a: Args) -> Result<()> {
         let rounds =
             closed_loop(&mut env, &perc.encoder, &planner, &goal, &oc, &cfg, &library, &mut |_, _| {})?;
         let wall = t.elapsed().as_secs_f64();
+        env.set_goal(Some(goal_all))?;
         let dt = env.score()?;
         let iterations: usize = rounds.iter().map(|r| r.iterations).sum();
         out["threads"] = serde_json::json!(rayon::current_num_threads());
