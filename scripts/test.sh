@@ -3,7 +3,19 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
-step() { printf '\n==> %s\n' "$*"; }
+# Each step's wall time, printed as it ends and as a table at the end (where CI spends its minutes).
+times=()
+current=""
+started=$SECONDS
+step() {
+  if [ -n "$current" ]; then
+    times+=("$((SECONDS - started)) s  $current")
+    printf '    (%d s)\n' "$((SECONDS - started))"
+  fi
+  current="$*"
+  started=$SECONDS
+  printf '\n==> %s\n' "$*"
+}
 
 step "set-up"
 bash scripts/setup.sh
@@ -46,3 +58,6 @@ node --test www/tests/
 step "Python package: pytest (the venv of scripts/setup.sh; the CLI built above for the parity tests)"
 DEXDEFORM_CLI="$PWD/target/debug/dexdeform" .venv/bin/python -m pytest python/tests -q
 step "all tests passed"
+printf '\nwall time per step:\n'
+printf '  %s\n' "${times[@]}"
+printf '  %d s  in all\n' "$SECONDS"
