@@ -161,6 +161,25 @@ pub fn read(bytes: &[u8]) -> Result<PointCloud, FormatError> {
         if is_vertex && (ix.is_none() || iy.is_none() || iz.is_none()) {
             return Err(malformed("vertex element lacks one of the properties x, y, z"));
         }
+        if el.props.is_empty() {
+            // Rows without properties hold no bytes: nothing to read, however many the count says
+            // (a count of 2^64 − 1 would otherwise spin through empty rows).
+            continue;
+        }
+        if text_tokens.is_none() {
+            let row: usize = el.props.iter().map(|(_, ty)| ty.size()).sum();
+            if el.count.checked_mul(row).is_none_or(|n| n > body.len()) {
+                return Err(FormatError::Truncated {
+                    format: FMT,
+                    what: format!(
+                        "element `{}`: {} rows of {row} bytes, {} bytes left in the file",
+                        el.name,
+                        el.count,
+                        body.len()
+                    ),
+                });
+            }
+        }
         let mut vals = alloc::vec![0.0f64; el.props.len()];
         for v in 0..el.count {
             for (k, (pname, ty)) in el.props.iter().enumerate() {
