@@ -148,6 +148,134 @@ fn coupled(step: usize) -> impl Fn(CoupledError) -> EnvError {
     }
 }
 
+/// The loss of an episode and its gradient with respect to the actions: what one iteration of
+/// [`optimise`] computes before its Adam update.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeGradient {
+    /// The loss (objective + contact term).
+    pub loss: f64,
+    /// Its objective part: the final particles against the goal.
+    pub shape_loss: f64,
+    /// Its contact part.
+    pub contact_loss: f64,
+    /// ∂loss/∂actions, `steps × action_dim` (the actions' layout).
+    pub actions: Vec<f32>,
+}
+
+impl EpisodeGradient {
+    /// Euclidean norm of the action gradient (summed in f64 in index order, as [`Iteration`]'s).
+    pub fn norm(&self) -> f64 {
+        libm::sqrt(self.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>())
+    }
+}
+
+/// An episode's loss toward one goal from one start (the environment's state when it was built),
+/// evaluated forward and back through the simulator: shared by [`optimise`] and
+/// [`loss_and_gradient`] so that both compute the same bits.
+struct EpisodeLoss<'p, const N: usize> {
+    params: &'p TrajOptParams,
+    shape: ShapeLoss<N>,
+    sinkhorn: SinkhornParams,
+    goal_sub: Vec<[f32; 3]>,
+    contact: ContactLoss,
+    shapes: Vec<crate::geom::Shape>,
+    rig: Rig,
+    hands: Vec<crate::hand::HandState>,
+    start: State,
+}
+
+impl<'p, const N: usize> EpisodeLoss<'p, N> {
+    fn new(env: &Env<N>, goal: &[[f32; 3]], params: &'p TrajOptParams) -> Self {
+        let goal_sub = match params.objective {
+            Objective::Sinkhorn { points } => sinkhorn::subsample(goal, points, 2),
+            Objective::Shape => Vec::new(),
+        };
+        let rig = env.rig().clone();
+        Self {
+            params,
+            shape: ShapeLoss::<N>::new(goal, params.loss),
+            sinkhorn: SinkhornParams::default(),
+            goal_sub,
+            contact: ContactLoss::new(params.contact, fingertips(&rig)),
+            shapes: rig.shapes(),
+            hands: env.hands().to_vec(),
+            start: env.particle_state().clone(),
+            rig,
+        }
+    }
+
+    /// The objective on the final particles and its gradient with respect to them.
+    fn final_loss(&self, x: &[[f32; 3]]) -> Result<(f64, Vec<[f64; 3]>), EnvError> {
+        match self.params.objective {
+            Objective::Shape => Ok(self.shape.eval(x)),
+            Objective::Sinkhorn { points } => {
+                let idx = sinkhorn::subsample_indices(x.len(), points, 1);
+                let sub: Vec<[f32; 3]> = idx.iter().map(|&i| x[i]).collect();
+                let (v, g) =
+                    sinkhorn_with_gradient(&sub, &self.goal_sub, &self.sinkhorn).map_err(EnvError::Score)?;
+                let mut full = vec![[0.0f64; 3]; x.len()];
+                for (&i, gi) in idx.iter().zip(g) {
+                    full[i] = gi;
+                }
+                Ok((v, full))
+            }
+        }
+    }
+
+    fn total(&self, ep: &HandEpisode) -> Result<Losses, EnvError> {
+        let (ls, g) = self.final_loss(&ep.episode.last().x)?;
+        let (lc, gc) = if self.params.contact > 0.0 {
+            self.contact.eval(&self.shapes, &ep.rollout.poses, |k| ep.episode.state(k).x.as_slice())
+        } else {
+            (0.0, Vec::new())
+        };
+        Ok((ls, lc, g, gc))
+    }
+
+    /// Run `x` from the start.
+    fn forward(&self, env: &mut Env<N>, x: &[f32]) -> Result<HandEpisode, EnvError> {
+        coupling::run(&self.rig, env.simulator_mut(), &self.hands, self.start.clone(), x).map_err(coupled(0))
+    }
+
+    /// Run `x` (`steps × action_dim`) forward and back: the loss, its parts and ∂loss/∂x.
+    fn gradient(&self, env: &mut Env<N>, x: &[f32]) -> Result<EpisodeGradient, EnvError> {
+        let steps = x.len() / env.action_dim().max(1);
+        let ep = self.forward(env, x)?;
+        let (ls, lc, g, gc) = self.total(&ep)?;
+        let last = ep.episode.last();
+        let mut seed = State::zeros(last.len());
+        for (s, gp) in seed.x.iter_mut().zip(&g) {
+            *s = [gp[0] as f32, gp[1] as f32, gp[2] as f32];
+        }
+        let grad = ep
+            .backward_with_poses(&self.rig, env.simulator_mut(), &[(steps, seed)], &gc)
+            .map_err(coupled(steps))?;
+        Ok(EpisodeGradient { loss: ls + lc, shape_loss: ls, contact_loss: lc, actions: grad.actions })
+    }
+}
+
+/// The loss of running `actions` (`steps × action_dim`, used as given: the controller clamps each
+/// to [−1, 1]) from `env`'s current state toward `goal`, and its gradient with respect to the
+/// actions: [`optimise`]'s objective (`params.objective` + `params.contact`; the optimiser's
+/// settings are not used), bit for bit its first iteration's when `actions` are within [−1, 1].
+/// `env`'s episode (particles, hands, step) is left as it was.
+pub fn loss_and_gradient<const N: usize>(
+    env: &mut Env<N>,
+    goal: &[[f32; 3]],
+    actions: &[f32],
+    params: &TrajOptParams,
+) -> Result<EpisodeGradient, EnvError> {
+    params.validate()?;
+    let dim = env.action_dim();
+    if dim == 0 || actions.is_empty() || actions.len() % dim != 0 {
+        return Err(EnvError::invalid("actions", actions.len(), "a positive multiple of the action size"));
+    }
+    if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
+        return Err(EnvError::invalid("actions", actions[i], "finite values"));
+    }
+    EpisodeLoss::new(env, goal, params).gradient(env, actions)
+}
+
 /// Optimise `init` (`steps × action_dim`) from `env`'s current state toward `goal`; `progress` is
 /// called after every iteration (for progress bars and checkpoints).
 pub fn optimise<const N: usize>(
@@ -158,64 +286,24 @@ pub fn optimise<const N: usize>(
     mut progress: impl FnMut(&Iteration),
 ) -> Result<TrajOptResult, EnvError> {
     params.validate()?;
-    let dim = env.action_dim();
-    let steps = init.len() / dim.max(1);
-    let loss = ShapeLoss::<N>::new(goal, params.loss);
-    let sp = SinkhornParams::default();
-    let goal_sub = match params.objective {
-        Objective::Sinkhorn { points } => sinkhorn::subsample(goal, points, 2),
-        Objective::Shape => Vec::new(),
-    };
-    let final_loss = |x: &[[f32; 3]]| -> Result<(f64, Vec<[f64; 3]>), EnvError> {
-        match params.objective {
-            Objective::Shape => Ok(loss.eval(x)),
-            Objective::Sinkhorn { points } => {
-                let idx = sinkhorn::subsample_indices(x.len(), points, 1);
-                let sub: Vec<[f32; 3]> = idx.iter().map(|&i| x[i]).collect();
-                let (v, g) = sinkhorn_with_gradient(&sub, &goal_sub, &sp).map_err(EnvError::Score)?;
-                let mut full = vec![[0.0f64; 3]; x.len()];
-                for (&i, gi) in idx.iter().zip(g) {
-                    full[i] = gi;
-                }
-                Ok((v, full))
-            }
-        }
-    };
-    let rig = env.rig().clone();
-    let hands = env.hands().to_vec();
-    let start: State = env.particle_state().clone();
+    let objective = EpisodeLoss::new(env, goal, params);
     let mut x: Vec<f32> = init.iter().map(|a| a.clamp(-1.0, 1.0)).collect();
     let (mut m, mut v) = (vec![0.0f32; x.len()], vec![0.0f32; x.len()]);
     let mut best = (f64::INFINITY, x.clone());
     let mut history = Vec::with_capacity(params.iterations);
-    let contact = ContactLoss::new(params.contact, fingertips(&rig));
-    let shapes = rig.shapes();
-    let total = |ep: &HandEpisode| -> Result<Losses, EnvError> {
-        let (ls, g) = final_loss(&ep.episode.last().x)?;
-        let (lc, gc) = if params.contact > 0.0 {
-            contact.eval(&shapes, &ep.rollout.poses, |k| ep.episode.state(k).x.as_slice())
-        } else {
-            (0.0, Vec::new())
-        };
-        Ok((ls, lc, g, gc))
-    };
     for it in 0..params.iterations {
-        let sim = env.simulator_mut();
-        let ep = coupling::run(&rig, sim, &hands, start.clone(), &x).map_err(coupled(0))?;
-        let (ls, lc, g, gc) = total(&ep)?;
-        let l = ls + lc;
+        let grad = objective.gradient(env, &x)?;
         // The best actions by the objective: the contact term only guides the search.
-        if ls < best.0 {
-            best = (ls, x.clone());
+        if grad.shape_loss < best.0 {
+            best = (grad.shape_loss, x.clone());
         }
-        let last = ep.episode.last();
-        let mut seed = State::zeros(last.len());
-        for (s, gp) in seed.x.iter_mut().zip(&g) {
-            *s = [gp[0] as f32, gp[1] as f32, gp[2] as f32];
-        }
-        let grad = ep.backward_with_poses(&rig, sim, &[(steps, seed)], &gc).map_err(coupled(steps))?;
-        let gn = libm::sqrt(grad.actions.iter().map(|g| f64::from(*g) * f64::from(*g)).sum::<f64>());
-        let rec = Iteration { iteration: it, loss: l, shape_loss: ls, contact_loss: lc, grad_norm: gn };
+        let rec = Iteration {
+            iteration: it,
+            loss: grad.loss,
+            shape_loss: grad.shape_loss,
+            contact_loss: grad.contact_loss,
+            grad_norm: grad.norm(),
+        };
         history.push(rec);
         progress(&rec);
         // Adam, then project onto the action box.
@@ -230,8 +318,8 @@ pub fn optimise<const N: usize>(
         }
     }
     // Evaluate the final update too.
-    let ep = coupling::run(&rig, env.simulator_mut(), &hands, start, &x).map_err(coupled(0))?;
-    let (ls, _, _, _) = total(&ep)?;
+    let ep = objective.forward(env, &x)?;
+    let (ls, _, _, _) = objective.total(&ep)?;
     if ls < best.0 {
         best = (ls, x);
     }
@@ -259,6 +347,9 @@ pub fn fingertips(rig: &Rig) -> Vec<usize> {
 mod tests {
     use super::*;
     use crate::task::{EnvParams, TaskKind};
+
+    const GOLDEN_SHAPE: u64 = 0x0195_6bf6_01cd_b13e;
+    const GOLDEN_SINKHORN: u64 = 0x69aa_b7f0_15c5_7b8e;
 
     #[test]
     fn out_of_range_parameters_are_refused_before_any_work() {
@@ -337,5 +428,80 @@ mod tests {
             first.contact_loss,
             last.contact_loss
         );
+    }
+
+    /// Digest of an optimisation's bits: the best actions, its loss and every iteration's record.
+    fn optimise_digest(objective: Objective, contact: f64) -> u64 {
+        let params = EnvParams { particles_per_object: Some(200), ..EnvParams::default() };
+        let mut env = Env::<64>::new(TaskKind::Folding, params.clone()).unwrap();
+        let steps = 8;
+        let dim = env.action_dim();
+        let mut press = vec![0.0f32; steps * dim];
+        for s in 0..steps {
+            press[s * dim + 21] = -1.0; // base −y
+        }
+        let mut g = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        for a in press.chunks(dim) {
+            g.step(a).unwrap();
+        }
+        let goal = g.particles().to_vec();
+        let init: Vec<f32> = press.iter().map(|a| 0.75 * a).collect();
+        let p = TrajOptParams { iterations: 3, lr: 0.02, objective, contact, ..TrajOptParams::default() };
+        let r = optimise(&mut env, &goal, &init, &p, |_| {}).unwrap();
+        let mut h = crate::digest::Fnv64::default();
+        h.f32s(&r.actions).bytes(&r.loss.to_bits().to_le_bytes());
+        for it in &r.history {
+            for v in [it.loss, it.shape_loss, it.contact_loss, it.grad_norm] {
+                h.bytes(&v.to_bits().to_le_bytes());
+            }
+        }
+        h.finish()
+    }
+
+    #[test]
+    fn optimisation_bits_are_pinned() {
+        // Golden digests of `optimise` taken before its loss was factored out into
+        // `loss_and_gradient` (which must not change a bit of it).
+        let shape = optimise_digest(Objective::Shape, 1.0);
+        let sinkhorn = optimise_digest(Objective::Sinkhorn { points: 150 }, 0.0);
+        assert_eq!(
+            (shape, sinkhorn),
+            (GOLDEN_SHAPE, GOLDEN_SINKHORN),
+            "trajopt digests: shape {shape:#018x}, sinkhorn {sinkhorn:#018x}"
+        );
+    }
+
+    #[test]
+    fn loss_and_gradient_is_the_first_iteration_of_optimise_and_leaves_the_episode_alone() {
+        let params = EnvParams { particles_per_object: Some(200), ..EnvParams::default() };
+        let mut env = Env::<64>::new(TaskKind::Folding, params).unwrap();
+        let dim = env.action_dim();
+        env.step(&vec![0.0; dim]).unwrap();
+        let before = env.get_state();
+        let goal: Vec<[f32; 3]> = env.particles().iter().map(|p| [p[0], p[1] * 0.6, p[2]]).collect();
+        let mut actions = vec![0.0f32; 6 * dim];
+        for s in 0..6 {
+            actions[s * dim + 21] = -0.8;
+        }
+        for objective in [Objective::Shape, Objective::Sinkhorn { points: 120 }] {
+            let p = TrajOptParams { iterations: 1, objective, ..TrajOptParams::default() };
+            let g = loss_and_gradient(&mut env, &goal, &actions, &p).unwrap();
+            assert_eq!(g.actions.len(), actions.len());
+            assert!(g.norm() > 0.0, "{objective:?}: a touching press gets a gradient");
+            assert_eq!(env.get_state().particles.x, before.particles.x, "the episode is left as it was");
+            assert_eq!(env.step_index(), 1);
+            let r = optimise(&mut env, &goal, &actions, &p, |_| {}).unwrap();
+            let h = r.history[0];
+            assert_eq!(
+                (h.loss.to_bits(), h.shape_loss.to_bits(), h.contact_loss.to_bits(), h.grad_norm.to_bits()),
+                (g.loss.to_bits(), g.shape_loss.to_bits(), g.contact_loss.to_bits(), g.norm().to_bits()),
+                "{objective:?}"
+            );
+        }
+        let p = TrajOptParams::default();
+        for bad in [Vec::new(), vec![0.0; dim + 1], vec![f32::NAN; dim]] {
+            let e = loss_and_gradient(&mut env, &goal, &bad, &p).unwrap_err();
+            assert!(matches!(e, EnvError::InvalidParameter { name: "actions", .. }), "{e}");
+        }
     }
 }
