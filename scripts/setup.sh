@@ -2,7 +2,8 @@
 # Idempotent set-up for a fresh Debian machine with the rustup toolchain.
 # Installs: rustfmt/clippy, the no_std and wasm targets, the pinned wasm-bindgen-cli,
 # Debian chromium + chromium-driver (headless browser tests), the npm test deps of www/, and the
-# Python venv .venv with the package `dexdeform` (python/) built into it (SKIP_PYTHON=1 skips it).
+# Python venv .venv with the package `dexdeform` (python/) built into it and ray (SKIP_PYTHON=1 skips it
+# all, SKIP_RAY=1 ray).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -57,6 +58,14 @@ if [ "${SKIP_PYTHON:-0}" != "1" ]; then
     log "installing maturin, numpy, gymnasium and pytest into .venv"
     .venv/bin/pip install -q --disable-pip-version-check "maturin>=1.9,<2" "numpy>=1.21" \
       "gymnasium>=1.0,<2" "pytest>=7"
+  fi
+  # Ray, for `python -m dexdeform.sweep` and its test (pinned; SKIP_RAY=1 leaves it out and the
+  # test skips). About a minute to download and install once.
+  RAY_VERSION="2.60.0"
+  if [ "${SKIP_RAY:-0}" != "1" ] &&
+    ! .venv/bin/python -c "import ray, sys; sys.exit(ray.__version__ != '$RAY_VERSION')" 2>/dev/null; then
+    log "installing ray $RAY_VERSION into .venv"
+    .venv/bin/pip install -q --disable-pip-version-check "ray==$RAY_VERSION"
   fi
   stamp=.venv/.dexdeform-built
   changed=""

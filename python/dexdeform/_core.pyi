@@ -65,6 +65,19 @@ class Env:
         """The shape the task's scripted demonstrator intends, from the last reset's particles."""
     def score(self) -> float:
         """Sinkhorn score of the particles against the goal (0.0 without a goal)."""
+    def episode_gradient(
+        self,
+        actions: _ArrayLike,
+        goal: Optional[_ArrayLike] = None,
+        loss: str = "sinkhorn",
+        points: int = 3000,
+        contact: float = 1.0,
+    ) -> Tuple[float, npt.NDArray[np.float32]]:
+        """``(loss, dloss/dactions)`` of running ``actions`` ``(k, action_dim)`` from the current state
+        toward ``goal`` (``None``: the set goal) through the differentiable simulator: ``dexdeform
+        trajopt``'s objective (``loss`` ``"sinkhorn"`` on ``points``-point subsamples or ``"shape"``,
+        plus ``contact`` × the fingertip gap). The gradient has the actions' shape; the episode is
+        left as it was."""
     def get_state(self) -> EnvState: ...
     def set_state(self, state: EnvState) -> None: ...
     def collider_poses(self) -> npt.NDArray[np.float32]:

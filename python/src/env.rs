@@ -5,6 +5,7 @@
 use dexdeform_core::geom::{Pose, Shape};
 use dexdeform_core::hand::HandError;
 use dexdeform_core::render::{self, Camera, Scene};
+use dexdeform_core::task::trajopt::{self, Objective, TrajOptParams};
 use dexdeform_core::task::{demo, Env as CoreEnv, EnvParams, EnvState as CoreEnvState, TaskKind};
 use glam::Vec3;
 use numpy::{PyArray1, PyArray2, PyArray3};
@@ -243,6 +244,65 @@ impl PyEnv {
     fn score(&self, py: Python<'_>) -> PyResult<f64> {
         let inner = &self.inner;
         py.detach(|| inner.score()).map_err(value_error)
+    }
+
+    /// The loss of an episode and its gradient with respect to the actions, through the
+    /// differentiable simulator (the core's ``trajopt::loss_and_gradient``: what each iteration of
+    /// ``dexdeform trajopt`` computes before its Adam step, bit for bit).
+    ///
+    /// ``actions``: ``(k, action_dim)``, run from the environment's current state (used as given; the
+    /// controller clamps each to [−1, 1], and the gradient of an entry outside is 0). ``goal``: ``(m, 3)``
+    /// points (``None``: the goal set with :meth:`set_goal`). ``loss``: ``"sinkhorn"`` — the score
+    /// on the final particles, seeded subsamples of ``points`` particles and goal points (the
+    /// CLI's 3,000), envelope gradient — or ``"shape"`` (PlasticineLab's grid density + SDF loss).
+    /// ``contact``: weight of the fingertip contact term (loss per metre of mean fingertip-to-dough
+    /// gap over the episode; 0 = off; the CLI's default 1). Returns ``(loss, grad)``: the loss
+    /// (objective + contact term, float) and ``dloss/dactions``, float32 of the actions' shape. The
+    /// environment's episode (particles, hands, step index) is left as it was. Releases the GIL.
+    #[pyo3(signature = (actions, goal=None, loss="sinkhorn", points=3000, contact=1.0))]
+    fn episode_gradient<'py>(
+        &mut self,
+        py: Python<'py>,
+        actions: &Bound<'py, PyAny>,
+        goal: Option<&Bound<'py, PyAny>>,
+        loss: &str,
+        points: usize,
+        contact: f64,
+    ) -> PyResult<(f64, Bound<'py, PyArray2<f32>>)> {
+        let np = py.import("numpy")?;
+        let a = np.call_method1("ascontiguousarray", (actions, "float32"))?;
+        let shape: Vec<usize> = a.getattr("shape")?.extract()?;
+        let dim = self.inner.action_dim();
+        if shape.len() != 2 || shape[1] != dim || shape[0] == 0 {
+            return Err(PyValueError::new_err(format!(
+                "actions: expected shape (k, {dim}) with k ≥ 1, got {shape:?}"
+            )));
+        }
+        let flat = vector_arg(&a.call_method0("ravel")?, "actions")?;
+        let goal = match goal {
+            Some(g) => points_arg(g, "goal")?,
+            None => self.inner.goal().map(<[_]>::to_vec).ok_or_else(|| {
+                PyValueError::new_err("episode_gradient: no goal given and none set (set_goal)")
+            })?,
+        };
+        if goal.is_empty() {
+            return Err(PyValueError::new_err("goal: the cloud has no points"));
+        }
+        let objective = match loss {
+            "sinkhorn" => Objective::Sinkhorn { points },
+            "shape" => Objective::Shape,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "loss: expected \"sinkhorn\" or \"shape\", got {other:?}"
+                )))
+            }
+        };
+        let params = TrajOptParams { objective, contact, ..TrajOptParams::default() };
+        let inner = &mut self.inner;
+        let g = py
+            .detach(|| trajopt::loss_and_gradient(inner, &goal, &flat, &params))
+            .map_err(value_error)?;
+        Ok((g.loss, matrix_out(py, shape[0], dim, g.actions)))
     }
 
     /// Save the episode's state (see :class:`EnvState`).

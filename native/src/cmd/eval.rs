@@ -139,6 +139,12 @@ pub struct Args {
     pub planner: PlannerArgs,
     #[command(flatten)]
     pub refine: RefineArgs,
+    /// Evaluate only goal K of `goals.json` (0-based; repeatable): its per-goal files are written
+    /// (or resumed) and the merged `eval_<method>_<task>.json` is not. For parallel sweeps: runs for
+    /// different goals may share the output folder (every file is written atomically), and a last
+    /// run without `--goal` resumes all of them and writes the merged files, as a serial run would.
+    #[arg(long = "goal", value_name = "K")]
+    pub only_goals: Vec<usize>,
     /// Output folder.
     #[arg(short, long)]
     pub output: PathBuf,
@@ -387,6 +393,14 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
         })?;
     }
     let list = read_goals(&a.goals, kind)?;
+    if let Some(&k) = a.only_goals.iter().find(|&&k| k >= list.len()) {
+        bail!(
+            "--goal {k}: {} has {} goals (0 to {})",
+            a.goals.join("goals.json").display(),
+            list.len(),
+            list.len() - 1
+        );
+    }
     let contact = if m == Method::TrajoptContact { 1.0 } else { 0.0 };
     let rp = a.refine.params(matches!(m, Method::Trajopt | Method::TrajoptContact), contact);
     let mut env = protocol::scene(kind, a.particles, protocol::SCENE_SEED)?;
@@ -422,6 +436,9 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
     let start = Instant::now();
     let mut rows = Vec::new();
     for (k, g) in list.iter().enumerate() {
+        if !a.only_goals.is_empty() && !a.only_goals.contains(&k) {
+            continue;
+        }
         let goal = super::trajopt::read_goal(&g.file)?;
         let key = serde_json::json!({ "goal_digest": protocol::file_digest(&g.file)?, "settings": settings });
         let stem = format!("{}_{}_{k:02}", m.name(), kind.name());
@@ -544,6 +561,16 @@ pub fn evaluate(a: &Args) -> Result<serde_json::Value> {
         rows.push((g.clone(), o));
     }
     let v: Vec<f64> = rows.iter().map(|r| r.1.score.normalized_improvement).collect();
+    if !a.only_goals.is_empty() {
+        // Part of a sweep: the per-goal files are the result; the merge is a run without --goal.
+        return Ok(serde_json::json!({
+            "method": m.name(),
+            "task": kind.name(),
+            "goal_indices": a.only_goals,
+            "normalized_improvement": { "per_goal": v },
+            "outcomes": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),
+        }));
+    }
     let (mean, std) = mean_std(&v);
     let json = serde_json::json!({
         "method": m.name(),
