@@ -13,7 +13,8 @@ What it does:
    writes the goal's outcome ``M_T_kk.json`` and trajectory ``M_T_kk.npz`` atomically (the CLI's
    ``write_atomic``), keyed by the goal file's content and the settings; the files come back to the
    driver with the result, which writes them (atomically) where the CLI would, so a cluster without
-   a shared file system works too. ``OUT/sweep.json`` (atomic) lists what has finished, as it finishes.
+   a shared file system works too. ``OUT/sweep.json`` (atomic) lists what has finished, as it finishes (``wall_s``: since the
+   start; ``tasks_wall_s``: since the tasks were submitted, without Ray's start-up).
 3. For each (task, method) once its goals are done, the merge: ``dexdeform eval`` without ``--goal`` on
    the same folder, on the driver, which resumes every goal from its file and writes
    ``eval_M_T.json`` / ``.md`` exactly as a serial run does.
@@ -132,8 +133,9 @@ def run_goal(cli: str, task: str, method: str, goal: int, goals_dir: str, out_di
     if r.returncode != 0:
         raise RuntimeError(f"dexdeform eval {task}/{method} goal {goal} failed ({r.returncode}):\n"
                            f"{r.stderr[-4000:]}")
-    files = {str(f): f.read_bytes() for f in goal_files(out, task, method, goal)}
-    record = json.loads(files[str(goal_files(out, task, method, goal)[0])])
+    outcome, trajectory = goal_files(out, task, method, goal)
+    record = json.loads(outcome.read_bytes())
+    files = {str(f): f.read_bytes() for f in (outcome, trajectory) if f.exists()}
     return {
         "task": task, "method": method, "goal": goal,
         "normalized_improvement": record["outcome"]["score"]["normalized_improvement"],
@@ -182,6 +184,7 @@ def sweep(tasks: Sequence[str], methods: Sequence[str], goals: int, out: pathlib
             ray.init(num_cpus=(workers or os.cpu_count() or 1) * cpus_per_task,
                      include_dashboard=False, log_to_driver=False)
     remote = ray.remote(num_cpus=cpus_per_task, max_retries=2)(run_goal)
+    t_submit = time.monotonic()
     pending = {}
     for task in tasks:
         inp = ray.put(inputs[task])
@@ -201,6 +204,7 @@ def sweep(tasks: Sequence[str], methods: Sequence[str], goals: int, out: pathlib
             "eval_args": list(eval_args), "cli": cli, "cpus_per_task": cpus_per_task,
             "finished": sorted(done, key=lambda d: (d["task"], d["method"], d["goal"])),
             "merged": merged, "wall_s": time.monotonic() - t_start,
+            "tasks_wall_s": time.monotonic() - t_submit,
         }
         write_atomic(status_path, json.dumps(s, indent=2).encode())
         return s

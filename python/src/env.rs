@@ -299,9 +299,8 @@ impl PyEnv {
         };
         let params = TrajOptParams { objective, contact, ..TrajOptParams::default() };
         let inner = &mut self.inner;
-        let g = py
-            .detach(|| trajopt::loss_and_gradient(inner, &goal, &flat, &params))
-            .map_err(value_error)?;
+        let g =
+            py.detach(|| trajopt::loss_and_gradient(inner, &goal, &flat, &params)).map_err(value_error)?;
         Ok((g.loss, matrix_out(py, shape[0], dim, g.actions)))
     }
 

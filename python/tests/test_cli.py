@@ -42,3 +42,14 @@ def test_sinkhorn_equals_the_cli_s(cli, tmp_path):
     r = subprocess.run([cli, "emd", tmp_path / "a.ply", tmp_path / "b.ply", "--json"],
                        check=True, capture_output=True, text=True)
     assert json.loads(r.stdout)["sinkhorn"] == dd.sinkhorn(a, b)
+
+
+def test_eval_of_one_goal_refuses_an_index_past_the_goals(cli, tmp_path):
+    # `dexdeform eval --goal K` (one goal of a sweep): K must be one of goals.json's.
+    subprocess.run([cli, "goals", "--task", "folding", "--count", "1", "--particles", "16", "-o",
+                    tmp_path / "g"], check=True, capture_output=True)
+    r = subprocess.run([cli, "eval", "--task", "folding", "--goals", tmp_path / "g", "--goal", "1",
+                        "--particles", "16", "--steps", "2", "-o", tmp_path / "e"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "--goal 1" in r.stderr and "has 1 goals (0 to 0)" in r.stderr, r.stderr
+    assert not (tmp_path / "e" / "eval_trajopt_folding.json").exists()

@@ -267,7 +267,7 @@ pub fn loss_and_gradient<const N: usize>(
 ) -> Result<EpisodeGradient, EnvError> {
     params.validate()?;
     let dim = env.action_dim();
-    if dim == 0 || actions.is_empty() || actions.len() % dim != 0 {
+    if dim == 0 || actions.is_empty() || !actions.len().is_multiple_of(dim) {
         return Err(EnvError::invalid("actions", actions.len(), "a positive multiple of the action size"));
     }
     if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
