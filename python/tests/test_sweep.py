@@ -1,7 +1,8 @@
 """`python -m dexdeform.sweep`: a Ray sweep with two workers on a tiny scene (TrajOpt, two goals, 200
 particles, 10 steps) merges to the serial `dexdeform eval`'s JSON (all but the wall times and the
-trajectories' folder), and a sweep killed after one goal resumes where it stopped. Skipped without
-ray (scripts/setup.sh installs it; SKIP_RAY=1 does not)."""
+trajectories' folder), and a sweep killed after one goal resumes where it stopped (skipped without
+ray: scripts/setup.sh installs it, SKIP_RAY=1 does not); a task on a node without the goals' files
+writes them from its inputs."""
 
 import json
 import pathlib
@@ -12,8 +13,7 @@ import pytest
 
 import dexdeform as dd
 
-ray = pytest.importorskip("ray")
-from dexdeform import sweep  # noqa: E402
+from dexdeform import sweep  # imports ray only when a sweep starts
 
 EVAL_ARGS = ["--particles", "200", "--steps", "10", "--refine-iterations", "2",
              "--refine-particles", "200", "--loss-points", "200"]
@@ -21,6 +21,7 @@ EVAL_ARGS = ["--particles", "200", "--steps", "10", "--refine-iterations", "2",
 
 @pytest.fixture(scope="module")
 def two_workers():
+    ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
@@ -75,3 +76,22 @@ def test_the_command_line_refuses_an_unknown_method(capsys):
     with pytest.raises(SystemExit):
         sweep.main(["--tasks", "folding", "--methods", "ppo", "-o", "/nonexistent"])
     assert "unknown method 'ppo'" in capsys.readouterr().err
+
+
+def test_a_goal_task_writes_missing_goal_files_from_its_inputs(cli, tmp_path):
+    # As on a node without a shared file system: the goals' files are not there, only in the task's
+    # inputs (as the driver read them); the task writes them at the same paths, then evaluates.
+    goals = tmp_path / "goals"
+    subprocess.run([cli, "goals", "--task", "folding", "--count", "1", "--particles", "16", "-o", goals],
+                   check=True, capture_output=True)
+    files = [goals / "goals.json", goals / "folding_front_goal_00.ply"]
+    inputs = {str(f): f.read_bytes() for f in files}
+    for f in files:
+        f.unlink()
+    r = sweep.run_goal(str(cli), "folding", "trajopt", 0, str(goals), str(tmp_path / "eval"),
+                       ["--particles", "16", "--steps", "2", "--refine-iterations", "1",
+                        "--refine-particles", "16", "--loss-points", "16"], 1, inputs)
+    assert all(f.read_bytes() == inputs[str(f)] for f in files)
+    assert not r["resumed"] and sorted(pathlib.Path(p).name for p in r["files"]) == [
+        "trajopt_folding_00.json", "trajopt_folding_00.npz"]
+    assert not (tmp_path / "eval" / "eval_trajopt_folding.json").exists()  # one goal: no merge
