@@ -5,6 +5,10 @@
   arrays, goals, the score, saved states, software renders. The GIL is released while it simulates.
 * :func:`sinkhorn` — the task's score (debiased Sinkhorn divergence, geomloss's ``p=1, blur=1e-4``).
 * :func:`load_trajectory`, :func:`read_ply`, :func:`write_ply` — the project's file formats.
+* :meth:`Env.episode_gradient` — an episode's loss and dloss/dactions through the differentiable
+  simulator (the objective of ``dexdeform trajopt``).
+* :mod:`dexdeform.sweep` — ``dexdeform eval`` grids (task × method × goal) as Ray tasks
+  (``python -m dexdeform.sweep``).
 * Gymnasium environments ``dexdeform/Folding-front-v0`` … ``dexdeform/Flip-v0`` (registered on import
   when gymnasium is installed; see :mod:`dexdeform.envs`).
 
