@@ -22,6 +22,9 @@ use dexdeform_core::rng::Pcg32;
 /// An input slower than this is a finding (the readers parse kilobytes in microseconds).
 pub const SLOW: Duration = Duration::from_secs(2);
 
+/// An input still running after this is a hang: the watchdog ends the process (see [`fuzz`]).
+pub const HANG: Duration = Duration::from_secs(30);
+
 /// An input whose reader allocates more than this at once is a finding (the seeds are a few
 /// kilobytes; a reader must refuse a header that claims more than the file holds before allocating).
 pub const MEMORY_CAP: usize = 256 << 20;
@@ -312,11 +315,39 @@ pub fn fuzz(t: &Target, corpus: &[Vec<u8>], seed: u64, inputs: u64, budget: Dura
     let mut rng = Pcg32::new(seed, 0xf022);
     let mut r = Report::default();
     let start = Instant::now();
+    // A hang cannot be interrupted from inside: a watchdog thread ends the process if one input
+    // runs longer than HANG, after writing the input where the message says.
+    let current = std::sync::Arc::new(std::sync::Mutex::new((0u64, Instant::now(), Vec::<u8>::new())));
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let watchdog = {
+        let (current, done, name) = (current.clone(), done.clone(), t.name);
+        std::thread::spawn(move || {
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(200));
+                let c = current.lock().unwrap_or_else(|e| e.into_inner());
+                if c.1.elapsed() > HANG {
+                    let path = std::env::temp_dir().join(format!("fuzz-hang-{name}-{}", c.0));
+                    let _ = std::fs::write(&path, &c.2);
+                    eprintln!(
+                        "fuzz: {name}: input {} has run for over {} s (a hang); it is in {}",
+                        c.0,
+                        HANG.as_secs(),
+                        path.display()
+                    );
+                    std::process::abort();
+                }
+            }
+        })
+    };
     while r.inputs < inputs && start.elapsed() < budget {
         let input = match corpus.get(r.inputs as usize) {
             Some(s) => s.clone(),
             None => mutate(&mut rng, corpus, t.npz),
         };
+        {
+            let mut c = current.lock().unwrap_or_else(|e| e.into_inner());
+            *c = (r.inputs, Instant::now(), input.clone());
+        }
         let (problem, accepted, dt, peak) = check(t, &input);
         r.inputs += 1;
         r.accepted += u64::from(accepted);
@@ -326,6 +357,8 @@ pub fn fuzz(t: &Target, corpus: &[Vec<u8>], seed: u64, inputs: u64, budget: Dura
             r.findings.push(Finding { input, problem: p });
         }
     }
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = watchdog.join();
     r
 }
 
