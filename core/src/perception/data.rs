@@ -72,8 +72,22 @@ pub struct Trajectory {
     pub proprio: Vec<Vec<f32>>,
 }
 
+/// Refuse an array with an empty dimension before it is converted: a shape like (2^32, 0) holds no
+/// values but would unpack into billions of empty rows (found by the fuzzer, `docs/fuzzing.md`).
+fn nonempty<'t>(t: &'t Tensor, what: &str, key: &'static str) -> Result<&'t Tensor, DataError> {
+    if t.dims().contains(&0) {
+        return Err(DataError::Invalid {
+            what: what.to_string(),
+            key,
+            problem: alloc::format!("has shape {:?}: every dimension must be at least 1", t.dims()),
+        });
+    }
+    Ok(t)
+}
+
 fn points3(t: &Tensor, what: &str, key: &'static str) -> Result<Vec<Vec<[f32; 3]>>, DataError> {
     let bad = |problem: String| DataError::Invalid { what: what.to_string(), key, problem };
+    let t = nonempty(t, what, key)?;
     let dims = t.dims().to_vec();
     if dims.len() != 3 || dims[2] != 3 {
         return Err(bad(alloc::format!("has shape {dims:?}, expected [frames, points, 3]")));
@@ -133,9 +147,14 @@ impl Trajectory {
         let particles = points3(get("particles")?, what, "particles")?;
         let hand_points = points3(get("hand_points")?, what, "hand_points")?;
         let cand = |source| DataError::Candle { what: what.to_string(), source };
-        let objects: Vec<u8> = get("objects")?.to_dtype(DType::U8).and_then(|t| t.to_vec1()).map_err(cand)?;
-        let actions: Vec<Vec<f32>> =
-            get("actions")?.to_dtype(DType::F32).and_then(|t| t.to_vec2()).map_err(cand)?;
+        let objects: Vec<u8> = nonempty(get("objects")?, what, "objects")?
+            .to_dtype(DType::U8)
+            .and_then(|t| t.to_vec1())
+            .map_err(cand)?;
+        let actions: Vec<Vec<f32>> = nonempty(get("actions")?, what, "actions")?
+            .to_dtype(DType::F32)
+            .and_then(|t| t.to_vec2())
+            .map_err(cand)?;
         let n = particles.first().map_or(0, Vec::len);
         if objects.len() != n {
             return Err(DataError::Invalid {
@@ -181,7 +200,9 @@ impl Trajectory {
         check_frame_steps(&frame_steps, particles.len(), actions.len(), what)?;
         all_finite(&actions, "actions", what)?;
         let proprio: Vec<Vec<f32>> = match map.get("proprio") {
-            Some(t) => t.to_dtype(DType::F32).and_then(|t| t.to_vec2()).map_err(cand)?,
+            Some(t) => {
+                nonempty(t, what, "proprio")?.to_dtype(DType::F32).and_then(|t| t.to_vec2()).map_err(cand)?
+            }
             None => Vec::new(),
         };
         if !proprio.is_empty() && proprio.len() != actions.len() + 1 {
@@ -679,6 +700,7 @@ impl OccupancySet {
     pub fn from_tensors(m: &HashMap<String, Tensor>, what: &str) -> Result<Self, DataError> {
         let get = |key: &'static str| m.get(key).ok_or(DataError::Missing { what: what.to_string(), key });
         let cand = |source| DataError::Candle { what: what.to_string(), source };
+        let get = |key: &'static str| get(key).and_then(|t| nonempty(t, what, key));
         let points = get("points")?.to_dtype(DType::F32).and_then(|t| t.to_vec3::<f32>()).map_err(cand)?;
         let labels = get("labels")?.to_vec2::<u8>().map_err(cand)?;
         let queries = get("queries")?.to_dtype(DType::F32).and_then(|t| t.to_vec3::<f32>()).map_err(cand)?;
@@ -728,6 +750,41 @@ impl OccupancySet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_empty_dimension_is_refused_before_it_is_unpacked() {
+        // (2^32, 0) holds no values; unpacked it would be 4 billion empty rows (a fuzzer finding).
+        let npy = |shape: &str| {
+            let h = alloc::format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+            let mut b = b"\x93NUMPY\x01\x00".to_vec();
+            b.extend_from_slice(&(h.len() as u16).to_le_bytes());
+            b.extend_from_slice(h.as_bytes());
+            b
+        };
+        let mut t = Trajectory {
+            particles: alloc::vec![alloc::vec![[0.0; 3]; 2]; 3],
+            objects: alloc::vec![0; 2],
+            hand_points: alloc::vec![alloc::vec![[0.0; 3]; 1]; 3],
+            frame_steps: alloc::vec![0, 1, 2],
+            actions: alloc::vec![alloc::vec![0.0; 2]; 2],
+            proprio: Vec::new(),
+        };
+        assert!(Trajectory::from_npz(&t.to_npz(), "ok.npz").is_ok());
+        t.proprio = alloc::vec![alloc::vec![0.0; 1]; 3];
+        let good = crate::io::npz::Npz::read(&t.to_npz()).unwrap();
+        for key in ["actions", "proprio"] {
+            let mut w = crate::io::npz::NpzWriter::new();
+            for (name, a) in &good.arrays {
+                if name == key {
+                    w.add_raw(name, npy("(4294967296, 0)"));
+                } else {
+                    w.add(name, a);
+                }
+            }
+            let e = Trajectory::from_npz(&w.finish(), "empty.npz").unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains("at least 1"), "{e}");
+        }
+    }
 
     #[test]
     fn synthetic_trajectories_are_valid_and_round_trip_through_tensors() {
