@@ -201,7 +201,19 @@ fn settings_line(o: &Ours) -> String {
         s["particles"].as_u64().map_or("?".into(), |p| p.to_string()),
         s["steps"].as_u64().map_or("?".into(), |p| p.to_string())
     )];
-    if let Some(p) = s.get("planner").filter(|p| !p.is_null()) {
+    if let Some(p) = s.get("planner").filter(|p| !p.is_null() && p["whole_horizon"].as_bool() == Some(true)) {
+        parts.push(format!(
+            "planner: one plan over the whole horizon, J = {} candidates (the skill library's sequences and \
+             N(0, I) draws), {} Adam iterations on the latent objective, {}",
+            p["plan"]["candidates"],
+            p["plan"]["iterations"],
+            if p["select_skills"].as_u64().unwrap_or(0) > 0 {
+                "every candidate simulated to the end and the nearest to the goal executed"
+            } else {
+                "the candidate of lowest latent objective executed"
+            }
+        ));
+    } else if let Some(p) = s.get("planner").filter(|p| !p.is_null()) {
         parts.push(format!(
             "planner J = {}, {} skills, {} executed per plan, {} + {} re-plan Adam iterations at most, tolerance {}",
             p["plan"]["candidates"],
@@ -338,6 +350,31 @@ mod tests {
         std::fs::create_dir_all(dir).unwrap();
         std::fs::write(dir.join(format!("eval_{method}_{task}.json")), serde_json::to_vec(&v).unwrap())
             .unwrap();
+    }
+
+    #[test]
+    fn the_settings_line_names_the_planner_that_ran() {
+        let ours = |planner: serde_json::Value| Ours {
+            mean: 0.5,
+            std: 0.0,
+            per_goal: vec![0.5],
+            settings: serde_json::json!({ "particles": 300, "steps": 20, "planner": planner }),
+            wall_s: 1.0,
+            git_commit: "abc".into(),
+            file: PathBuf::from("x.json"),
+        };
+        let cfg = |whole: bool| {
+            let mut c = serde_json::to_value(dexdeform_core::plan::ClosedLoopConfig::default()).unwrap();
+            c["whole_horizon"] = serde_json::json!(whole);
+            c
+        };
+        let whole = settings_line(&ours(cfg(true)));
+        assert!(
+            whole.contains("one plan over the whole horizon") && whole.contains("simulated to the end"),
+            "{whole}"
+        );
+        let receding = settings_line(&ours(cfg(false)));
+        assert!(receding.contains("executed per plan") && !receding.contains("whole horizon"), "{receding}");
     }
 
     #[test]
